@@ -1,0 +1,268 @@
+"""Geometry of an RGB-D frame through Open3D: back-projection, normals, mesh, holes.
+
+All functions take depth in metres (0 = missing) with a boolean mask and
+:class:`geo_relight.camera.Intrinsics`, and work in the OpenCV camera frame
+(x right, y down, z forward). Normals face the camera (``n . p < 0``).
+
+Open3D pitfalls handled here: ``create_from_color_and_depth`` truncates at
+3 m and turns color to gray, so the cloud is built from our own
+back-projection; ``estimate_normals`` leaves orientation arbitrary, so normals
+are oriented toward the camera centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .camera import Intrinsics
+
+__all__ = [
+    "NormalConfig",
+    "check_rgbd",
+    "backproject",
+    "depth_to_cloud",
+    "estimate_normals",
+    "depth_to_mesh",
+    "fill_depth_holes",
+    "Geometry",
+    "run",
+]
+
+
+@dataclass(frozen=True)
+class NormalConfig:
+    """Open3D hybrid KNN/radius normal estimation.
+
+    Attributes
+    ----------
+    radius : float
+        Search radius in metres (``KDTreeSearchParamHybrid.radius``).
+    max_nn : int
+        At most this many neighbours (``KDTreeSearchParamHybrid.max_nn``).
+    """
+
+    radius: float = 0.05
+    max_nn: int = 30
+
+    def __post_init__(self):
+        if not self.radius > 0:
+            raise ValueError(f"NormalConfig.radius must be > 0 metres, got {self.radius}")
+        if int(self.max_nn) < 3:
+            raise ValueError(f"NormalConfig.max_nn must be >= 3, got {self.max_nn}")
+
+
+def check_rgbd(rgb, depth, mask, intrinsics: Intrinsics | None = None) -> None:
+    """Validate shapes and agreement of color, depth, mask and intrinsics; raise ValueError."""
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {d.shape}")
+    if rgb is not None:
+        r = np.asarray(rgb)
+        if r.ndim != 3 or r.shape[2] != 3:
+            raise ValueError(f"rgb must be (H, W, 3), got shape {r.shape}")
+        if r.shape[:2] != d.shape:
+            raise ValueError(f"color is {r.shape[1]}x{r.shape[0]} but depth is {d.shape[1]}x{d.shape[0]}")
+    if mask is not None and np.shape(mask) != d.shape:
+        raise ValueError(f"mask shape {np.shape(mask)} differs from depth shape {d.shape}")
+    if intrinsics is not None and intrinsics.size != (d.shape[1], d.shape[0]):
+        raise ValueError(
+            f"intrinsics are for {intrinsics.width}x{intrinsics.height} but depth is {d.shape[1]}x{d.shape[0]}"
+        )
+
+
+def _valid(depth, mask):
+    d = np.asarray(depth, dtype=np.float32)
+    m = np.isfinite(d) & (d > 0)
+    if mask is not None:
+        m &= np.asarray(mask, dtype=bool)
+    return d, m
+
+
+def backproject(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points of every pixel.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres along z.
+    intrinsics : Intrinsics
+
+    Returns
+    -------
+    points : (H, W, 3) float32
+        ``(x, y, z) = ((u - cx) z / fx, (v - cy) z / fy, z)``; zero where invalid.
+    """
+    check_rgbd(None, depth, mask, intrinsics)
+    d, m = _valid(depth, mask)
+    h, w = d.shape
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    z = np.where(m, d, 0.0).astype(np.float32)
+    pts = np.stack([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z], -1)
+    return pts.astype(np.float32)
+
+
+def depth_to_cloud(depth, mask, intrinsics: Intrinsics, rgb=None, normals=None):
+    """Open3D point cloud of the valid pixels, in row-major pixel order.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float, optional
+        Linear RGB; stored in the cloud sRGB-encoded (what PLY viewers show).
+    normals : (H, W, 3) float, optional
+        Stored as the cloud's normals.
+
+    Returns
+    -------
+    cloud : open3d.geometry.PointCloud
+        Point ``i`` is pixel ``np.argwhere(mask)[i]``.
+    """
+    import open3d as o3d
+
+    from .io import linear_to_srgb
+
+    check_rgbd(rgb, depth, mask, intrinsics)
+    _, m = _valid(depth, mask)
+    pts = backproject(depth, intrinsics, m)[m]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    if rgb is not None:
+        cloud.colors = o3d.utility.Vector3dVector(linear_to_srgb(np.asarray(rgb)[m]).astype(np.float64))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64)[m])
+    return cloud
+
+
+def estimate_normals(
+    depth: np.ndarray, mask: np.ndarray | None, intrinsics: Intrinsics, config: NormalConfig = NormalConfig()
+) -> np.ndarray:
+    """Camera-facing unit normals per pixel with Open3D's ``estimate_normals``.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres; 0 or NaN where missing.
+    mask : (H, W) bool or None
+    intrinsics : Intrinsics
+    config : NormalConfig
+        Hybrid KNN/radius search parameters (metres).
+
+    Returns
+    -------
+    normals : (H, W, 3) float32
+        Unit normals (PCA of the neighbourhood), oriented toward the camera
+        centre, zero where the depth is invalid.
+    """
+    import open3d as o3d
+
+    _, m = _valid(depth, mask)
+    out = np.zeros(m.shape + (3,), dtype=np.float32)
+    if m.sum() < 3:
+        return out
+    cloud = depth_to_cloud(depth, m, intrinsics)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.radius, max_nn=int(config.max_nn)))
+    n = np.asarray(cloud.normals, dtype=np.float32)
+    p = np.asarray(cloud.points, dtype=np.float32)
+    # Orientation toward the camera at the origin: flip where n . p > 0 (same rule as
+    # orient_normals_towards_camera_location, done vectorised on the arrays we already hold).
+    flip = np.sum(n * p, axis=1) > 0
+    n[flip] *= -1.0
+    out[m] = n
+    return out
+
+
+def depth_to_mesh(depth, mask, intrinsics: Intrinsics, *, max_jump: float = 0.05, rgb=None):
+    """Grid triangulation of the depth image, cut at depth discontinuities.
+
+    Each 2x2 pixel quad gives up to two triangles; a triangle is kept when its
+    three pixels are valid and its largest depth difference is at most
+    ``max_jump`` times its nearest depth (a relative threshold, since Kinect
+    noise grows with depth).
+
+    Returns
+    -------
+    mesh : open3d.geometry.TriangleMesh
+        Vertex ``v * W + u`` is pixel (u, v) (all pixels are vertices, invalid
+        ones unreferenced at the origin), so per-pixel data maps to vertices
+        directly; triangles face the camera. Usable by
+        ``open3d.t.geometry.RaycastingScene`` after ``from_legacy``.
+    """
+    import open3d as o3d
+
+    from .io import linear_to_srgb
+
+    check_rgbd(rgb, depth, mask, intrinsics)
+    d, m = _valid(depth, mask)
+    h, w = d.shape
+    pts = backproject(d, intrinsics, m).reshape(-1, 3)
+    idx = np.arange(h * w).reshape(h, w)
+    a, b, c, e = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    z = np.where(m, d, np.nan).ravel()
+    tris = []
+    # Winding (a, c, b) with x right / y down gives normals toward -z, i.e. the camera.
+    for t in (np.stack([a, c, b], -1), np.stack([b, c, e], -1)):
+        t = t.reshape(-1, 3)
+        zt = z[t]
+        ok = np.all(np.isfinite(zt), axis=1)
+        zt = np.where(np.isfinite(zt), zt, 0)
+        ok &= (zt.max(1) - zt.min(1)) <= max_jump * np.where(ok, zt.min(1), 1)
+        tris.append(t[ok])
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(pts.astype(np.float64)),
+        o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)),
+    )
+    if rgb is not None:
+        mesh.vertex_colors = o3d.utility.Vector3dVector(linear_to_srgb(np.asarray(rgb).reshape(-1, 3)).astype(np.float64))
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def fill_depth_holes(depth: np.ndarray, mask: np.ndarray | None, *, method: str = "nearest") -> np.ndarray:
+    """Fill missing depth so that image-space operators see a complete map.
+
+    Parameters
+    ----------
+    method : {"nearest", "inpaint"}
+        ``nearest``: each hole pixel takes the depth of the nearest valid pixel
+        (``scipy.ndimage.distance_transform_edt``), then hole pixels are
+        smoothed by a normalised Gaussian so filled regions carry no seams.
+        ``inpaint``: OpenCV's Telea inpainting (smoother, slower on big holes).
+
+    Returns
+    -------
+    filled : (H, W) float32
+        Valid pixels unchanged; every pixel finite and > 0 (unless no pixel is valid).
+    """
+    from scipy import ndimage
+
+    d, m = _valid(depth, mask)
+    if m.all():
+        return d.copy()
+    if not m.any():
+        raise ValueError("fill_depth_holes: no valid depth pixel to fill from")
+    if method == "inpaint":
+        import cv2
+
+        z = np.where(m, d, 0).astype(np.float32)
+        out = cv2.inpaint(z, (~m).astype(np.uint8), 5, cv2.INPAINT_TELEA)
+        return np.where(m, d, np.maximum(out, 1e-3)).astype(np.float32)
+    if method != "nearest":
+        raise ValueError(f"method must be 'nearest' or 'inpaint', got {method!r}")
+    _, (iy, ix) = ndimage.distance_transform_edt(~m, return_indices=True)
+    near = d[iy, ix]
+    smooth = ndimage.gaussian_filter(near, 2.0)
+    return np.where(m, d, smooth).astype(np.float32)
+
+
+class Geometry(NamedTuple):
+    """Output of the geometry stage."""
+
+    normals: np.ndarray  # (H, W, 3) float32, camera facing
+    points: np.ndarray  # (H, W, 3) float32
+
+
+def run(depth, mask, intrinsics: Intrinsics, config: NormalConfig = NormalConfig()) -> Geometry:
+    """The geometry stage: back-projected points and Open3D normals."""
+    return Geometry(estimate_normals(depth, mask, intrinsics, config), backproject(depth, intrinsics, mask))

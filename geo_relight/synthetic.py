@@ -1,0 +1,884 @@
+"""Synthetic indoor RGB-D scenes with ground truth, rendered by Open3D ray casting.
+
+The test bed of every quantitative claim of the pipeline: a dim 8-bit capture
+and Kinect-like depth as a user would load them, plus the true depth, normals,
+albedo, shading, lighting and ground-truth relit images.
+
+Image model (the convention of Bao et al. 2022, shading = irradiance)::
+
+    S(p)   = E_env(n(p)) * AO(p) + P * max(0, n.l) / d^2 * V_light(p)
+    E_env  = sum_lm A_l L_lm Y_lm(n)                     (sh.radiance_to_irradiance)
+    I(p)   = exposure * rho(p) * S(p)                    (linear, before the sensor)
+
+``rho`` is the albedo (it absorbs the 1/pi of the Lambertian BRDF), ``AO`` an
+ambient obscurance from 32 cosine-weighted rays, the second term a point light
+with cast shadows. The capture adds shot and read noise, encodes sRGB and
+quantises to 8 bits; the depth follows the Kinect axial noise model of Nguyen
+et al. (2012) with correlated noise, millimetre steps and holes.
+
+References
+----------
+Bao, Z. et al., 2022. Geometry-aware relighting of low-light indoor RGB-D
+images. Visual Informatics.
+Nguyen, C. V., Izadi, S., Lovell, D., 2012. Modeling Kinect sensor noise for
+improved 3D reconstruction and tracking. 3DIMPVT, pp. 524-530.
+Ramamoorthi, R., Hanrahan, P., 2001. An efficient representation for
+irradiance environment maps. SIGGRAPH.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from geo_relight import sh
+from geo_relight.camera import PRESET_SIZE, PRESETS, Intrinsics
+from geo_relight.io import linear_to_srgb, srgb_to_linear
+
+__all__ = [
+    "Primitive",
+    "SyntheticScene",
+    "EDIT_TYPES",
+    "kinect_sigma",
+    "make_room_scene",
+    "make_plane",
+    "make_sphere",
+    "make_step",
+    "build_raycasting_scene",
+    "mean_radiance",
+    "render_relit",
+    "save_scene",
+]
+
+log = logging.getLogger(__name__)
+
+EDIT_TYPES = ("add_light", "exposure", "gamma")
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+Y00 = 0.5 / math.sqrt(math.pi)
+_EPS = 4e-3  # ray origin offset along the normal, metres (sphere facets are < 1 mm off the true surface)
+
+
+@dataclass(frozen=True, eq=False)
+class Primitive:
+    """One triangle mesh of a scene, in the camera frame.
+
+    ``kind`` is ``"quad"``, ``"box"``, ``"sphere"`` or ``"cylinder"``; spheres
+    and cylinders get analytic normals from ``center``, ``axis``, ``radius``.
+    ``furniture`` is False for the room shell (which never occludes an added
+    light in :func:`render_relit`).
+    """
+
+    name: str
+    kind: str
+    vertices: np.ndarray  # (V, 3) float32, metres, camera frame
+    triangles: np.ndarray  # (T, 3) uint32
+    furniture: bool
+    center: np.ndarray  # (3,) metres, camera frame
+    axis: np.ndarray  # (3,) unit, camera frame (cylinder axis)
+    radius: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticScene:
+    """A rendered scene: the capture a user loads and its ground truth.
+
+    Attributes
+    ----------
+    rgb : (H, W, 3) float32
+        Linear RGB decoded from ``rgb8``.
+    rgb8 : (H, W, 3) uint8
+        The dim sRGB capture.
+    depth : (H, W) float32
+        Noisy Kinect-like depth, metres along z, 0 = hole.
+    mask : (H, W) bool
+        ``depth > 0``.
+    intrinsics : Intrinsics
+    depth_clean : (H, W) float32
+        True z in metres; every pixel hits geometry.
+    normals : (H, W, 3) float32
+        True unit normals facing the camera (OpenCV frame).
+    albedo : (H, W, 3) float32
+        Linear reflectance ``rho``.
+    shading : (H, W) float32
+        True irradiance ``E_env(n) AO + point light``.
+    sh_radiance : (9,) float64
+        Environment radiance ``L_lm`` (order 2, camera frame).
+    exposure : float
+        ``rgb_clean = exposure * albedo * shading``.
+    seed : int
+    ao : (H, W) float32
+        Ambient obscurance in [0, 1] multiplying ``E_env``.
+    light_visibility : (H, W) float32
+        1 where the point light is visible, 0 in its cast shadow.
+    light_position : (3,) float64
+        Point light position, metres, camera frame.
+    light_intensity : float
+        Point light intensity ``P`` (shading units times m^2; 0 = none).
+    geometry_ids : (H, W) int32
+        Index into ``primitives`` of the surface seen at each pixel.
+    primitives : tuple of Primitive
+        The meshes; :func:`build_raycasting_scene` rebuilds the ray caster.
+    cam_to_world : (4, 4) float64
+        Camera pose in the scene's world frame (y down, floor at y = 0).
+    shot_noise, read_noise : float
+        Sensor noise ``var = shot_noise * x + read_noise**2`` (linear units).
+    """
+
+    rgb: np.ndarray
+    rgb8: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    intrinsics: Intrinsics
+    depth_clean: np.ndarray
+    normals: np.ndarray
+    albedo: np.ndarray
+    shading: np.ndarray
+    sh_radiance: np.ndarray
+    exposure: float
+    seed: int
+    ao: np.ndarray
+    light_visibility: np.ndarray
+    light_position: np.ndarray
+    light_intensity: float
+    geometry_ids: np.ndarray
+    primitives: tuple
+    cam_to_world: np.ndarray
+    shot_noise: float
+    read_noise: float
+
+    @property
+    def rgb_clean(self) -> np.ndarray:
+        """(H, W, 3) float32 ``exposure * albedo * shading``, before noise and quantisation."""
+        return (self.exposure * self.albedo * self.shading[..., None]).astype(np.float32)
+
+    @property
+    def points(self) -> np.ndarray:
+        """(H, W, 3) float32 true surface points in the camera frame, metres."""
+        return (_pixel_rays(self.intrinsics) * self.depth_clean[..., None]).astype(np.float32)
+
+    @cached_property
+    def mean_radiance(self) -> float:
+        """``m = L_00 Y_00`` of the SH fitted to the true shading (see :func:`mean_radiance`)."""
+        return mean_radiance(self)
+
+    @property
+    def furniture_mask(self) -> np.ndarray:
+        """(H, W) bool: pixels that see furniture (not the room shell)."""
+        is_furn = np.array([p.furniture for p in self.primitives])
+        return is_furn[self.geometry_ids]
+
+
+def kinect_sigma(z: np.ndarray) -> np.ndarray:
+    """Axial depth noise of a Kinect, ``sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2`` metres.
+
+    Nguyen, Izadi & Lovell (2012), eq. for the axial noise at incidence angles
+    below 60 degrees (z in metres).
+    """
+    z = np.asarray(z, dtype=np.float64)
+    return 0.0012 + 0.0019 * (z - 0.4) ** 2
+
+
+# --- geometry -----------------------------------------------------------------------------------
+
+
+def _primesense(width: int, height: int) -> Intrinsics:
+    for name, v in (("width", width), ("height", height)):
+        if int(v) != v or v < 8:
+            raise ValueError(f"{name} must be an integer >= 8, got {v!r}")
+    intr = Intrinsics.from_values(*PRESETS["primesense"], *PRESET_SIZE)
+    return intr.scaled(int(width), int(height))
+
+
+def _pixel_rays(intr: Intrinsics) -> np.ndarray:
+    """(H, W, 3) ray directions with z = 1 through the pixel centres."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)], -1)
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_y(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+
+
+def _primitive(name, kind, mesh, pose, *, furniture, center=(0, 0, 0), axis=(0, 1, 0), radius=0.0):
+    """Primitive from a legacy Open3D mesh (or (V, T) arrays) in world coordinates.
+
+    ``pose`` is the 4x4 camera-to-world matrix; geometry is stored in the camera frame.
+    """
+    if isinstance(mesh, tuple):
+        v, t = mesh
+    else:
+        v, t = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    r, c = pose[:3, :3], pose[:3, 3]
+    to_cam = lambda p: (np.asarray(p, float) - c) @ r  # noqa: E731 - p_c = R^T (p_w - C)
+    return Primitive(
+        name, kind, to_cam(v).astype(np.float32), np.asarray(t, dtype=np.uint32), furniture,
+        to_cam(center), np.asarray(axis, float) @ r, float(radius),
+    )
+
+
+def _quad(corner, e1, e2):
+    """Vertices and triangles of the parallelogram ``corner + [0,1] e1 + [0,1] e2``."""
+    c, e1, e2 = (np.asarray(a, float) for a in (corner, e1, e2))
+    return np.array([c, c + e1, c + e1 + e2, c + e2]), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def build_raycasting_scene(scene_or_primitives, *, furniture_only: bool = False):
+    """An ``open3d.t.geometry.RaycastingScene`` of a scene's meshes.
+
+    Geometry ids equal the index in ``primitives`` only when ``furniture_only`` is False.
+    """
+    import open3d as o3d
+
+    prims = getattr(scene_or_primitives, "primitives", scene_or_primitives)
+    rc = o3d.t.geometry.RaycastingScene()
+    for p in prims:
+        if p.furniture or not furniture_only:
+            rc.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
+    return rc
+
+
+def _cast(rc, origins, dirs):
+    rays = np.concatenate([origins, dirs], -1).astype(np.float32).reshape(-1, 6)
+    return rc.cast_rays(rays)
+
+
+def _surface(prims, intr):
+    """Primary rays: depth (z), geometry ids and camera-facing analytic normals."""
+    rc = build_raycasting_scene(prims)
+    d = _pixel_rays(intr)
+    hit = _cast(rc, np.zeros_like(d), d)
+    shape = d.shape[:2]
+    t = hit["t_hit"].numpy().reshape(shape)
+    if not np.all(np.isfinite(t)):
+        raise RuntimeError(f"{int((~np.isfinite(t)).sum())} pixels miss the scene geometry")
+    gid = hit["geometry_ids"].numpy().reshape(shape).astype(np.int32)
+    n = hit["primitive_normals"].numpy().reshape(shape + (3,)).astype(np.float64)
+    p = d * t[..., None]
+    for i, pr in enumerate(prims):
+        sel = gid == i
+        if pr.kind == "sphere":
+            n[sel] = p[sel] - pr.center
+        elif pr.kind == "cylinder":
+            side = sel & (np.abs(n @ pr.axis) < 0.5)
+            q = p[side] - pr.center
+            n[side] = q - (q @ pr.axis)[:, None] * pr.axis
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    n *= -np.sign(np.sum(n * p, -1, keepdims=True) + 1e-12)  # face the camera: n . p < 0
+    return rc, t.astype(np.float32), gid, n, p
+
+
+def _tangent_frame(n):
+    ref = np.where(np.abs(n[..., :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+    t1 = np.cross(n, ref)
+    t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
+def _ambient_occlusion(rc, p, n, *, n_rays=32, max_dist=0.6, chunk=8):
+    """Ambient obscurance ``mean_i min(1, t_i / max_dist)`` over cosine-weighted rays.
+
+    The same spiral of directions is used at every pixel, in a tangent frame
+    that is constant on planes, so AO is smooth (no Monte Carlo grain).
+    """
+    i = np.arange(n_rays) + 0.5
+    r, phi = np.sqrt(i / n_rays), i * math.pi * (3.0 - math.sqrt(5.0))
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1.0 - r * r)], -1)
+    t1, t2 = _tangent_frame(n)
+    o = p + _EPS * n
+    acc = np.zeros(n.shape[:-1])
+    for k in range(0, n_rays, chunk):
+        ls = local[k : k + chunk]
+        dirs = ls[:, 0, None, None, None] * t1 + ls[:, 1, None, None, None] * t2 + ls[:, 2, None, None, None] * n
+        th = _cast(rc, np.broadcast_to(o, dirs.shape), dirs)["t_hit"].numpy().reshape(dirs.shape[:-1])
+        acc += np.minimum(1.0, th / max_dist).sum(0)
+    return (acc / n_rays).astype(np.float32)
+
+
+def _point_light(rc, p, n, pos, power):
+    """``P max(0, n.l) / d^2`` and the shadow-ray visibility of a point light."""
+    to_l = pos - p
+    d2 = np.sum(to_l * to_l, -1)
+    cos = np.maximum(0.0, np.sum(n * to_l, -1) / np.sqrt(d2))
+    o = p + _EPS * n
+    rays = np.concatenate([o, pos - o], -1).astype(np.float32).reshape(-1, 6)
+    vis = ~rc.test_occlusions(rays, tnear=0.0, tfar=1.0 - 1e-4).numpy().reshape(d2.shape)
+    return (power * cos / d2 * vis).astype(np.float32), vis.astype(np.float32)
+
+
+# --- lighting, materials, sensor ----------------------------------------------------------------
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r, phi = np.sqrt(1.0 - z * z), i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+
+
+def _environment_sh(rng, cam_to_world_rot) -> np.ndarray:
+    """Order-2 radiance SH (camera frame) of sky light from above plus a window lobe.
+
+    ``L(w) = a + b max(0, w.up)^2 + c max(0, w.win)^2`` in the world frame
+    (y down), projected by quadrature; ``a`` is raised until the band-limited
+    radiance is positive everywhere.
+    """
+    up = np.array([0.0, -1.0, 0.0])
+    az = rng.uniform(0, 2 * math.pi)
+    win = np.array([math.cos(az), -rng.uniform(0.2, 0.6), math.sin(az)])
+    win /= np.linalg.norm(win)
+    a, b, c = rng.uniform(0.06, 0.1), rng.uniform(0.25, 0.4), rng.uniform(0.15, 0.35)
+    w_cam = _fibonacci_sphere(4096)
+    w_world = w_cam @ cam_to_world_rot.T  # rows: R_cw w_c
+    f = b * np.maximum(0, w_world @ up) ** 2 + c * np.maximum(0, w_world @ win) ** 2
+    basis = sh.sh_basis(w_cam, 2)
+    coeffs = basis.T @ f * (4 * math.pi / len(w_cam))
+    low = (basis @ coeffs).min()
+    coeffs[0] += (a + max(0.0, -low)) / Y00
+    return coeffs
+
+
+def _texture(mat, uvw, n_world):
+    """Albedo of points with world positions ``uvw`` for a material dict."""
+    base = np.broadcast_to(np.asarray(mat["color"], float), uvw.shape).copy()
+    kind = mat.get("texture")
+    if kind is None:
+        return base
+    ax = np.argmax(np.abs(n_world), -1)  # triplanar: drop the dominant normal axis
+    keep = np.array([[1, 2], [0, 2], [0, 1]])[ax]
+    uv = np.take_along_axis(uvw, keep, 1) / mat["scale"]
+    if kind == "checker":
+        odd = (np.floor(uv[:, 0] + 1e-6) + np.floor(uv[:, 1] + 1e-6)) % 2 == 1
+        base[odd] = mat["color2"]
+    elif kind == "stripes":
+        odd = np.floor(uvw[:, mat.get("axis", 0)] / mat["scale"] + 1e-6) % 2 == 1
+        base[odd] = mat["color2"]
+    elif kind == "noise":
+        from scipy.ndimage import map_coordinates
+
+        g = mat["grid"]
+        val = map_coordinates(g, [uv[:, 0] % g.shape[0], uv[:, 1] % g.shape[1]], order=3, mode="grid-wrap")
+        base *= np.clip(0.65 + 0.7 * val, 0.3, 1.5)[:, None]
+    else:
+        raise ValueError(f"unknown texture {kind!r}")
+    return base
+
+
+def _albedo(materials, gid, p_cam, n_cam, pose):
+    r, c = pose[:3, :3], pose[:3, 3]
+    pw, nw = p_cam @ r.T + c, n_cam @ r.T
+    out = np.zeros(p_cam.shape)
+    for i, mat in enumerate(materials):
+        sel = gid == i
+        if sel.any():
+            out[sel] = _texture(mat, pw[sel], nw[sel])
+    return np.clip(out, 0.02, 0.95).astype(np.float32)
+
+
+def _capture(clean, rng, noise, shot, read):
+    """Sensor: Gaussian approximation of Poisson shot noise plus read noise, sRGB, 8 bits."""
+    x = clean.astype(np.float64)
+    if noise:
+        x = x + np.sqrt(shot * np.maximum(x, 0.0) + read**2) * rng.standard_normal(x.shape)
+    rgb8 = np.round(linear_to_srgb(x) * 255.0).astype(np.uint8)
+    return rgb8, srgb_to_linear(rgb8.astype(np.float32) / 255.0)
+
+
+def _kinect_depth(z, n, rays, rng, *, noise, holes, jump=0.05, grazing=0.12, max_range=8.0):
+    """Kinect-like depth: correlated axial noise, millimetre steps, holes.
+
+    Noise: unit-variance Gaussian-blurred white noise times :func:`kinect_sigma`
+    (Nguyen et al. 2012). Holes: pixels next to a relative depth jump above
+    ``jump`` (dilated), grazing views (``|n.v| < grazing``), out of range,
+    and a few random dropout blobs.
+    """
+    import cv2
+
+    h, w = z.shape
+    out = z.astype(np.float64)
+    if noise:
+        s = max(0.7, 1.5 * w / 640)
+        e = cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), s, borderType=cv2.BORDER_REFLECT)
+        out = np.round((out + kinect_sigma(z) * e / e.std()) * 1000.0) / 1000.0
+    if holes:
+        zp = np.pad(z, 1, mode="edge")
+        rel = np.max([np.abs(zp[1 + dy : h + 1 + dy, 1 + dx : w + 1 + dx] - z)
+                      for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))], 0) / z
+        k = 2 * max(1, round(w / 320)) + 1
+        bad = cv2.dilate((rel > jump).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        view = -np.sum(n * rays / np.linalg.norm(rays, axis=-1, keepdims=True), -1)
+        bad |= (view < grazing) | (z < 0.4) | (z > max_range)
+        drop = np.zeros((h, w), np.uint8)
+        for _ in range(max(3, h * w // 4000)):
+            cx, cy, r = int(rng.integers(w)), int(rng.integers(h)), int(rng.integers(1, 4)) * max(1, w // 320)
+            cv2.circle(drop, (cx, cy), r, 1, -1)
+        out[bad | (drop > 0)] = 0.0
+    return out.astype(np.float32)
+
+
+def _readonly(a):
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+# --- scenes -------------------------------------------------------------------------------------
+
+SHOT_NOISE = 1e-3  # variance per unit linear signal (~1000 photo-electrons at full scale)
+READ_NOISE = 2e-3  # standard deviation, linear units
+
+
+def _render(prims, materials, intr, pose, rng, *, seed, dim, noise, holes, light_position, light_intensity):
+    """Shade, expose and capture a list of primitives (shared by all scene builders)."""
+    holes = noise if holes is None else bool(holes)
+    rc, depth, gid, n, p = _surface(prims, intr)
+    env = _environment_sh(rng, pose[:3, :3])
+    e_env = np.maximum(sh.eval_sh(sh.radiance_to_irradiance(env), n), 0.0)
+    ao = _ambient_occlusion(rc, p, n)
+    pos = np.asarray(light_position if light_position is not None else (0.0, 0.0, 0.0), float)
+    if light_intensity > 0:
+        point, vis = _point_light(rc, p, n, pos, float(light_intensity))
+    else:
+        point, vis = np.zeros(depth.shape, np.float32), np.ones(depth.shape, np.float32)
+    shading = (e_env * ao + point).astype(np.float32)
+    albedo = _albedo(materials, gid, p, n, pose)
+    target = rng.uniform(0.05, 0.1) if dim else rng.uniform(0.18, 0.25)  # mean linear luma
+    exposure = float(target / np.mean((albedo * shading[..., None]) @ LUMA))
+    rgb8, rgb = _capture(exposure * albedo * shading[..., None], rng, noise, SHOT_NOISE, READ_NOISE)
+    z = _kinect_depth(depth, n, _pixel_rays(intr), rng, noise=noise, holes=holes)
+    ro = _readonly
+    return SyntheticScene(
+        rgb=ro(rgb), rgb8=ro(rgb8), depth=ro(z), mask=ro(z > 0), intrinsics=intr, depth_clean=ro(depth),
+        normals=ro(n.astype(np.float32)), albedo=ro(albedo), shading=ro(shading), sh_radiance=ro(env),
+        exposure=exposure, seed=int(seed), ao=ro(ao), light_visibility=ro(vis), light_position=ro(pos),
+        light_intensity=float(light_intensity), geometry_ids=ro(gid), primitives=tuple(prims),
+        cam_to_world=ro(pose), shot_noise=SHOT_NOISE, read_noise=READ_NOISE,
+    )
+
+
+def _color(rng, sat=(0.3, 0.8), val=(0.3, 0.85)):
+    import colorsys
+
+    return np.array(colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(*sat), rng.uniform(*val)))
+
+
+def _material(rng, color, textured, kinds=("checker", "stripes", "noise", None, None)):
+    """A material dict; the draws do not depend on ``textured`` (same scene either way)."""
+    kind, u = kinds[rng.integers(len(kinds))], rng.uniform()
+    mat = {"color": color, "texture": kind if textured else None, "color2": color * rng.uniform(0.35, 0.6),
+           "grid": rng.random((24, 24)), "axis": int(rng.integers(3))}
+    mat["scale"] = 0.04 + 0.06 * u if kind == "noise" else 0.08 + 0.17 * u  # metres per cell / stripe
+    return mat
+
+
+def make_room_scene(
+    seed: int = 0, width: int = 320, height: int = 240, *, dim: bool = True, textured: bool = True,
+    noise: bool = True, holes: bool | None = None,
+) -> SyntheticScene:
+    """A random room with furniture, seen from inside, slightly tilted down.
+
+    Parameters
+    ----------
+    seed : int
+        Everything (room size, pose, furniture, materials, lights, noise) is
+        drawn from ``np.random.default_rng(seed)``.
+    width, height : int
+        Image size in pixels; intrinsics are primesense scaled to it.
+    dim : bool
+        Expose for a mean linear luma in [0.05, 0.1] (else [0.18, 0.25]).
+    textured : bool
+        Checker / stripe / noise albedo on some surfaces (else piecewise constant).
+    noise : bool
+        Sensor noise in ``rgb`` and Kinect noise in ``depth`` (else only the
+        8-bit quantisation, and ``depth == depth_clean``).
+    holes : bool, optional
+        Depth holes at discontinuities, grazing angles and random dropouts;
+        defaults to ``noise``.
+
+    Notes
+    -----
+    The room is a box shell 4-6 m wide, 5-7 m deep, 2.5-3 m high (world
+    frame y down, floor y = 0); 4-7 boxes, spheres and cylinders stand on the
+    floor (a sphere may rest on a box) at 1.3-4.5 m, each placed on a floor
+    point seen by the camera. A point light hangs below the ceiling.
+    """
+    import open3d as o3d
+
+    intr = _primesense(width, height)
+    rng = np.random.default_rng(seed)
+    wx, dz, hy = rng.uniform(4.0, 6.0), rng.uniform(5.0, 7.0), rng.uniform(2.5, 3.0)
+    cam = np.array([rng.uniform(-0.25, 0.25) * wx, -rng.uniform(1.2, 1.6), rng.uniform(0.3, 0.6)])
+    rot = _rot_y(-np.sign(cam[0]) * rng.uniform(0, 12)) @ _rot_x(-rng.uniform(12, 25))
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, cam
+    x0, x1 = -wx / 2, wx / 2
+    shell = {
+        "floor": _quad((x0, 0, 0), (wx, 0, 0), (0, 0, dz)),
+        "ceiling": _quad((x0, -hy, 0), (wx, 0, 0), (0, 0, dz)),
+        "wall_far": _quad((x0, -hy, dz), (wx, 0, 0), (0, hy, 0)),
+        "wall_near": _quad((x0, -hy, 0), (wx, 0, 0), (0, hy, 0)),
+        "wall_left": _quad((x0, -hy, 0), (0, 0, dz), (0, hy, 0)),
+        "wall_right": _quad((x1, -hy, 0), (0, 0, dz), (0, hy, 0)),
+    }
+    prims = [_primitive(k, "quad", v, pose, furniture=False) for k, v in shell.items()]
+    wall = rng.uniform(0.55, 0.8) * rng.uniform(0.92, 1.08, 3)
+    floor = _color(rng, (0.3, 0.6), (0.3, 0.6))
+    mats = [
+        _material(rng, floor, textured, ("checker",)),
+        {"color": np.full(3, 0.85), "texture": None},
+        _material(rng, wall, textured, ("stripes",)) | {"axis": 0, "color2": wall * 0.7},
+        {"color": wall, "texture": None},
+        _material(rng, wall * rng.uniform(0.85, 1.0, 3), textured, ("noise",)),
+        {"color": wall, "texture": None},
+    ]
+    k_inv = np.linalg.inv(intr.K)
+    placed, boxes, top, v_near = [], [], 0.0, 0.95
+    n_obj = int(rng.integers(4, 8))
+    for _ in range(300):
+        if len(placed) == n_obj:
+            break
+        kind = ("box", "box", "sphere", "cylinder")[rng.integers(4)] if placed else "sphere"
+        if kind == "sphere" and boxes and rng.random() < 0.4:  # a ball resting on a box
+            bx, bz, bs, bh = boxes[rng.integers(len(boxes))]
+            r = rng.uniform(0.1, min(0.25, bs / 2))
+            c = np.array([bx, -bh - r, bz])
+            if any(abs(c[1] - q[3]) < 1e-9 for q in placed):
+                continue
+            prims.append(_primitive(f"sphere{len(placed)}", "sphere",
+                                    o3d.geometry.TriangleMesh.create_sphere(r, 40).translate(c), pose,
+                                    furniture=True, center=c, radius=r))
+            mats.append(_material(rng, _color(rng), textured, ("stripes", None)) | {"axis": 1})
+            placed.append((bx, bz, 0.0, c[1]))
+            top = max(top, bh + 2 * r)
+            continue
+        # the first object, a sphere, stands nearest (lowest in the image) so nothing hides it and
+        # the SH fit of the shading sees a full hemisphere of normals (well conditioned)
+        v = rng.uniform(0.7, 0.95) if not placed else rng.uniform(0.45, v_near)
+        ray = rot @ k_inv @ np.array([rng.uniform(0.15 if placed else 0.3, 0.85 if placed else 0.7) * width,
+                                      v * height, 1.0])
+        if ray[1] <= 1e-3:
+            continue
+        q = cam + (-cam[1] / ray[1]) * ray
+        if not 1.3 <= math.hypot(q[0] - cam[0], q[2] - cam[2]) <= 4.5:
+            continue
+        if kind == "box":
+            sx, sy, sz = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.1), rng.uniform(0.3, 0.9)
+            fr = 0.5 * math.hypot(sx, sz)
+        elif kind == "sphere":
+            sy = 2 * (fr := rng.uniform(0.15, 0.4))
+        else:
+            fr, sy = rng.uniform(0.12, 0.3), rng.uniform(0.4, 1.2)
+        if q[0] - fr < x0 + 0.05 or q[0] + fr > x1 - 0.05 or q[2] - fr < 0.05 or q[2] + fr > dz - 0.05:
+            continue
+        if any(math.hypot(q[0] - a, q[2] - b) < fr + f + 0.1 for a, b, f, _ in placed if f > 0):
+            continue
+        c = np.array([q[0], -sy / 2, q[2]])
+        name = f"{kind}{len(placed)}"
+        if kind == "box":
+            m = o3d.geometry.TriangleMesh.create_box(sx, sy, sz)
+            v = (np.asarray(m.vertices) - (sx / 2, sy, sz / 2)) @ _rot_y(rng.uniform(-40, 40)).T + (q[0], 0, q[2])
+            prims.append(_primitive(name, "box", (v, np.asarray(m.triangles)), pose, furniture=True, center=c))
+            boxes.append((q[0], q[2], min(sx, sz), sy))
+        elif kind == "sphere":
+            m = o3d.geometry.TriangleMesh.create_sphere(fr, 40).translate(c)
+            prims.append(_primitive(name, "sphere", m, pose, furniture=True, center=c, radius=fr))
+        else:
+            m = o3d.geometry.TriangleMesh.create_cylinder(fr, sy, 48)
+            v = np.asarray(m.vertices) @ _rot_x(90).T + c  # axis z -> y
+            prims.append(_primitive(name, "cylinder", (v, np.asarray(m.triangles)), pose, furniture=True,
+                                    center=c, axis=(0, 1, 0), radius=fr))
+        mats.append(_material(rng, _color(rng), textured) | ({} if kind == "box" else {"axis": 1}))
+        v_near = v if not placed else v_near
+        placed.append((q[0], q[2], fr, -sy))
+        top = max(top, sy)
+    # keep only furniture the camera sees (>= 0.2 % of the pixels)
+    _, _, gid, _, _ = _surface(prims, intr)
+    counts = np.bincount(gid.ravel(), minlength=len(prims))
+    keep = [i for i, p in enumerate(prims) if not p.furniture or counts[i] >= 0.002 * gid.size]
+    prims, mats = [prims[i] for i in keep], [mats[i] for i in keep]
+    light_w = np.array([rng.uniform(x0 + 0.5, x1 - 0.5),
+                        -min(hy - 0.25, max(top + 0.4, hy - rng.uniform(0.3, 0.8))),
+                        rng.uniform(cam[2] + 1.0, dz - 0.5)])
+    log.debug("room %.1fx%.1fx%.1f m, %d objects", wx, dz, hy, len(prims) - 6)
+    return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes,
+                   light_position=(light_w - cam) @ rot, light_intensity=rng.uniform(1.0, 2.5))
+
+
+def _tiny(prims, mats, width, height, seed, **kw) -> SyntheticScene:
+    intr = _primesense(width, height)
+    rng = np.random.default_rng(seed)
+    return _render(prims, mats, intr, np.eye(4), rng, seed=seed, **kw)
+
+
+def _plane_material(checker, checker_size):
+    base = np.array([0.6, 0.5, 0.4])
+    if not checker:
+        return {"color": base, "texture": None}
+    return {"color": base, "texture": "checker", "color2": np.array([0.2, 0.25, 0.3]), "scale": checker_size}
+
+
+def _wall(z, name="wall"):
+    return _primitive(name, "quad", _quad((-50, -50, z), (100, 0, 0), (0, 100, 0)), np.eye(4), furniture=False)
+
+
+def make_plane(
+    distance: float = 1.5, *, width: int = 128, height: int = 96, checker: bool = False,
+    checker_size: float = 0.1, seed: int = 0, dim: bool = True, noise: bool = True, holes: bool | None = None,
+    light_position=None, light_intensity: float = 0.0,
+) -> SyntheticScene:
+    """A fronto-parallel plane ``z = distance`` (normal (0, 0, -1)) filling the image.
+
+    ``checker`` gives a checkerboard albedo of cells ``checker_size`` metres
+    wide, aligned with x = 0 and y = 0. Lighting is the seed's SH environment
+    (AO = 1: nothing occludes), plus an optional point light.
+    """
+    if not distance > 0:
+        raise ValueError(f"distance must be > 0 metres, got {distance}")
+    return _tiny([_wall(distance, "plane")], [_plane_material(checker, checker_size)], width, height, seed,
+                 dim=dim, noise=noise, holes=holes, light_position=light_position,
+                 light_intensity=light_intensity)
+
+
+def make_sphere(
+    radius: float = 0.3, distance: float = 1.2, *, background: float = 0.6, width: int = 128, height: int = 96,
+    checker: bool = False, checker_size: float = 0.1, seed: int = 0, dim: bool = True, noise: bool = True,
+    holes: bool | None = None, light_position=None, light_intensity: float = 0.0,
+) -> SyntheticScene:
+    """A sphere centred at (0, 0, ``distance``) before a wall ``background`` metres behind it.
+
+    The sphere is furniture (it occludes added lights), the wall is the shell;
+    sphere normals are ``(p - c) / radius``.
+    """
+    import open3d as o3d
+
+    if not 0 < radius < distance - 0.4:
+        raise ValueError(f"radius must be in (0, distance - 0.4) metres, got {radius} (distance {distance})")
+    c = np.array([0.0, 0.0, distance])
+    ball = _primitive("sphere", "sphere", o3d.geometry.TriangleMesh.create_sphere(radius, 96).translate(c),
+                      np.eye(4), furniture=True, center=c, radius=radius)
+    mats = [_plane_material(checker, checker_size), {"color": np.array([0.5, 0.55, 0.6]), "texture": None}]
+    return _tiny([_wall(distance + radius + background), ball], mats, width, height, seed,
+                 dim=dim, noise=noise, holes=holes, light_position=light_position,
+                 light_intensity=light_intensity)
+
+
+def make_step(
+    near: float = 1.2, far: float = 1.8, *, width: int = 128, height: int = 96, checker: bool = False,
+    checker_size: float = 0.1, seed: int = 0, dim: bool = True, noise: bool = True, holes: bool | None = None,
+    light_position=None, light_intensity: float = 0.0,
+) -> SyntheticScene:
+    """A depth step: a box face at ``z = near`` on the left half (x < 0), a wall at ``far`` right.
+
+    Both faces are fronto-parallel (normal (0, 0, -1)); the box is furniture.
+    """
+    import open3d as o3d
+
+    if not 0.4 <= near < far:
+        raise ValueError(f"need 0.4 <= near < far metres, got near={near}, far={far}")
+    m = o3d.geometry.TriangleMesh.create_box(50.0, 100.0, far - near).translate((-50.0, -50.0, near))
+    box = _primitive("box", "box", m, np.eye(4), furniture=True, center=(-25.0, 0.0, (near + far) / 2))
+    mats = [_plane_material(checker, checker_size), {"color": np.array([0.45, 0.6, 0.5]), "texture": None}]
+    return _tiny([_wall(far), box], mats, width, height, seed, dim=dim, noise=noise, holes=holes,
+                 light_position=light_position, light_intensity=light_intensity)
+
+
+# --- ground-truth relighting --------------------------------------------------------------------
+
+
+def mean_radiance(scene: SyntheticScene) -> float:
+    """``m = L_00 Y_00``: mean radiance of the order-2 SH fitted to the true shading.
+
+    ``E = sh.fit_sh(shading, normals, mask, robust=True)``, ``L = E / A_l``.
+    """
+    e = sh.fit_sh(scene.shading, scene.normals, scene.mask, order=2, robust=True)
+    return float(sh.irradiance_to_radiance(e)[0] * Y00)
+
+
+def _cap_samples(direction, radius_deg, n_samples):
+    """Stratified directions over the cap of half-angle ``r + 1`` deg and their weights.
+
+    Rings are uniform in cos(theta) separately inside ``r - 1`` and across the
+    soft edge ``w(theta) = clip((r + 1 - theta) / 2, 0, 1)`` (theta in degrees),
+    so the 2-degree edge is resolved for any radius. A ring's weight is
+    ``2 pi int w(theta) sin(theta) dtheta`` over the ring (exact, w is linear
+    there) divided by its azimuth count.
+    """
+    n_p = 16 if n_samples >= 64 else 8
+    n_t = max(2, n_samples // n_p)
+    n_edge = max(1, n_t // 3) if radius_deg > 1 else n_t
+    inner = np.linspace(0.0, radius_deg - 1.0, n_t - n_edge + 1) if radius_deg > 1 else np.zeros(1)
+    edge = np.linspace(inner[-1], min(radius_deg + 1.0, 180.0), n_edge + 1)[1:]
+    th = np.radians(np.concatenate([inner, edge]))  # ring boundaries, increasing
+    te, width = math.radians(radius_deg + 1.0), math.radians(2.0)
+    f_edge = ((th - te) * np.cos(th) - np.sin(th)) / width  # antiderivative of w(theta) sin(theta)
+    w_ring = np.where(np.arange(len(th) - 1) < len(inner) - 1, np.cos(th[:-1]) - np.cos(th[1:]), np.diff(f_edge))
+    w_ring = 2 * math.pi * w_ring / n_p
+    ct = 0.5 * (np.cos(th[:-1]) + np.cos(th[1:]))
+    st = np.sqrt(1.0 - ct * ct)
+    phi = 2 * math.pi * (np.arange(n_p)[None] + 0.5 + 0.5 * (np.arange(len(ct))[:, None] % 2)) / n_p
+    d = direction / np.linalg.norm(direction)
+    t1, t2 = (a[0] for a in _tangent_frame(d[None]))
+    dirs = (st[:, None, None] * (np.cos(phi)[..., None] * t1 + np.sin(phi)[..., None] * t2)
+            + ct[:, None, None] * d)
+    return dirs.reshape(-1, 3), np.repeat(w_ring, n_p)
+
+
+def _vector(op, key, default=None):
+    if key not in op and default is None:
+        raise ValueError(f"missing key {key!r}")
+    v = np.asarray(op.get(key, default), dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{key!r} must be 3 finite numbers, got {op.get(key)!r}")
+    return v
+
+
+def _number(op, key, *, lo=None, positive=False):
+    if key not in op:
+        raise ValueError(f"missing key {key!r}")
+    try:
+        v = float(op[key])
+    except (TypeError, ValueError):
+        raise ValueError(f"{key!r} must be a number, got {op[key]!r}") from None
+    if not math.isfinite(v) or (positive and v <= 0) or (lo is not None and v < lo):
+        bound = "> 0" if positive else f">= {lo}"
+        raise ValueError(f"{key!r} must be finite and {bound}, got {v}")
+    return v
+
+
+def _added_irradiance(scene, op, cache, n_samples):
+    """``dE(p) = k m color sum_i w_i max(0, n.w_i) V(p, w_i)``, V against the furniture only."""
+    d = _vector(op, "direction")
+    if np.linalg.norm(d) < 1e-12:
+        raise ValueError("'direction' must be a non-zero vector (camera frame, toward the light)")
+    r = _number(op, "radius_deg", lo=0.0)
+    if r > 179.0:
+        raise ValueError(f"'radius_deg' must be <= 179, got {r}")
+    k = _number(op, "intensity", lo=0.0)
+    color = _vector(op, "color", (1.0, 1.0, 1.0))
+    if np.any(color < 0):
+        raise ValueError(f"'color' must be non-negative, got {color.tolist()}")
+    if k == 0 or not color.any():
+        return np.zeros(scene.shading.shape + (3,))
+    if "rc" not in cache:
+        cache["rc"] = build_raycasting_scene(scene, furniture_only=True)
+    n = scene.normals.reshape(-1, 3)
+    o = scene.points.reshape(-1, 3) + np.float32(_EPS) * n
+    dirs, weights = _cap_samples(d, r, n_samples)
+    dirs, weights = dirs[weights > 0].astype(np.float32), weights[weights > 0]
+    acc = np.zeros(n.shape[0])
+    cos = np.maximum(n.astype(np.float64) @ dirs.T.astype(np.float64), 0.0)  # (P, n_dirs)
+    rays = np.empty((n.shape[0], 8, 6), np.float32)
+    rays[..., :3] = o[:, None]
+    for j in range(0, len(dirs), 8):
+        om = dirs[j : j + 8]
+        rays[:, : len(om), 3:] = om
+        vis = ~cache["rc"].test_occlusions(rays[:, : len(om)]).numpy()
+        acc += (cos[:, j : j + 8] * vis) @ weights[j : j + 8]
+    return (k * scene.mean_radiance) * acc.reshape(scene.shading.shape)[..., None] * color
+
+
+def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 128) -> np.ndarray:
+    """Ground-truth relit image of a synthetic scene after lighting edits.
+
+    Parameters
+    ----------
+    scene : SyntheticScene
+    edits : list of dict
+        Applied in order to the current shading ``S`` (initially ``scene.shading``):
+
+        * ``{"type": "add_light", "direction": [x, y, z], "radius_deg": r, "intensity": k,
+          "color": [r, g, b]}`` adds ``dE(p) = int_cap k m color w(w) max(0, n.w) V(p, w) dw``,
+          a distant cap light of angular radius ``r`` around ``direction`` (camera frame,
+          scene to light) with its edge softened linearly over 2 degrees; ``m`` is
+          :func:`mean_radiance`; ``V`` is ray-traced against the furniture only.
+        * ``{"type": "exposure", "gain": g}``: ``S <- g S``.
+        * ``{"type": "gamma", "gamma": g}``: ``S <- S_ref (S / S_ref)^g``, ``S_ref`` the
+          99th percentile of the true shading over ``scene.mask``.
+    n_samples : int
+        Cap directions of the stratified quadrature (rings in cos(theta) times azimuths).
+
+    Returns
+    -------
+    relit : (H, W, 3) float32
+        ``exposure * albedo * S``, linear, noise-free, in the units of ``scene.rgb``.
+
+    Raises
+    ------
+    ValueError
+        Naming the edit index, for an unknown type or a bad parameter.
+
+    Examples
+    --------
+    >>> scene = make_plane(1.5, noise=False)
+    >>> relit = render_relit(scene, [{"type": "exposure", "gain": 2.0}])
+    >>> bool(np.allclose(relit, 2.0 * scene.rgb_clean))
+    True
+    >>> lit = render_relit(scene, [{"type": "add_light", "direction": [0, 0, -1], "radius_deg": 10, "intensity": 1}])
+    >>> bool(np.all(lit > scene.rgb_clean))
+    True
+    """
+    if not isinstance(scene, SyntheticScene):
+        raise TypeError(f"scene must be a SyntheticScene, got {type(scene).__name__}")
+    if isinstance(edits, dict) or not isinstance(edits, (list, tuple)):
+        raise ValueError(f"edits must be a list of dicts, got {type(edits).__name__}")
+    if int(n_samples) < 8:
+        raise ValueError(f"n_samples must be >= 8, got {n_samples}")
+    s = np.repeat(scene.shading.astype(np.float64)[..., None], 3, axis=-1)
+    cache: dict = {}
+    for i, op in enumerate(edits):
+        kind = op.get("type") if isinstance(op, dict) else None
+        try:
+            if not isinstance(op, dict):
+                raise ValueError(f"expected a dict, got {type(op).__name__}")
+            if kind == "add_light":
+                s = s + _added_irradiance(scene, op, cache, int(n_samples))
+            elif kind == "exposure":
+                s = s * _number(op, "gain", lo=0.0)
+            elif kind == "gamma":
+                g = _number(op, "gamma", positive=True)
+                valid = scene.shading[scene.mask] if scene.mask.any() else scene.shading
+                s_ref = float(np.percentile(valid, 99))
+                s = s_ref * (np.maximum(s, 0.0) / s_ref) ** g
+            else:
+                raise ValueError(f"unsupported edit type {kind!r}; ground truth exists for {', '.join(EDIT_TYPES)}")
+        except ValueError as exc:
+            raise ValueError(f"edits[{i}] (type {kind!r}): {exc}") from None
+    return (scene.exposure * scene.albedo * s).astype(np.float32)
+
+
+def save_scene(scene: SyntheticScene, directory) -> dict[str, Path]:
+    """Write a scene as a user would get it, plus its ground truth.
+
+    Files: ``color.png`` (8-bit sRGB capture), ``depth.png`` (16-bit millimetres,
+    0 = hole), ``intrinsics.json`` (Open3D PinholeCameraIntrinsic), ``gt.npz``
+    (every ground-truth array). Returns ``{"color", "depth", "intrinsics", "gt"}`` paths.
+    """
+    from geo_relight.io import write_png8, write_png16
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    paths = {k: d / f for k, f in (("color", "color.png"), ("depth", "depth.png"),
+                                    ("intrinsics", "intrinsics.json"), ("gt", "gt.npz"))}
+    write_png8(paths["color"], scene.rgb8.astype(np.float32) / 255.0, srgb=False)
+    write_png16(paths["depth"], scene.depth, depth_scale=1000.0)
+    scene.intrinsics.save(paths["intrinsics"])
+    np.savez_compressed(
+        paths["gt"], rgb=scene.rgb, rgb_clean=scene.rgb_clean, depth=scene.depth, mask=scene.mask,
+        depth_clean=scene.depth_clean, normals=scene.normals, albedo=scene.albedo, shading=scene.shading,
+        sh_radiance=scene.sh_radiance, exposure=scene.exposure, seed=scene.seed, ao=scene.ao,
+        light_visibility=scene.light_visibility, light_position=scene.light_position,
+        light_intensity=scene.light_intensity, geometry_ids=scene.geometry_ids, K=scene.intrinsics.K,
+        cam_to_world=scene.cam_to_world, furniture=np.array([p.furniture for p in scene.primitives]),
+        primitive_names=np.array([p.name for p in scene.primitives]),
+    )
+    return paths

@@ -1,0 +1,127 @@
+import numpy as np
+import pytest
+
+from geo_relight import geometry as g
+from geo_relight.camera import Intrinsics
+
+INTR = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
+
+
+def _sphere_depth(center, r, intr=INTR):
+    """Exact z of a sphere seen through each pixel (ray-sphere intersection), 0 where missed."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
+    c = np.asarray(center, float)
+    a = np.sum(rays * rays, -1)
+    b = -2 * rays @ c
+    disc = b * b - 4 * a * (c @ c - r * r)
+    t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0)
+    return np.where(disc > 0, t, 0).astype(np.float32)
+
+
+def test_backproject_known_answer_and_round_trip():
+    z = np.full((96, 128), 2.0, np.float32)
+    z[0, 0] = 0
+    p = g.backproject(z, INTR)
+    assert p.dtype == np.float32 and p.shape == (96, 128, 3)
+    assert np.all(p[0, 0] == 0)
+    np.testing.assert_allclose(p[10, 20], [(20 - 63.5) * 2 / 100, (10 - 47.5) * 2 / 100, 2.0], rtol=1e-6)
+    # project back: returns the pixel grid
+    u = p[..., 0] * INTR.fx / p[..., 2].clip(1e-9) + INTR.cx
+    v = p[..., 1] * INTR.fy / p[..., 2].clip(1e-9) + INTR.cy
+    uu, vv = np.meshgrid(np.arange(128), np.arange(96))
+    np.testing.assert_allclose(u[z > 0], uu[z > 0], atol=1e-4)
+    np.testing.assert_allclose(v[z > 0], vv[z > 0], atol=1e-4)
+
+
+def test_plane_normal_faces_camera():
+    n = g.estimate_normals(np.full((96, 128), 1.5, np.float32), None, INTR)
+    assert n.dtype == np.float32
+    np.testing.assert_allclose(n[5:-5, 5:-5].reshape(-1, 3), [[0, 0, -1]] * (86 * 118), atol=1e-5)
+
+
+def test_tilted_plane_normal():
+    # plane z = 2 + 0.5 y  ->  normal ~ (0, 0.5, -1)/|.| facing the camera
+    u, v = np.meshgrid(np.arange(128), np.arange(96))
+    yr = (v - INTR.cy) / INTR.fy
+    z = (2.0 / (1 - 0.5 * yr)).astype(np.float32)
+    n = g.estimate_normals(z, None, INTR)
+    expect = np.array([0, 0.5, -1]) / np.linalg.norm([0, 0.5, -1])
+    np.testing.assert_allclose(n[10:-10, 10:-10].reshape(-1, 3).mean(0), expect, atol=1e-3)
+
+
+def test_sphere_normals_are_radial():
+    c, r = np.array([0.0, 0.0, 1.2]), 0.35
+    z = _sphere_depth(c, r)
+    mask = z > 0
+    n = g.estimate_normals(z, mask, INTR, g.NormalConfig(radius=0.03, max_nn=30))
+    p = g.backproject(z, INTR)
+    truth = (p - c) / r
+    inner = mask & (np.linalg.norm(p[..., :2] - c[:2], axis=-1) < 0.7 * r)
+    cos = np.sum(n[inner] * truth[inner], -1)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).mean() < 1.0
+    assert np.all(np.sum(n[mask] * p[mask], -1) < 0)  # facing the camera
+    assert np.all(n[~mask] == 0)
+
+
+def test_cloud_order_colors_and_normals():
+    z = np.full((96, 128), 2.0, np.float32)
+    mask = np.zeros_like(z, bool)
+    mask[10:20, 30:50] = True
+    rgb = np.zeros((96, 128, 3), np.float32)
+    rgb[..., 1] = 1.0
+    cloud = g.depth_to_cloud(z, mask, INTR, rgb=rgb, normals=np.dstack([np.zeros_like(z)] * 2 + [-np.ones_like(z)]))
+    pts = np.asarray(cloud.points)
+    assert len(pts) == mask.sum()
+    first = np.argwhere(mask)[0]
+    np.testing.assert_allclose(pts[0], g.backproject(z, INTR)[tuple(first)], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(cloud.colors)[0], [0, 1, 0])
+    np.testing.assert_allclose(np.asarray(cloud.normals)[0], [0, 0, -1])
+
+
+def test_mesh_cut_at_step_edge_and_raycastable():
+    import open3d as o3d
+
+    z = np.full((96, 128), 1.0, np.float32)
+    z[:, 64:] = 2.0  # a step edge
+    mesh = g.depth_to_mesh(z, None, INTR, max_jump=0.05)
+    tris = np.asarray(mesh.triangles)
+    cols = tris % 128
+    assert not np.any((cols.min(1) < 64) & (cols.max(1) >= 64))  # nothing bridges the step
+    assert len(tris) == 2 * 95 * 126
+    tn = np.asarray(mesh.triangle_normals)
+    assert np.all(tn[:, 2] < -0.99)  # faces the camera
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    rays = o3d.core.Tensor([[0, 0, 0, (10 - 63.5) / 100, 0, 1], [0, 0, 0, (100 - 63.5) / 100, 0, 1]],
+                           dtype=o3d.core.float32)
+    t = scene.cast_rays(rays)["t_hit"].numpy()
+    # directions have unit z, so the ray parameter at the hit is the depth itself
+    np.testing.assert_allclose(t, [1.0, 2.0], rtol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["nearest", "inpaint"])
+def test_fill_holes(method):
+    z = np.full((96, 128), 2.0, np.float32)
+    z[:, 64:] = 3.0
+    mask = np.ones_like(z, bool)
+    mask[40:50, 20:30] = False
+    mask[0:5, :] = False
+    filled = g.fill_depth_holes(np.where(mask, z, 0), mask, method=method)
+    assert np.all(filled > 0) and np.all(np.isfinite(filled))
+    np.testing.assert_array_equal(filled[mask], z[mask])
+    np.testing.assert_allclose(filled[40:50, 20:30], 2.0, atol=1e-3)
+    with pytest.raises(ValueError, match="method must be"):
+        g.fill_depth_holes(z, mask, method="magic")
+    with pytest.raises(ValueError, match="no valid depth"):
+        g.fill_depth_holes(np.zeros_like(z), None)
+
+
+def test_errors():
+    z = np.ones((96, 128), np.float32)
+    with pytest.raises(ValueError, match="intrinsics are for 128x96 but depth is 64x96"):
+        g.backproject(z[:, :64], INTR)
+    with pytest.raises(ValueError, match="color is 10x96 but depth is 128x96"):
+        g.depth_to_cloud(z, None, INTR, rgb=np.zeros((96, 10, 3)))
+    with pytest.raises(ValueError, match="radius must be > 0"):
+        g.NormalConfig(radius=0)
