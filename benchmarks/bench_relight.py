@@ -1,0 +1,309 @@
+"""Relighting (issue 5): edit speed, envmap round trips, and accuracy against ground truth.
+
+``python -m benchmarks.bench_relight [--pipeline] [--size 320x240]`` prints the
+Markdown section; ``run(out_dir)`` is what ``benchmarks/run_all.py`` calls.
+
+Ground truth comes from :func:`geo_relight.synthetic.render_relit` (distant cap
+lights ray-traced with furniture occlusion, gamma and exposure on the true
+shading). The score is the scale-invariant PSNR of
+:func:`geo_relight.metrics.si_psnr` (best global gain in linear, PSNR in
+sRGB) over all pixels.
+
+Decompositions (the ``decompose(scene, refine) -> object`` argument):
+
+``oracle``    the true shading ``S`` and ``R = I / S`` from the noisy input
+              (so ``R S`` is exactly the input), lighting fitted by
+              :func:`geo_relight.relight.estimate_lighting` on the true
+              normals (``refine=True``, a perfect refinement) or on the
+              normals of the raw Kinect-like depth (``refine=False``).
+              Validates the relighting itself; an upper bound for the real
+              pipeline.
+``pipeline``  :func:`geo_relight.scene.run_pipeline` (refinement §3.1,
+              intrinsic decomposition §3.2, lighting §3.3); minutes per scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from geo_relight import envmap, relight, sh
+
+try:  # run_all imports us as a package module; ``python benchmarks/bench_relight.py`` as a script
+    from .common import EVAL_SEEDS, table
+except ImportError:  # pragma: no cover
+    from benchmarks.common import EVAL_SEEDS, table
+
+TARGET_MS = 30.0
+TARGET_GAIN_DB = 6.0
+
+#: The benchmark's edits: add_light from several directions (camera frame, toward the light), gamma, exposure.
+ADD_LIGHTS = {
+    "ceiling": {"type": "add_light", "direction": [0.0, -1.0, 0.2], "radius_deg": 25, "intensity": 8},
+    "left": {"type": "add_light", "direction": [-1.0, -0.4, -0.3], "radius_deg": 20, "intensity": 10},
+    "right": {"type": "add_light", "direction": [1.0, -0.4, -0.3], "radius_deg": 20, "intensity": 10},
+    "camera": {"type": "add_light", "direction": [0.1, -0.2, -1.0], "radius_deg": 15, "intensity": 15},
+    "right warm": {"type": "add_light", "direction": [0.7, -0.7, 0.1], "radius_deg": 30, "intensity": 5,
+                   "color": [1.0, 0.8, 0.6]},
+}
+#: The same lights four times as intense: relighting a dark room rather than touching it up.
+STRONG = 4.0
+ADD_LIGHTS.update(
+    {f"{k} x{STRONG:g}": {**v, "intensity": v["intensity"] * STRONG} for k, v in list(ADD_LIGHTS.items())}
+)
+OTHER_EDITS = {
+    "gamma 0.7": {"type": "gamma", "gamma": 0.7},
+    "exposure 2": {"type": "exposure", "gain": 2.0},
+}
+
+
+# --- decompositions --------------------------------------------------------------------------
+
+
+def oracle_decomposition(scene, refine: bool = True):
+    """True shading with ``R = I / S``; lighting on true (refine) or raw-depth normals."""
+    from geo_relight.geometry import estimate_normals
+
+    s = scene.shading.astype(np.float32)
+    r = (scene.rgb / np.maximum(s, 1e-6)[..., None]).astype(np.float32)
+    if refine:
+        normals = scene.normals
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            normals = estimate_normals(scene.depth, scene.mask, scene.intrinsics)
+    li = relight.estimate_lighting(s, normals, scene.mask)
+    return SimpleNamespace(reflectance=r, shading=s, shadow=np.ones_like(s), normals=normals,
+                           mask=scene.mask, detail=li.detail, irradiance=li.irradiance)
+
+
+def pipeline_decomposition(scene, refine: bool = True):
+    """The real pipeline (:func:`geo_relight.scene.run_pipeline`)."""
+    from geo_relight.scene import PipelineConfig, run_pipeline
+
+    cfg = PipelineConfig() if refine else PipelineConfig(refine=None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return run_pipeline(scene.rgb, scene.depth, scene.mask, scene.intrinsics, config=cfg)
+
+
+DECOMPOSITIONS = {"oracle": oracle_decomposition, "pipeline": pipeline_decomposition}
+
+
+def _relighter(d) -> relight.Relighter:
+    return relight.Relighter(d.reflectance, d.shading, d.detail, d.normals, d.mask, d.irradiance,
+                             shadow=d.shadow)
+
+
+# --- sections --------------------------------------------------------------------------------
+
+
+def bench_speed(size=(640, 480), repeat: int = 20) -> tuple[str, dict]:
+    """Median time of one global edit on a synthetic 640x480 scene, after precompute."""
+    from geo_relight import synthetic
+
+    w, h = size
+    scene = synthetic.make_room_scene(0, w, h)
+    d = oracle_decomposition(scene)
+    t0 = time.perf_counter()
+    rel = _relighter(d)
+    t_init = time.perf_counter() - t0
+    cases = {
+        "add_light (white)": [ADD_LIGHTS["ceiling"]],
+        "add_light (colored)": [ADD_LIGHTS["right warm"]],
+        "remove_light": [{"type": "remove_light", "direction": [0.0, -1.0, 0.0], "radius_deg": 40}],
+        "exposure": [OTHER_EDITS["exposure 2"]],
+        "gamma": [OTHER_EDITS["gamma 0.7"]],
+    }
+    rows, res = [], {}
+    for name, edits in cases.items():
+        for model in relight.MODELS:
+            rel.render(edits, model=model)  # warm-up
+            ts = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                rel.render(edits, model=model)
+                ts.append(time.perf_counter() - t0)
+            ms = 1e3 * float(np.median(ts))
+            res[(name, model)] = ms
+            rows.append([name, model, ms, 1e3 * float(np.min(ts)), "yes" if ms < TARGET_MS else "NO"])
+    text = "\n".join([
+        f"### Speed: one global edit at {w}x{h}",
+        "",
+        f"Relighter construction (SH basis at every pixel, nearest-valid normal fill): {t_init * 1e3:.0f} ms."
+        f" {repeat} renders after a warm-up, including parsing the edit (the minimum is the cost on an"
+        " idle machine; the median includes whatever else runs):",
+        "",
+        table(["edit", "model", "median ms", "min ms", f"median < {TARGET_MS:.0f} ms"], rows),
+        "",
+    ])
+    return text, res
+
+
+def bench_roundtrip(out_dir: Path) -> tuple[str, dict]:
+    """Export the environment of seed 0 and re-import it in every layout and method."""
+    from geo_relight import synthetic
+
+    scene = synthetic.make_room_scene(0, 160, 120)
+    e = sh.fit_sh(scene.shading, scene.normals, scene.mask)
+    env = np.repeat(sh.irradiance_to_radiance(e)[:, None], 3, axis=1)
+    neg = float(envmap.render_cube(env, 64).min())
+    scale = float(np.abs(env[0]).max())
+    rows, res = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for layout, ext in (("cross", "png"), ("faces", "png"), ("equirect", "png"), ("cross", "exr"),
+                            ("equirect", "exr")):
+            p = Path(tmp) / f"env_{layout}.{ext}"
+            exp = envmap.export_envmap(env, p, layout=layout, size=64)
+            for method in ("texel", "samples"):
+                t0 = time.perf_counter()
+                back = envmap.import_envmap(p, exposure=exp, method=method)
+                t_ms = 1e3 * (time.perf_counter() - t0)
+                ref = envmap.import_envmap(p, exposure=exp, method=method, reference=env)
+                err = float(np.abs(back - env).max()) / scale
+                err_ref = float(np.abs(ref - env).max()) / scale
+                res[(layout, ext, method)] = err
+                rows.append([f"{layout} .{ext}", method, 100 * err, 100 * err_ref, t_ms])
+        envmap.export_envmap(env, out_dir / "relight_env_cross.png", layout="cross", size=64)
+    text = "\n".join([
+        "### Environment export / re-import (seed 0, order-2 radiance of the true shading)",
+        "",
+        "Max coefficient error relative to |L_00| after export (size 64, default exposure: maximum at 1/4)"
+        " and re-import; `with reference` adds back what the export lost from the known unedited"
+        " environment (what `Relighter` does for `envmap` edits).",
+        f" Minimum radiance of this environment: {neg:.3g} (negative values are clipped in PNG).",
+        "",
+        table(["file", "projection", "error %", "error % with reference", "import ms"], rows),
+        "",
+    ])
+    return text, res
+
+
+def _si_psnr(pred, true):
+    from geo_relight.metrics import si_psnr
+
+    return si_psnr(pred, true)
+
+
+def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 240), out_dir: Path | None = None):
+    """si-PSNR (dB) of relit images against ground truth, per edit, averaged over seeds."""
+    from geo_relight import baselines, synthetic
+
+    decompose = DECOMPOSITIONS[decomposition]
+    w, h = size
+    names = list(ADD_LIGHTS) + list(OTHER_EDITS)
+    cols = ["additive", "paper", "no-refine", "input", "LIME"]
+    scores = {(n, c): [] for n in names for c in cols}
+    t_decomp = []
+    for seed in seeds:
+        scene = synthetic.make_room_scene(seed, w, h)
+        t0 = time.perf_counter()
+        rel = _relighter(decompose(scene, refine=True))
+        rel_raw = _relighter(decompose(scene, refine=False))
+        t_decomp.append(time.perf_counter() - t0)
+        for name in names:
+            edit = {**ADD_LIGHTS, **OTHER_EDITS}[name]
+            gt = synthetic.render_relit(scene, [edit])
+            scores[(name, "additive")].append(_si_psnr(rel.render([edit], model="additive"), gt))
+            scores[(name, "paper")].append(_si_psnr(rel.render([edit], model="paper"), gt))
+            scores[(name, "no-refine")].append(_si_psnr(rel_raw.render([edit]), gt))
+            scores[(name, "input")].append(_si_psnr(scene.rgb, gt))
+            if edit["type"] == "gamma":
+                scores[(name, "LIME")].append(_si_psnr(baselines.lime(scene.rgb, gamma=edit["gamma"]), gt))
+            if out_dir is not None and seed == seeds[0] and name == "left":
+                from geo_relight.io import write_png8
+
+                g = 1.0 / max(float(np.percentile(gt, 99)), 1e-6)
+                pics = [scene.rgb, rel.render([edit], model="additive"), rel.render([edit], model="paper"), gt]
+                write_png8(out_dir / f"relight_{decomposition}_left.png", np.concatenate(pics, axis=1) * g)
+    mean = {k: (float(np.mean(v)) if v else float("nan")) for k, v in scores.items()}
+    rows = [[n] + [mean[(n, c)] if scores[(n, c)] else "-" for c in cols] for n in names]
+    add = {c: float(np.mean([mean[(n, c)] for n in ADD_LIGHTS])) for c in cols[:4]}
+    groups = {"moderate": [n for n in ADD_LIGHTS if " x" not in n],
+              f"x{STRONG:g}": [n for n in ADD_LIGHTS if " x" in n]}
+    for g, members in groups.items():
+        add[g] = {c: float(np.mean([mean[(n, c)] for n in members])) for c in cols[:4]}
+        rows.append([f"**mean add_light {g}**"] + [add[g][c] for c in cols[:4]] + ["-"])
+    return rows, mean, add, float(np.mean(t_decomp))
+
+
+def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=EVAL_SEEDS) -> str:
+    """The Markdown section of ``benchmarks/out/REPORT.md``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    speed_text, speed = bench_speed()
+    rt_text, rt = bench_roundtrip(out_dir)
+    rows, mean, add, t_dec = bench_accuracy(decomposition, seeds, size, out_dir)
+    label = "ORACLE decomposition (true shading, R = I / S)" if decomposition == "oracle" else "real pipeline"
+    best = max(("additive", "paper"), key=lambda m: add[m])
+    gains = {g: add[g][relight.DEFAULT_MODEL] - add[g]["input"] for g in ("moderate", f"x{STRONG:g}")}
+    gain = add[relight.DEFAULT_MODEL] - add["input"]
+    gamma_rows = [n for n in OTHER_EDITS if OTHER_EDITS[n]["type"] == "gamma"]
+    beat_lime = all(mean[(n, relight.DEFAULT_MODEL)] > mean[(n, "LIME")] for n in gamma_rows)
+    worst_ms = max(v for (name, model), v in speed.items() if name.startswith("add_light"))
+    summary = {
+        "decomposition": decomposition,
+        "add_light_gain_db": gain,
+        "add_light_gain_db_by_strength": gains,
+        "beats_lime_on_gamma": beat_lime,
+        "best_model": best,
+        "worst_add_light_ms": worst_ms,
+    }
+    (out_dir / f"bench_relight_{decomposition}.json").write_text(
+        json.dumps({"summary": summary, "si_psnr": {f"{k[0]} | {k[1]}": v for k, v in mean.items()},
+                    "roundtrip": {" ".join(k): v for k, v in rt.items()}}, indent=1, default=float))
+    w, h = size
+    return "\n".join([
+        "## Relighting (issue 5)",
+        "",
+        speed_text,
+        rt_text,
+        f"### Accuracy against ground truth: {label}",
+        "",
+        f"si-PSNR in dB, mean over seeds {list(seeds)} at {w}x{h} (decomposition {t_dec:.1f} s per scene)."
+        " `additive`/`paper`: the method with each model (true normals); `no-refine`: the default model"
+        " with normals of the raw depth; `input`: the input with its best global gain;"
+        " `LIME`: Guo et al. 2016 with gamma = the edit's (sRGB domain).",
+        "",
+        table(["edit", "additive", "paper", "no-refine", "input", "LIME"], rows),
+        "",
+        f"Default model `{relight.DEFAULT_MODEL}`; closer to ground truth on add_light here: `{best}`"
+        f" ({add['additive']:.2f} vs {add['paper']:.2f} dB)."
+        f" Gain over the input on add_light, all {len(ADD_LIGHTS)}: {gain:+.2f} dB (target >= {TARGET_GAIN_DB:.0f}:"
+        f" {'met' if gain >= TARGET_GAIN_DB else 'NOT met'}; "
+        + ", ".join(f"{g} {v:+.2f} dB" for g, v in gains.items())
+        + ")."
+        + (" With the oracle R = I / S the `exposure 2` row equals the input's: the input's noise caps"
+           " every method (moderate edits cannot gain more than that row minus the input's score)."
+           if decomposition == "oracle" else "")
+        + " Beats LIME on gamma edits: "
+        f"{'yes' if beat_lime else 'NO'}; slowest add_light edit {worst_ms:.1f} ms (target < {TARGET_MS:.0f}).",
+        "",
+    ])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="benchmarks/out")
+    ap.add_argument("--pipeline", action="store_true", help="use the real pipeline instead of the oracle (slow)")
+    ap.add_argument("--size", default="320x240", help="WxH of the accuracy scenes, pixels")
+    ap.add_argument("--seeds", default=",".join(map(str, EVAL_SEEDS)), help="comma-separated synthetic seeds")
+    args = ap.parse_args(argv)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    seeds = tuple(int(s) for s in args.seeds.split(","))
+    text = run(Path(args.out), decomposition="pipeline" if args.pipeline else "oracle", size=(w, h), seeds=seeds)
+    sys.stdout.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

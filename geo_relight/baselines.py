@@ -1,0 +1,371 @@
+"""Comparison baselines: depth filters, Retinex, LIME and gamma (the paper's comparisons).
+
+References
+----------
+Guo, X., Li, Y., Ling, H., 2016. LIME: Low-light image enhancement via illumination map
+estimation. IEEE Transactions on Image Processing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# --- depth filters (issue 3) --------------------------------------------------------------------
+
+
+def _depth_filter_inputs(depth, mask, rgb):
+    """Validate; return (filled depth float32 metres, valid mask, guide float32 in [0, 1])."""
+    from .geometry import fill_depth_holes
+    from .io import linear_to_srgb
+
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W) metres, got shape {d.shape}")
+    c = np.asarray(rgb, dtype=np.float32)
+    if c.ndim != 3 or c.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) linear RGB, got shape {c.shape}")
+    if c.shape[:2] != d.shape:
+        raise ValueError(f"rgb is {c.shape[1]}x{c.shape[0]} but depth is {d.shape[1]}x{d.shape[0]}")
+    m = np.ones(d.shape, bool) if mask is None else np.asarray(mask, dtype=bool)
+    if m.shape != d.shape:
+        raise ValueError(f"mask shape {m.shape} differs from depth shape {d.shape}")
+    valid = m & np.isfinite(d) & (d > 0)
+    if not valid.any():
+        raise ValueError("depth has no valid pixel inside mask")
+    filled = fill_depth_holes(np.where(valid, d, 0), valid)
+    luma = c @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    scale = float(np.percentile(luma[valid], 99)) or 1.0
+    guide = linear_to_srgb(np.clip(np.nan_to_num(c) / scale, 0.0, 1.0)).astype(np.float32)
+    return filled.astype(np.float32), m, guide
+
+
+def guided_filter_depth(
+    depth: np.ndarray, mask: np.ndarray | None, rgb: np.ndarray, *, radius: int = 8, eps: float = 1e-3
+) -> np.ndarray:
+    """Depth smoothed by the color-guided filter (He et al. 2013), the refinement baseline.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres, 0/NaN missing.
+    mask : (H, W) bool or None
+        Pixels to return; holes inside are filled.
+    rgb : (H, W, 3) float
+        Linear RGB; the guide is it normalised to its 99th percentile and
+        sRGB-encoded (so ``eps`` means the same for dim and bright frames).
+    radius : int
+        Window radius, pixels.
+    eps : float
+        Regularisation ``epsilon`` (guide units squared).
+
+    Returns
+    -------
+    depth : (H, W) float32
+        Metres, 0 outside ``mask``.
+
+    Notes
+    -----
+    Holes are filled (:func:`geo_relight.geometry.fill_depth_holes`), the
+    filled map is filtered with ``cv2.ximgproc.guidedFilter`` and the result
+    is re-masked. Color edges guide the depth, so albedo texture can be
+    copied into it: the behaviour §3.1 of Bao et al. (2022) avoids.
+
+    References
+    ----------
+    He, K., Sun, J., Tang, X., 2013. Guided image filtering. IEEE TPAMI 35(6).
+    """
+    import cv2
+
+    if int(radius) < 1 or not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"radius must be >= 1 pixel and eps > 0, got radius={radius}, eps={eps}")
+    filled, m, guide = _depth_filter_inputs(depth, mask, rgb)
+    out = cv2.ximgproc.guidedFilter(guide, filled, int(radius), float(eps))
+    return np.where(m, out, 0.0).astype(np.float32)
+
+
+def joint_bilateral_depth(
+    depth: np.ndarray, mask: np.ndarray | None, rgb: np.ndarray, *, diameter: int = 15,
+    sigma_color: float = 0.1, sigma_space: float = 5.0,
+) -> np.ndarray:
+    """Depth smoothed by the color-guided joint bilateral filter (Kopf et al. 2007), a baseline.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres, 0/NaN missing.
+    mask : (H, W) bool or None
+    rgb : (H, W, 3) float
+        Linear RGB; the guide is normalised and sRGB-encoded as in
+        :func:`guided_filter_depth`.
+    diameter : int
+        Filter window diameter, pixels.
+    sigma_color : float
+        Range standard deviation in guide units ([0, 1] sRGB).
+    sigma_space : float
+        Spatial standard deviation, pixels.
+
+    Returns
+    -------
+    depth : (H, W) float32
+        Metres, 0 outside ``mask``.
+
+    Notes
+    -----
+    Holes filled, ``cv2.ximgproc.jointBilateralFilter`` on the filled map
+    (float32 guide and source), re-masked.
+
+    References
+    ----------
+    Kopf, J., Cohen, M. F., Lischinski, D., Uyttendaele, M., 2007. Joint
+    bilateral upsampling. ACM TOG 26(3).
+    """
+    import cv2
+
+    if int(diameter) < 1 or not (sigma_color > 0 and sigma_space > 0):
+        raise ValueError(f"diameter must be >= 1 and sigmas > 0, got diameter={diameter}, "
+                         f"sigma_color={sigma_color}, sigma_space={sigma_space}")
+    filled, m, guide = _depth_filter_inputs(depth, mask, rgb)
+    out = cv2.ximgproc.jointBilateralFilter(guide, filled, int(diameter), float(sigma_color), float(sigma_space))
+    return np.where(m, out, 0.0).astype(np.float32)
+
+
+# --- LIME and gamma (issue 5) ------------------------------------------------------------------
+
+
+def lime_illumination(
+    rgb: np.ndarray, *, alpha: float = 0.15, sigma: float = 2.0, eps: float = 1e-3
+) -> np.ndarray:
+    """LIME illumination map: max-RGB initial estimate refined by a structure-aware smoother.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Image, used as given (the project passes linear RGB).
+    alpha : float
+        Weight ``alpha`` of the smoothness term (Guo et al. 2016 use 0.15).
+    sigma : float
+        Standard deviation, in pixels, of the Gaussian in the weights
+        (strategy III).
+    eps : float
+        The small ``epsilon`` of the weights (same units as ``rgb``).
+
+    Returns
+    -------
+    T : (H, W) float32
+        Refined illumination.
+
+    Notes
+    -----
+    ``T_hat(x) = max_c rgb_c(x)`` (Guo et al. 2016, eq. 2). The refined ``T``
+    minimises the approximated objective (eqs. 12-13 of the paper's
+    "exact solver" reduced to a quadratic)
+
+    ``||T_hat - T||^2 + alpha sum_x sum_{d in {h, v}} W_d(x) (D_d T)(x)^2 / (|D_d T_hat(x)| + eps)``
+
+    with strategy III weights ``W_d(x) = 1 / (|G_sigma * D_d T_hat|(x) + eps)``
+    (Gaussian-weighted gradients; the Gaussian sums to one). Setting the
+    gradient to zero gives the sparse SPD system
+    ``(I + sum_d D_d^T diag(alpha W_d / (|D_d T_hat| + eps)) D_d) t = t_hat``
+    (forward differences, zero at the far border), solved with scipy's sparse
+    direct solver (SuperLU; 0.7 s at 320 x 240, faster here than pyamg, whose
+    setup took 7 s on this badly scaled system).
+
+    References
+    ----------
+    Guo, X., Li, Y., Ling, H., 2016. LIME: Low-light image enhancement via
+    illumination map estimation. IEEE Transactions on Image Processing 26(2).
+    """
+    import scipy.sparse as sp
+    from scipy.ndimage import gaussian_filter
+
+    img = np.asarray(rgb, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"rgb must have shape (H, W, 3), got {img.shape}")
+    for name, v in (("alpha", alpha), ("sigma", sigma), ("eps", eps)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a positive number, got {v!r}")
+    h, w = img.shape[:2]
+    t_hat = np.max(np.nan_to_num(img, nan=0.0), axis=2)
+    n = h * w
+    idx = np.arange(n).reshape(h, w)
+
+    def diff_op(axis):
+        # forward difference along axis; rows at the far border are zero
+        step = 1 if axis == 1 else w
+        inner = np.ones((h, w), dtype=bool)
+        if axis == 1:
+            inner[:, -1] = False
+        else:
+            inner[-1, :] = False
+        rows = idx[inner]
+        data = np.concatenate([-np.ones(rows.size), np.ones(rows.size)])
+        return sp.csr_matrix((data, (np.concatenate([rows, rows]), np.concatenate([rows, rows + step]))),
+                             shape=(n, n))
+
+    m = sp.identity(n, format="csr")
+    for axis in (1, 0):
+        d = diff_op(axis)
+        grad = (d @ t_hat.ravel()).reshape(h, w)
+        weight = 1.0 / (np.abs(gaussian_filter(grad, sigma, mode="nearest")) + eps)
+        a = alpha * weight / (np.abs(grad) + eps)
+        m = m + d.T @ sp.diags(a.ravel()) @ d
+    b = t_hat.ravel()
+    from scipy.sparse.linalg import spsolve
+
+    t = spsolve(m.tocsc(), b)
+    return t.reshape(h, w).astype(np.float32)
+
+
+def lime(
+    rgb: np.ndarray,
+    *,
+    alpha: float = 0.15,
+    gamma: float = 0.8,
+    sigma: float = 2.0,
+    eps: float = 1e-3,
+    t_min: float = 1e-3,
+    space: str = "srgb",
+) -> np.ndarray:
+    """LIME low-light enhancement (Guo et al. 2016): ``I * T^(gamma - 1)``.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Linear RGB in [0, 1].
+    alpha, sigma, eps
+        See :func:`lime_illumination` (paper: 0.15, 2, 1e-3).
+    gamma : float
+        Illumination gamma ``gamma`` (paper 0.8): the illumination ``T``
+        becomes ``T^gamma`` while the reflectance ``I / T`` is kept.
+    t_min : float
+        Floor of ``T`` relative to ``max(T_hat)``, so black pixels are not
+        amplified without bound.
+    space : {'srgb', 'linear'}
+        Where LIME runs. ``'srgb'`` (default): on the sRGB-encoded image, as
+        LIME is used on photographs (its ``alpha`` and ``eps`` assume
+        display-referred values; on a dim linear image they flatten ``T``),
+        the result decoded back to linear. ``'linear'``: on ``rgb`` as given.
+
+    Returns
+    -------
+    enhanced : (H, W, 3) float32
+        ``I * max(T, t_min max T_hat)^(gamma - 1)`` (``I`` in ``space``),
+        returned as linear RGB; values above 1 are kept.
+
+    Notes
+    -----
+    With ``I = R * T`` (Retinex), ``R * T^gamma = I * T^(gamma - 1)``. The
+    LIME paper's displayed result ``I / T^gamma`` is this function with
+    ``gamma -> 1 - gamma``. Denoising (the paper's optional BM3D step) is
+    left out.
+
+    References
+    ----------
+    Guo, X., Li, Y., Ling, H., 2016. LIME: Low-light image enhancement via
+    illumination map estimation. IEEE TIP 26(2).
+    """
+    if not (np.isfinite(gamma) and gamma > 0):
+        raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+    if not (np.isfinite(t_min) and t_min > 0):
+        raise ValueError(f"t_min must be a positive number, got {t_min!r}")
+    if space not in ("srgb", "linear"):
+        raise ValueError(f"space must be 'srgb' or 'linear', got {space!r}")
+    img = np.asarray(rgb, dtype=np.float32)
+    if space == "srgb":
+        from geo_relight.io import linear_to_srgb
+
+        img = linear_to_srgb(img)
+    t = lime_illumination(img, alpha=alpha, sigma=sigma, eps=eps)
+    floor = t_min * max(float(np.max(img)), 1e-12)
+    out = img * np.power(np.maximum(t, floor), gamma - 1.0)[..., None]
+    if space == "srgb":  # decode with the sRGB curve extended above 1 (no clipping)
+        out = np.where(out <= 0.04045, out / 12.92, ((np.maximum(out, 0.0) + 0.055) / 1.055) ** 2.4)
+    return out.astype(np.float32)
+
+
+def gamma_correct(rgb: np.ndarray, gamma: float) -> np.ndarray:
+    """Plain gamma ``max(rgb, 0)^gamma`` (the paper's simplest comparison).
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) or (H, W) float
+        Linear values.
+    gamma : float
+        Exponent, > 0 (< 1 brightens).
+
+    Returns
+    -------
+    out : same shape, float32
+    """
+    if not (np.isfinite(gamma) and gamma > 0):
+        raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+    return np.power(np.maximum(np.asarray(rgb, dtype=np.float32), 0.0), np.float32(gamma))
+
+
+# --- Retinex (issue 4) -------------------------------------------------------------------------
+
+
+def retinex(
+    rgb: np.ndarray, mask: np.ndarray | None = None, *, sigma: float = 15.0, eps: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Retinex-style intrinsic baseline: shading = smoothed luminance, reflectance = image / shading.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Linear RGB.
+    mask : (H, W) bool, optional
+        Pixels that enter the smoothing (normalised convolution); the others
+        get the smoothed value of their surroundings. None = all pixels.
+    sigma : float
+        Standard deviation, pixels, of the Gaussian applied to the log
+        luminance (the surround of single-scale Retinex).
+    eps : float
+        Offset of the logarithm relative to the 99th-percentile luma.
+
+    Returns
+    -------
+    reflectance : (H, W, 3) float32
+        ``rgb / shading``.
+    shading : (H, W) float32
+        ``exp(G_sigma * log(Y + eps))`` with the Rec. 601 luma ``Y`` (weights
+        0.299, 0.587, 0.114, as eq. 12 of Bao et al. 2022), gray.
+
+    Notes
+    -----
+    Single-scale Retinex (Land & McCann 1971; Jobson et al. 1997): every
+    slow luminance change is called shading, every fast one reflectance, so
+    smooth albedo changes leak into shading and sharp shadows and creases
+    stay in the reflectance. No depth is used; it is the no-geometry
+    comparison for :func:`geo_relight.intrinsic.decompose`.
+
+    References
+    ----------
+    Land, E. H., McCann, J. J., 1971. Lightness and Retinex theory. JOSA 61(1).
+    Jobson, D. J., Rahman, Z., Woodell, G. A., 1997. Properties and performance
+    of a center/surround Retinex. IEEE TIP 6(3).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    img = np.asarray(rgb, dtype=np.float64)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) linear RGB, got shape {img.shape}")
+    if not np.all(np.isfinite(img)):
+        raise ValueError("rgb must be finite (no NaN/inf)")
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be > 0 pixels, got {sigma!r}")
+    if not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps must be > 0, got {eps!r}")
+    m = np.ones(img.shape[:2], bool) if mask is None else np.asarray(mask, dtype=bool)
+    if m.shape != img.shape[:2]:
+        raise ValueError(f"mask shape {m.shape} differs from rgb shape {img.shape[:2]}")
+    if not m.any():
+        raise ValueError("mask selects no pixel")
+    luma = np.maximum(img, 0.0) @ np.array([0.299, 0.587, 0.114])
+    off = eps * max(float(np.percentile(luma[m], 99)), 1e-12)
+    logy = np.log(luma + off)
+    wgt = gaussian_filter(m.astype(np.float64), sigma, mode="nearest")
+    smooth = gaussian_filter(np.where(m, logy, 0.0), sigma, mode="nearest") / np.maximum(wgt, 1e-12)
+    shading = np.exp(smooth)
+    reflectance = img / shading[..., None]
+    return reflectance.astype(np.float32), shading.astype(np.float32)

@@ -1,0 +1,990 @@
+"""§3.1: texture-free shading-based depth refinement (Bao et al. 2022).
+
+The stage has three parts, each a public function:
+
+1. :func:`rtv_smooth` separates the grayscale image into structure and
+   texture with relative total variation (Xu et al. 2012, eqs. 1-4); the
+   shading model is fitted to the structure image only, so albedo texture
+   cannot be "explained" by geometry (no texture copy).
+2. :func:`fit_sh1`, :func:`estimate_albedo` and :func:`estimate_beta` fit the
+   non-Lambertian model ``S = rho H(N) + beta`` (eqs. 5-10) with first-order
+   SH lighting (Wu et al. 2014) and the ``rho`` / ``beta`` priors of
+   RGBD-Fusion (Or-El et al. 2015).
+3. :func:`refine_depth` runs the whole stage and updates the depth by
+   RGBD-Fusion's linearised shape-from-shading energy, then re-estimates
+   normals with the same Open3D estimator as the raw normals
+   (:func:`geo_relight.geometry.estimate_normals`).
+
+Units: depth is metres at the interface, but the refinement works in
+**millimetres** internally, the unit that the paper's ``sigma_d = 7.071`` and
+``lambda_d1``, ``lambda_d2`` assume (in metres ``W_d`` of eq. 9 would be 1
+everywhere and both depth priors would vanish). Intensities are the linear
+luma of the image divided by its 99th percentile over the valid pixels, so a
+dim capture and a bright one give the same structure image and the RTV
+thresholds (``eps_s = 0.02``, ``eps = 1e-3``) keep their meaning.
+
+References
+----------
+Bao, Z., Fu, G., Duan, L. et al., 2022. Geometry-aware relighting of
+low-light indoor RGB-D images. Visual Informatics.
+Xu, L., Yan, Q., Xia, Y., Jia, J., 2012. Structure extraction from texture
+via relative total variation. ACM TOG 31(6) (SIGGRAPH Asia); reference code
+``tsmooth.m``.
+Or-El, R., Rosman, G., Wetzler, A., Kimmel, R., Bruckstein, A. M., 2015.
+RGBD-Fusion: real-time high precision depth recovery. CVPR.
+Wu, C., Zollhoefer, M., Niessner, M., Stamminger, M., Izadi, S., Theobalt, C.,
+2014. Real-time shading-based refinement for consumer depth cameras. ACM TOG
+33(6).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import sh
+from .camera import Intrinsics
+
+__all__ = [
+    "RTVConfig",
+    "RefineConfig",
+    "RefineResult",
+    "rtv_smooth",
+    "rtv_energy",
+    "luminance",
+    "fit_sh1",
+    "shading_sh1",
+    "depth_to_normals",
+    "estimate_albedo",
+    "estimate_beta",
+    "refine_depth",
+]
+
+log = logging.getLogger(__name__)
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+_C0 = 0.5 / math.sqrt(math.pi)  # Y_00
+_C1 = math.sqrt(3.0 / (4.0 * math.pi))  # Y_1m = _C1 * (y, z, x)
+_SOLVERS = ("cg", "amg")
+
+
+# --- configs ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RTVConfig:
+    """Relative total variation smoothing (Xu et al. 2012; Bao et al. 2022 eqs. 1-4).
+
+    Attributes
+    ----------
+    lam : float
+        ``lambda_s`` of eq. (4), weight of the RTV term (paper: 0.015). As in
+        ``tsmooth.m`` each linear system uses ``lam / 2``: that is the exact
+        iteratively-reweighted step for the L1-type energy (4), because the
+        quadratic majoriser of ``|x|`` at ``x0`` is ``x^2 / (2 |x0|)``.
+    sigma : float
+        Initial standard deviation of the Gaussian window ``g(p, q)`` of
+        eqs. (2)-(3), pixels (``tsmooth.m``: 3). The window is 3x3-or-wider:
+        the kernel spans ``round(5 sigma) | 1`` pixels.
+    sigma_min : float
+        ``sigma`` is halved after each iteration, never below this (0.5).
+    sharpness : float
+        ``eps_s``: floor of the gradient magnitude in the texture weight
+        ``w = 1 / max(|grad S|, eps_s)`` (``tsmooth.m``: 0.02).
+    eps : float
+        ``epsilon`` of eq. (1): floor of the inherent variation (1e-3).
+    n_iter : int
+        Reweighting iterations (4).
+    solver : {"cg", "amg"}
+        Linear solver: Jacobi-preconditioned conjugate gradients warm-started
+        at the previous iterate (default; fastest measured on 640x480), or
+        pyamg smoothed-aggregation AMG as CG preconditioner.
+    rtol : float
+        Relative residual at which each solve stops (1e-2; ``tsmooth.m``
+        stops its PCG at 0.1). On 640x480 this needs ~50-75 CG iterations
+        per solve instead of ~90-130 at 1e-3, and the structure differs from
+        the 1e-3 one by 6e-4 on average (8e-3 at most) on a [0, 1] image.
+    """
+
+    lam: float = 0.015
+    sigma: float = 3.0
+    sigma_min: float = 0.5
+    sharpness: float = 0.02
+    eps: float = 1e-3
+    n_iter: int = 4
+    solver: str = "cg"
+    rtol: float = 1e-2
+
+    def __post_init__(self):
+        for name in ("lam", "sigma", "sigma_min", "sharpness", "eps", "rtol"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"RTVConfig.{name} must be finite and > 0, got {v!r}")
+        if int(self.n_iter) != self.n_iter or self.n_iter < 0:
+            raise ValueError(f"RTVConfig.n_iter must be an integer >= 0, got {self.n_iter!r}")
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"RTVConfig.solver must be one of {_SOLVERS}, got {self.solver!r}")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Shading-based depth refinement (Bao et al. 2022 §3.1; Or-El et al. 2015).
+
+    Attributes
+    ----------
+    rtv : RTVConfig
+        Structure/texture separation of eqs. (1)-(4).
+    tau : float
+        ``tau`` of eq. (8): squared structure difference ``|S(p) - S(q)|^2``
+        at or above which ``W_s = 0`` (intensities normalised to the 99th
+        percentile = 1). Not given in the paper; 0.01 (a step of 0.1).
+    sigma_s : float
+        ``sigma_s`` of eq. (8) (0.22). Eq. (8) as printed lacks the minus
+        sign in the exponent; we use ``exp(-d^2 / (2 sigma_s^2))``.
+    sigma_d : float
+        ``sigma_d`` of eq. (9) in **millimetres** (7.071, i.e.
+        ``2 sigma_d^2 = 100 mm^2``).
+    lambda_rho : float
+        ``lambda_rho`` of eq. (10) (0.1).
+    lambda_beta1, lambda_beta2 : float
+        Smoothness and magnitude weights of the ``beta`` energy (1, 1;
+        Or-El et al. 2015).
+    lambda_d1, lambda_d2 : float
+        Fidelity ``||z - z0||^2`` and smoothness ``||Laplacian z||^2``
+        weights of the depth energy, depth in millimetres (0.004, 0.0075).
+    n_outer : int
+        Gauss-Newton iterations of the depth update (each one sparse solve).
+    data_scale : float
+        Multiplier ``w_s`` of the shading residual in the depth energy
+        (default 1: the energy exactly as written, depth in mm, intensity
+        normalised to 1).
+    normal_radius, normal_max_nn : float, int
+        Open3D hybrid search used for the coarse normals of the SH fit and
+        for the output normals (metres, count), the same for raw and refined
+        depth; ``None`` takes :class:`geo_relight.geometry.NormalConfig`.
+    prefilter : {"bilateral", "gaussian", "none"}
+        Denoising of the filled input depth before the refinement (RGBD-Fusion
+        and Wu et al. 2014 start from a bilateral-filtered depth too):
+        ``bilateral`` filters the *disparity* ``1 / z`` (Kinect noise is
+        nearly constant in disparity) with ``cv2.bilateralFilter``, so it
+        needs no guide image and copies no texture.
+    prefilter_sigma : float
+        Spatial standard deviation of the prefilter in pixels *of a 640-wide
+        image* (scaled by ``W / 640``: sensor noise is correlated over a fixed
+        fraction of the sensor); 0 disables.
+    prefilter_sigma_disp : float
+        Range standard deviation of the bilateral prefilter, 1/m of disparity.
+    edge_jump : float
+        Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
+        4-neighbours p, q are taken as separated by a depth edge: the
+        Laplacian prior and the shading term do not couple them.
+    min_view_cos : float
+        The shading term is dropped where the current normal makes an angle
+        with the viewing ray whose cosine is below this (depth edges,
+        grazing surfaces where the linearisation breaks down).
+    rtol : float
+        Relative residual of the CG solves of rho, beta and depth.
+    noise_adaptive : bool
+        Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
+        with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
+        (Nguyen et al. 2012): the maximum-likelihood reading of
+        ``lambda_d1 ||z - z0||^2`` when noise grows with depth. ``lambda_d1``
+        keeps its paper value at 1 m.
+    noise_floor : float
+        Lower bound of that weight (0.03, i.e. noise counted at most ~6x
+        the 1 m level), which keeps the depth system well conditioned.
+    depth_maxiter : int
+        CG iteration cap per depth solve.
+    """
+
+    rtv: RTVConfig = field(default_factory=RTVConfig)
+    tau: float = 0.01
+    sigma_s: float = 0.22
+    sigma_d: float = 7.071
+    lambda_rho: float = 0.1
+    lambda_beta1: float = 1.0
+    lambda_beta2: float = 1.0
+    lambda_d1: float = 0.004
+    lambda_d2: float = 0.0075
+    n_outer: int = 2
+    data_scale: float = 1.0
+    normal_radius: float | None = None
+    normal_max_nn: int | None = None
+    prefilter: str = "bilateral"
+    prefilter_sigma: float = 7.0
+    prefilter_sigma_disp: float = 0.02
+    edge_jump: float = 0.03
+    min_view_cos: float = 0.1
+    rtol: float = 1e-3
+    noise_adaptive: bool = True
+    noise_floor: float = 0.03
+    depth_maxiter: int = 400
+
+    def __post_init__(self):
+        if not isinstance(self.rtv, RTVConfig):
+            raise TypeError(f"RefineConfig.rtv must be an RTVConfig, got {type(self.rtv).__name__}")
+        for name in ("tau", "sigma_s", "sigma_d", "rtol"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"RefineConfig.{name} must be finite and > 0, got {v!r}")
+        for name in ("lambda_rho", "lambda_beta1", "lambda_beta2", "lambda_d1", "lambda_d2", "data_scale",
+                     "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"RefineConfig.{name} must be finite and >= 0, got {v!r}")
+        if self.lambda_d1 == 0 and self.lambda_d2 == 0:
+            raise ValueError("RefineConfig.lambda_d1 and lambda_d2 cannot both be 0 (the depth system is singular)")
+        if self.prefilter not in ("bilateral", "gaussian", "none"):
+            raise ValueError(f"RefineConfig.prefilter must be 'bilateral', 'gaussian' or 'none', "
+                             f"got {self.prefilter!r}")
+        if int(self.n_outer) != self.n_outer or self.n_outer < 0:
+            raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
+        if not 0 < self.noise_floor <= 1:
+            raise ValueError(f"RefineConfig.noise_floor must be in (0, 1], got {self.noise_floor!r}")
+        if int(self.depth_maxiter) != self.depth_maxiter or self.depth_maxiter < 1:
+            raise ValueError(f"RefineConfig.depth_maxiter must be an integer >= 1, got {self.depth_maxiter!r}")
+
+
+class RefineResult(NamedTuple):
+    """Output of :func:`refine_depth`.
+
+    Attributes
+    ----------
+    depth : (H, W) float32
+        Refined depth, metres; 0 where the input mask is False.
+    structure : (H, W) float32
+        RTV structure image of the normalised luma (eq. 4).
+    rho : (H, W) float32
+        Albedo-like factor of eq. (5), solved from eq. (10).
+    beta : (H, W) float32
+        Additive residual (highlights, shadows) of eq. (5).
+    sh1 : (4,) float64
+        First-order SH coefficients of ``H`` (eq. 6) in the project's SH
+        basis and index order ``[Y00, Y1-1 (y), Y10 (z), Y11 (x)]``, so that
+        ``H = geo_relight.sh.eval_sh(sh1, normals)``; ``sh1[0]`` is ``h0``
+        times ``1 / Y00`` and ``sh1[1:]`` is ``h1`` (in y, z, x order)
+        divided by ``Y1 = sqrt(3 / 4 pi)``.
+    normals : (H, W, 3) float32
+        Open3D normals of the refined depth (camera facing, zero where invalid).
+    normals_raw : (H, W, 3) float32
+        Open3D normals of the input depth, same estimator.
+    intensity_scale : float
+        The luma was divided by this (its 99th percentile) before RTV.
+    timings : dict
+        Seconds per step (``rtv``, ``sh``, ``rho``, ``beta``, ``depth``,
+        ``normals``, ``total``).
+    """
+
+    depth: np.ndarray
+    structure: np.ndarray
+    rho: np.ndarray
+    beta: np.ndarray
+    sh1: np.ndarray
+    normals: np.ndarray
+    normals_raw: np.ndarray
+    intensity_scale: float
+    timings: dict
+
+
+# --- sparse helpers --------------------------------------------------------------------------------
+
+
+def _diff_ops(h: int, w: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Forward differences ``Cx``, ``Cy`` on a row-major (H, W) grid, zero rows at the far border."""
+    n = h * w
+    ex = np.ones(n)
+    ex[w - 1 :: w] = 0.0  # last column: no right neighbour
+    ey = np.ones(n)
+    ey[n - w :] = 0.0
+    cx = sp.diags([-ex, ex[:-1]], [0, 1], shape=(n, n), format="csr")
+    cy = sp.diags([-ey, ey[: n - w]], [0, w], shape=(n, n), format="csr")
+    return cx, cy
+
+
+def _weighted_laplacian(wx: np.ndarray, wy: np.ndarray) -> sp.csr_matrix:
+    """``Cx^T diag(wx) Cx + Cy^T diag(wy) Cy`` as a 5-point matrix (wx, wy: (H, W), zero at far borders)."""
+    h, w = wx.shape
+    ex = wx.ravel().astype(np.float64)
+    ey = wy.ravel().astype(np.float64)
+    d = ex + ey
+    d[1:] += ex[:-1]
+    d[w:] += ey[:-w]
+    return sp.diags([d, -ex[:-1], -ex[:-1], -ey[:-w], -ey[:-w]], [0, 1, -1, w, -w], format="csr")
+
+
+def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.ndarray | None = None,
+        dtype=np.float64) -> np.ndarray:
+    """Jacobi-preconditioned CG warm-started at ``x0``; ``dtype=float32`` halves the memory traffic."""
+    if diag is None:
+        diag = a.diagonal()
+    m = sp.diags((1.0 / np.maximum(diag, 1e-12)).astype(dtype)).tocsr()
+    if sp.issparse(a):
+        a = a.astype(dtype)
+    x, info = spla.cg(a, b.astype(dtype), x0=np.asarray(x0, dtype), rtol=rtol, maxiter=maxiter, M=m)
+    if info > 0:
+        log.debug("CG stopped at maxiter=%d before rtol=%g", maxiter, rtol)
+    return x
+
+
+# --- RTV (Xu et al. 2012) --------------------------------------------------------------------------
+
+
+def _gauss(img: np.ndarray, sigma: float) -> np.ndarray:
+    import cv2
+
+    k = int(round(5 * sigma)) | 1  # tsmooth.m: ksize = bitor(round(5*sigma), 1)
+    return cv2.GaussianBlur(img, (k, k), sigma, borderType=cv2.BORDER_REFLECT)
+
+
+def _fdiff(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    fx = np.zeros_like(img)
+    fy = np.zeros_like(img)
+    fx[:, :-1] = img[:, 1:] - img[:, :-1]
+    fy[:-1] = img[1:] - img[:-1]
+    return fx, fy
+
+
+def _texture_weights(s: np.ndarray, sigma: float, cfg: RTVConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``Ux Wx`` and ``Uy Wy`` of ``tsmooth.m`` (computeTextureWeights)."""
+    fx, fy = _fdiff(s)
+    wto = 1.0 / np.maximum(np.hypot(fx, fy), cfg.sharpness)  # W: 1 / max(|grad S|, eps_s)
+    gx, gy = _fdiff(_gauss(s, sigma))  # G_sigma * dS = d(G_sigma * S)
+    wx = wto / np.maximum(np.abs(gx), cfg.eps)  # U: 1 / max(|G * dS|, eps)
+    wy = wto / np.maximum(np.abs(gy), cfg.eps)
+    wx[:, -1] = 0.0
+    wy[-1, :] = 0.0
+    return wx, wy
+
+
+def _check_image(image, name="image") -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (H, W) grayscale array, got shape {img.shape}; "
+                         "convert color with geo_relight.refine.luminance")
+    if min(img.shape) < 2:
+        raise ValueError(f"{name} must be at least 2x2 pixels, got {img.shape}")
+    if not np.issubdtype(img.dtype, np.number) or np.iscomplexobj(img):
+        raise TypeError(f"{name} must be a real numeric array, got dtype {img.dtype}")
+    img = img.astype(np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{name} must be finite everywhere (got NaN/inf); fill or mask them first")
+    return img
+
+
+def rtv_energy(structure: np.ndarray, image: np.ndarray, config: RTVConfig = RTVConfig(), *,
+               sigma: float | None = None) -> float:
+    """RTV objective of eq. (4): ``sum_p (S - I)^2 + lambda_s sum_p sum_d nu_d / (varsigma_d + eps)``.
+
+    Parameters
+    ----------
+    structure : (H, W) float
+        Candidate structure image ``S``.
+    image : (H, W) float
+        Input grayscale image ``I``.
+    config : RTVConfig
+        ``lam`` is ``lambda_s``, ``eps`` is ``epsilon``.
+    sigma : float, optional
+        Gaussian window scale of ``g(p, q)`` (pixels); default ``config.sigma_min``
+        (the window of the last iterations).
+
+    Returns
+    -------
+    energy : float
+        Summed over pixels (not averaged).
+
+    Notes
+    -----
+    ``nu_d(p) = sum_q g(p, q) |d_d S(q)|`` (eq. 2) and ``varsigma_d(p) =
+    |sum_q g(p, q) d_d S(q)|`` (eq. 3), with forward differences and a
+    normalised Gaussian window (Xu et al. 2012, eq. 5).
+    """
+    s = _check_image(structure, "structure")
+    i = _check_image(image)
+    if s.shape != i.shape:
+        raise ValueError(f"structure {s.shape} and image {i.shape} shapes differ")
+    sig = config.sigma_min if sigma is None else float(sigma)
+    if not sig > 0:
+        raise ValueError(f"sigma must be > 0 pixels, got {sigma}")
+    fx, fy = _fdiff(s)
+    rtv = 0.0
+    for f in (fx, fy):
+        nu = _gauss(np.abs(f), sig)
+        vs = np.abs(_gauss(f, sig))
+        rtv += float(np.sum(nu / (vs + config.eps)))
+    return float(np.sum((s - i) ** 2) + config.lam * rtv)
+
+
+def rtv_smooth(image: np.ndarray, config: RTVConfig = RTVConfig(), *,
+               callback: Callable[[int, np.ndarray], None] | None = None) -> np.ndarray:
+    """Structure image by relative total variation (Xu et al. 2012; Bao et al. 2022 eqs. 1-4).
+
+    Parameters
+    ----------
+    image : (H, W) float
+        Grayscale image ``I``, roughly in [0, 1] (the thresholds ``eps_s`` and
+        ``eps`` are absolute intensities).
+    config : RTVConfig
+    callback : callable, optional
+        Called as ``callback(k, S)`` with ``k = 0`` for the input and after
+        each iteration ``k = 1..n_iter`` (e.g. to record :func:`rtv_energy`).
+
+    Returns
+    -------
+    structure : (H, W) float32
+        ``S``, texture removed, structure edges kept.
+
+    Notes
+    -----
+    Eq. (4), ``argmin_S sum_p (S_p - I_p)^2 + lambda_s RTV(p)`` with eq. (1)
+    ``RTV = sum_d nu_d / (varsigma_d + eps)``, is solved as in ``tsmooth.m``:
+    each iteration freezes the weights
+
+    ``u_d = 1 / max(|d_d (G_sigma * S)|, eps)``, ``w = 1 / max(|grad S|, eps_s)``
+
+    and solves one sparse symmetric positive-definite 5-point system
+
+    ``(1 + (lambda_s / 2) (Cx^T Ux Wx Cx + Cy^T Uy Wy Cy)) S = I``
+
+    with ``Cx``, ``Cy`` forward differences, then halves ``sigma`` (floor
+    ``sigma_min``). The factor 1/2 is ``tsmooth.m``'s and makes the step an
+    iteratively reweighted least-squares step of (4) (quadratic majoriser of
+    ``|x|``). Solver, chosen by measurement on a 640x480 photo (all four
+    iterations, 2 cores, float64): direct LU (``spsolve``) 14.3 s;
+    Jacobi-preconditioned CG warm-started at the previous iterate, rtol 1e-3,
+    2.8 s (92-124 iterations per solve, mean difference to LU 7e-5);
+    pyamg smoothed aggregation 11.1 s and Ruge-Stuben 6.0 s (setup
+    dominates, the matrix changes every iteration); CG with ``spilu``
+    did not converge in 500 iterations. Solving the CG in float32 (the
+    matrix is assembled in float64) cut one solve from 6.6 s to 2.3 s on
+    the loaded machine, so that is the default. The Gaussian uses reflected
+    borders (``tsmooth.m`` pads with zeros, which fakes an edge along the
+    image border).
+
+    References
+    ----------
+    Xu, L., Yan, Q., Xia, Y., Jia, J., 2012. Structure extraction from
+    texture via relative total variation. ACM TOG 31(6).
+    """
+    if not isinstance(config, RTVConfig):
+        raise TypeError(f"config must be an RTVConfig, got {type(config).__name__}")
+    img = _check_image(image)
+    h, w = img.shape
+    b = img.ravel()
+    s = img.copy()
+    sigma = config.sigma
+    lam = config.lam / 2.0
+    if callback is not None:
+        callback(0, s.astype(np.float32))
+    for k in range(int(config.n_iter)):
+        wx, wy = _texture_weights(s, sigma, config)
+        a = _weighted_laplacian(wx, wy) * lam
+        a = a + sp.identity(h * w, format="csr")
+        if config.solver == "amg":
+            import pyamg
+
+            ml = pyamg.smoothed_aggregation_solver(a, max_coarse=1000)
+            x = ml.solve(b, x0=s.ravel(), tol=config.rtol, accel="cg", maxiter=200)
+        else:
+            # float32 CG: assembled in float64, solved in float32 (2-3x faster, same answer to 1e-3)
+            x = _cg(a, b, s.ravel(), config.rtol, maxiter=2000, dtype=np.float32).astype(np.float64)
+        s = x.reshape(h, w)
+        sigma = max(sigma / 2.0, config.sigma_min)
+        if callback is not None:
+            callback(k + 1, s.astype(np.float32))
+    return s.astype(np.float32)
+
+
+# --- shading model (eqs. 5-10) ---------------------------------------------------------------------
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Linear luma ``0.2126 R + 0.7152 G + 0.0722 B`` of (H, W, 3) linear RGB, float64."""
+    r = np.asarray(rgb)
+    if r.ndim != 3 or r.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3), got shape {r.shape}")
+    return r.astype(np.float64) @ LUMA
+
+
+def shading_sh1(sh1: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``H(N) = h1 . N + h0`` (eq. 6) of first-order SH coefficients, (H, W) float64.
+
+    ``sh1`` is in the project SH basis ``[Y00, Y1-1, Y10, Y11]`` (see
+    :class:`RefineResult`); zero normals give ``H = sh1[0] Y00``.
+    """
+    c = np.asarray(sh1, dtype=np.float64)
+    if c.shape != (4,):
+        raise ValueError(f"sh1 must have shape (4,), got {c.shape}")
+    n = np.asarray(normals, dtype=np.float64)
+    h0, h1 = _sh1_affine(c)
+    return h0 + n @ h1
+
+
+def _sh1_affine(c: np.ndarray) -> tuple[float, np.ndarray]:
+    """(h0, h1 as an (x, y, z) vector) of SH-1 coefficients in basis order [Y00, Y1-1(y), Y10(z), Y11(x)]."""
+    return float(c[0] * _C0), _C1 * np.array([c[3], c[1], c[2]])
+
+
+def fit_sh1(structure: np.ndarray, normals: np.ndarray, mask: np.ndarray | None = None, *,
+            robust: bool = True) -> np.ndarray:
+    """Least-squares first-order SH lighting with ``rho = 1``, ``beta = 0`` (eq. 6; Wu et al. 2014).
+
+    Parameters
+    ----------
+    structure : (H, W) float
+        Structure image ``S``.
+    normals : (H, W, 3) float
+        Unit normals (camera frame; zero where invalid), usually of the coarse depth.
+    mask : (H, W) bool, optional
+    robust : bool
+        Huber-reweighted (see :func:`geo_relight.sh.fit_sh`), so shadows and
+        bad normals at depth edges do not drag the fit.
+
+    Returns
+    -------
+    sh1 : (4,) float64
+        Coefficients in the project SH basis order ``[Y00, Y1-1, Y10, Y11]``:
+        ``argmin_c sum_p (S(p) - sum_i c_i Y_i(N(p)))^2``.
+    """
+    s = _check_image(structure, "structure")
+    return sh.fit_sh(s, normals, mask, order=1, robust=robust)
+
+
+def depth_to_normals(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Perspective normals from forward depth differences (Or-El et al. 2015).
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Depth along z (any unit; normals are scale free), complete (no holes).
+    intrinsics : Intrinsics
+
+    Returns
+    -------
+    normals : (H, W, 3) float64
+        Unit, camera facing.
+
+    Notes
+    -----
+    With ``P(u, v) = z (u - cx) / fx, z (v - cy) / fy, z)``, the cross product
+    ``P_u x P_v`` scaled by ``fx fy / z`` is the un-normalised normal
+
+    ``n~ = (fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v))``
+
+    (sign chosen to face the camera), linear in ``z``: that is what makes the
+    depth update one sparse solve once ``|n~|`` is frozen.
+    """
+    z = np.asarray(depth, dtype=np.float64)
+    zu, zv = _fdiff(z)
+    return _normalise(_unnormalised_normal(z, zu, zv, intrinsics))[0]
+
+
+def _unnormalised_normal(z, zu, zv, intr: Intrinsics) -> np.ndarray:
+    h, w = z.shape
+    uc = np.arange(w, dtype=np.float64)[None, :] - intr.cx
+    vc = np.arange(h, dtype=np.float64)[:, None] - intr.cy
+    return np.stack([intr.fx * zu, intr.fy * zv, -(z + uc * zu + vc * zv)], -1)
+
+
+def _normalise(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    norm = np.linalg.norm(n, axis=-1)
+    return n / np.maximum(norm, 1e-12)[..., None], norm
+
+
+def _neighbour_offsets():
+    return [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+
+
+def _pair_weights(structure, depth_mm, valid, cfg: RefineConfig) -> list[tuple[int, int, np.ndarray]]:
+    """``W_s W_d`` (eqs. 8-9) towards each of the 8 neighbours; zero across the image border or invalid pixels."""
+    h, w = structure.shape
+    sp_ = np.pad(structure, 1, mode="edge")
+    dp = np.pad(depth_mm, 1, mode="edge")
+    vp = np.pad(valid, 1, mode="constant", constant_values=False)
+    out = []
+    for dy, dx in _neighbour_offsets():
+        sq = sp_[1 + dy : h + 1 + dy, 1 + dx : w + 1 + dx]
+        dq = dp[1 + dy : h + 1 + dy, 1 + dx : w + 1 + dx]
+        vq = vp[1 + dy : h + 1 + dy, 1 + dx : w + 1 + dx]
+        ds2 = (structure - sq) ** 2
+        ws = np.where(ds2 >= cfg.tau, 0.0, np.exp(-ds2 / (2.0 * cfg.sigma_s**2)))  # eq. 8, minus sign restored
+        wd = np.exp(-((depth_mm - dq) ** 2) / (2.0 * cfg.sigma_d**2))  # eq. 9
+        out.append((dy, dx, ws * wd * (valid & vq)))
+    return out
+
+
+def _graph_operator(weights, h, w) -> sp.csr_matrix:
+    """``(R rho)(p) = sum_q w_pq (rho_p - rho_q)`` (eq. 7) as a sparse (N, N) matrix."""
+    n = h * w
+    idx = np.arange(n).reshape(h, w)
+    rows, cols, vals = [], [], []
+    diag = np.zeros((h, w))
+    for dy, dx, wpq in weights:
+        diag += wpq
+        y0, y1 = max(0, -dy), h - max(0, dy)  # p rows whose neighbour q = p + (dy, dx) is inside
+        x0, x1 = max(0, -dx), w - max(0, dx)
+        ys, xs = slice(y0, y1), slice(x0, x1)
+        yq, xq = slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx)
+        rows.append(idx[ys, xs].ravel())
+        cols.append(idx[yq, xq].ravel())
+        vals.append(-wpq[ys, xs].ravel())
+    rows.append(np.arange(n))
+    cols.append(np.arange(n))
+    vals.append(diag.ravel())
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.ndarray, valid: np.ndarray,
+                    config: RefineConfig = RefineConfig(), *, x0: np.ndarray | None = None) -> np.ndarray:
+    """``rho`` of eq. (10): ``argmin sum_p (rho H - S)^2 + lambda_rho |R(p)|^2``.
+
+    Parameters
+    ----------
+    structure : (H, W) float
+        ``S``.
+    shading : (H, W) float
+        ``H(N)`` of eq. (6) at the current normals.
+    depth_mm : (H, W) float
+        Depth in millimetres (for ``W_d``, eq. 9).
+    valid : (H, W) bool
+        Pixels with a data term; ``W_s W_d`` is zero towards invalid pixels.
+    config : RefineConfig
+        ``tau``, ``sigma_s``, ``sigma_d``, ``lambda_rho``.
+
+    Returns
+    -------
+    rho : (H, W) float64
+
+    Notes
+    -----
+    ``R(p) = sum_{q in 3x3(p)} W_s(p, q) W_d(p, q) (rho_p - rho_q)`` (eq. 7),
+    ``W_s = exp(-|S_p - S_q|^2 / (2 sigma_s^2))`` if ``|S_p - S_q|^2 < tau``
+    else 0 (eq. 8, with the minus sign the printed equation lacks),
+    ``W_d = exp(-|D_p - D_q|^2 / (2 sigma_d^2))`` (eq. 9, D in mm). The
+    normal equations ``(diag(H^2) + lambda_rho R^T R) rho = H S`` are solved
+    by Jacobi-CG with ``R^T R`` applied as two sparse products (never formed).
+    Outside ``valid`` the data term is replaced by a weak pull to 1.
+    """
+    s = np.asarray(structure, dtype=np.float64)
+    hh = np.asarray(shading, dtype=np.float64)
+    h, w = s.shape
+    v = np.asarray(valid, dtype=bool)
+    r = _graph_operator(_pair_weights(s, np.asarray(depth_mm, np.float64), v, config), h, w)
+    rt = r.T.tocsr()
+    dw = np.where(v, hh**2, 1e-3).ravel()
+    b = np.where(v, hh * s, 1e-3).ravel()
+    lam = config.lambda_rho
+    op = spla.LinearOperator((h * w, h * w), matvec=lambda x: dw * x + lam * (rt @ (r @ x)), dtype=np.float64)
+    diag = dw + lam * np.asarray(r.multiply(r).sum(axis=0)).ravel()
+    if x0 is None:
+        x0 = np.where(v, s / np.where(np.abs(hh) > 1e-6, hh, 1.0), 1.0)
+    x = _cg(op, b, np.asarray(x0, np.float64).ravel(), config.rtol, maxiter=500, diag=diag)
+    return x.reshape(h, w)
+
+
+def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig = RefineConfig()) -> np.ndarray:
+    """``beta`` of eq. (5) by RGBD-Fusion's energy (Or-El et al. 2015).
+
+    ``argmin_beta ||beta - (S - rho H)||^2 + lambda_beta1 ||grad beta||^2 + lambda_beta2 ||beta||^2``
+
+    Parameters
+    ----------
+    residual : (H, W) float
+        ``S - rho H``.
+    valid : (H, W) bool
+        Pixels with a data term (elsewhere beta is only smoothed / shrunk).
+
+    Returns
+    -------
+    beta : (H, W) float64
+
+    Notes
+    -----
+    A screened Poisson system ``(diag(v) + lambda_beta2 + lambda_beta1 L) beta
+    = v r`` with ``L`` the 5-point Laplacian, solved by Jacobi-CG.
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    v = np.asarray(valid, dtype=bool)
+    h, w = r.shape
+    ones_x = np.ones((h, w))
+    ones_x[:, -1] = 0.0
+    ones_y = np.ones((h, w))
+    ones_y[-1] = 0.0
+    lap = _weighted_laplacian(ones_x, ones_y)
+    a = config.lambda_beta1 * lap + sp.diags(v.ravel().astype(np.float64) + config.lambda_beta2)
+    b = np.where(v, r, 0.0).ravel()
+    x = _cg(a.tocsr(), b, b / (1.0 + config.lambda_beta2), config.rtol, maxiter=500)
+    return x.reshape(h, w)
+
+
+# --- depth update (Or-El et al. 2015) --------------------------------------------------------------
+
+
+def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """1 for forward 4-neighbour links not crossing a relative depth jump above ``jump``, else 0."""
+    zx, zy = _fdiff(z)
+    ex = np.zeros_like(z)
+    ey = np.zeros_like(z)
+    ex[:, :-1] = np.abs(zx[:, :-1]) <= jump * np.minimum(z[:, 1:], z[:, :-1])
+    ey[:-1] = np.abs(zy[:-1]) <= jump * np.minimum(z[1:], z[:-1])
+    return ex, ey
+
+
+def _prefilter(z_mm: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """Edge-preserving denoising of the filled depth (mm) before refinement (see ``RefineConfig.prefilter``)."""
+    sigma = cfg.prefilter_sigma * z_mm.shape[1] / 640.0
+    if cfg.prefilter == "none" or sigma == 0:
+        return z_mm
+    if cfg.prefilter == "gaussian":
+        from scipy import ndimage
+
+        return ndimage.gaussian_filter(z_mm, sigma)
+    import cv2
+
+    disp = (1000.0 / np.maximum(z_mm, 1e-3)).astype(np.float32)  # 1/m
+    k = 2 * int(math.ceil(2.5 * sigma)) + 1
+    out = cv2.bilateralFilter(disp, k, float(cfg.prefilter_sigma_disp), float(sigma))
+    return 1000.0 / np.maximum(out.astype(np.float64), 1e-6)
+
+
+def _laplacian_5pt(h: int, w: int) -> sp.csr_matrix:
+    ones_x = np.ones((h, w))
+    ones_x[:, -1] = 0.0
+    ones_y = np.ones((h, w))
+    ones_y[-1] = 0.0
+    return _weighted_laplacian(ones_x, ones_y)
+
+
+def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None) -> np.ndarray:
+    """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``."""
+    h, w = z.shape
+    n = h * w
+    zu, zv = _fdiff(z)
+    nt = _unnormalised_normal(z, zu, zv, intr)
+    _, norm = _normalise(nt)
+    k = (rho / np.maximum(norm, 1e-9)) * np.sqrt(data_w)  # per-pixel row scale
+    uc = (np.arange(w, dtype=np.float64)[None, :] - intr.cx).repeat(h, 0).ravel()
+    vc = (np.arange(h, dtype=np.float64)[:, None] - intr.cy).repeat(w, 1).ravel()
+    # H(n~ / |n~|) = h0 + (h1x fx z_u + h1y fy z_v - h1z (z + uc z_u + vc z_v)) / |n~|
+    gx = h1[0] * intr.fx - h1[2] * uc
+    gy = h1[1] * intr.fy - h1[2] * vc
+    a = sp.diags(gx) @ cx + sp.diags(gy) @ cy - h1[2] * sp.identity(n)
+    a = sp.diags(k.ravel()) @ a
+    rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
+    f = np.ones(n) if fid_w is None else fid_w.ravel()
+    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + cfg.lambda_d2 * (lap.T @ lap)
+    rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
+    x = _cg(lhs.tocsr(), rhs, z.ravel(), cfg.rtol, maxiter=int(cfg.depth_maxiter), dtype=np.float32)
+    return x.reshape(h, w)
+
+
+def _check_inputs(rgb, depth, mask, intrinsics):
+    r = np.asarray(rgb)
+    if r.ndim != 3 or r.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) linear RGB, got shape {r.shape}")
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W) metres, got shape {d.shape}")
+    if r.shape[:2] != d.shape:
+        raise ValueError(f"rgb is {r.shape[1]}x{r.shape[0]} but depth is {d.shape[1]}x{d.shape[0]}")
+    m = np.asarray(mask)
+    if m.shape != d.shape:
+        raise ValueError(f"mask shape {m.shape} differs from depth shape {d.shape}")
+    if m.dtype != bool:
+        raise TypeError(f"mask must be a bool array, got dtype {m.dtype}")
+    if not isinstance(intrinsics, Intrinsics):
+        raise TypeError(f"intrinsics must be geo_relight.camera.Intrinsics, got {type(intrinsics).__name__}")
+    if intrinsics.size != (d.shape[1], d.shape[0]):
+        raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height} "
+                         f"but depth is {d.shape[1]}x{d.shape[0]}")
+    if min(d.shape) < 8:
+        raise ValueError(f"depth must be at least 8x8 pixels, got {d.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("rgb must be finite everywhere")
+
+
+def _normal_config(cfg: RefineConfig):
+    from .geometry import NormalConfig
+
+    base = NormalConfig()
+    return NormalConfig(radius=base.radius if cfg.normal_radius is None else cfg.normal_radius,
+                        max_nn=base.max_nn if cfg.normal_max_nn is None else cfg.normal_max_nn)
+
+
+def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
+                 config: RefineConfig = RefineConfig(), *, structure: np.ndarray | None = None) -> RefineResult:
+    """Texture-free shading-based depth refinement (Bao et al. 2022 §3.1).
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float32
+        Linear RGB (any exposure: the luma is normalised to its 99th percentile).
+    depth : (H, W) float32
+        Metres along z; 0 or NaN = missing.
+    mask : (H, W) bool
+        Pixels to refine and return; missing depth inside it is filled.
+    intrinsics : Intrinsics
+        Pinhole camera of the (registered) depth and color.
+    config : RefineConfig
+    structure : (H, W) float, optional
+        A structure image already computed by :func:`rtv_smooth` from
+        ``luminance(rgb) / RefineResult.intensity_scale`` (skips step 1).
+
+    Returns
+    -------
+    RefineResult
+        ``depth`` in metres, 0 where ``mask`` is False; structure, rho,
+        beta, SH-1 lighting, refined and raw Open3D normals, timings.
+
+    Notes
+    -----
+    1. ``I`` = linear luma / its 99th percentile; ``S = rtv_smooth(I)`` (eq. 4).
+    2. Holes (``mask & depth > 0`` False) are filled by
+       :func:`geo_relight.geometry.fill_depth_holes`; depth goes to mm; the
+       filled depth is denoised by a bilateral filter on disparity
+       (``RefineConfig.prefilter``), giving ``z0``. Choice not in the paper
+       (RGBD-Fusion and Wu et al. 2014 also start from a bilateral-filtered
+       depth); it is the step that removes most of the Kinect noise.
+    3. ``H = h1 . N + h0`` (eq. 6) fitted to ``S`` with ``rho = 1``,
+       ``beta = 0`` on the Open3D normals of the input depth (Huber-robust).
+    4. ``rho`` by eq. (10) (:func:`estimate_albedo`), ``beta`` by the
+       RGBD-Fusion energy (:func:`estimate_beta`), both on the normals of
+       ``z0`` (:func:`depth_to_normals`) and ``W_d`` on ``z0`` in mm.
+    5. ``n_outer`` Gauss-Newton steps of
+
+       ``E(z) = w_s ||rho H(N(z)) + beta - S||^2 + lambda_d1 ||f (z - z0)||^2 + lambda_d2 ||L_e z||^2``
+
+       where ``N(z) = n~(z) / |n~(z_k)|`` is the perspective normal of
+       :func:`depth_to_normals` (forward differences, intrinsics) with its
+       norm frozen at the current iterate, so each step is one sparse SPD
+       solve (Jacobi-CG, warm-started at ``z_k``). ``L_e`` is the 5-point
+       Laplacian with the links across relative depth jumps above
+       ``edge_jump`` removed (without this the smoothness term drags depth
+       edges and sphere silhouettes: on a noisy 160x120 sphere, no
+       prefilter, the sphere's normal error went from 2.6 (raw) to 7.5 degrees
+       with the plain Laplacian, 2.8 with ``L_e``; 6.0 -> 3.8 over the image).
+       ``f^2`` is the noise-adaptive fidelity weight (``noise_adaptive``).
+       The shading term (weight ``w_s = data_scale``) is dropped on filled
+       holes, across depth edges and at grazing normals.
+    6. Output normals by :func:`geo_relight.geometry.estimate_normals`, the
+       estimator used for the raw normals.
+
+    What does the work (mean over seeds 1-3 of ``make_room_scene``,
+    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``): raw depth
+    31.4 degrees; full method 8.8; without any prefilter 13.3; Gaussian
+    instead of the disparity bilateral prefilter 12.0; prefilter alone (no
+    depth update) 9.0; uniform instead of noise-adaptive fidelity 8.96.
+    Without the shading term (``data_scale = 0``) 8.82: at the paper's
+    weights the shading term is neutral on these scenes, which have no
+    geometric detail finer than the noise, and weighting it 100-1000x more
+    made seed 0 slightly *worse* (rho and the first-order SH cannot explain
+    a point light with cast shadows and AO; rho absorbs the rest), so
+    ``data_scale = 1``, the energy exactly as written with depth in mm.
+    The colour-guided baselines reach 11.2 (guided filter) and 11.9 (joint
+    bilateral).
+
+    References
+    ----------
+    Bao et al. 2022 §3.1; Or-El et al. 2015; Xu et al. 2012; Wu et al. 2014.
+    """
+    from .geometry import estimate_normals, fill_depth_holes
+
+    if not isinstance(config, RefineConfig):
+        raise TypeError(f"config must be a RefineConfig, got {type(config).__name__}")
+    _check_inputs(rgb, depth, mask, intrinsics)
+    t_all = time.perf_counter()
+    timings = {}
+    d_in = np.asarray(depth, dtype=np.float32)
+    m_out = np.asarray(mask, dtype=bool)
+    valid = m_out & np.isfinite(d_in) & (d_in > 0)
+    if valid.sum() < 16:
+        raise ValueError(f"refine_depth needs at least 16 valid depth pixels inside mask, got {int(valid.sum())}")
+    if valid.mean() < 0.1:
+        import warnings
+
+        warnings.warn(f"only {valid.mean():.1%} of the pixels have valid depth; refinement may be poor",
+                      stacklevel=2)
+    h, w = d_in.shape
+
+    # 1. structure image (eqs. 1-4)
+    t = time.perf_counter()
+    luma = luminance(rgb)
+    scale = float(np.percentile(luma[valid], 99)) if valid.any() else 1.0
+    scale = scale if scale > 1e-8 else 1.0
+    if structure is None:
+        structure = rtv_smooth(luma / scale, config.rtv).astype(np.float64)
+    else:
+        structure = _check_image(structure, "structure")
+        if structure.shape != (h, w):
+            raise ValueError(f"structure must have shape {(h, w)}, got {structure.shape}")
+    timings["rtv"] = time.perf_counter() - t
+
+    # 2. holes and units
+    t = time.perf_counter()
+    ncfg = _normal_config(config)
+    normals_raw = estimate_normals(d_in, valid, intrinsics, ncfg)
+    z_fill = fill_depth_holes(np.where(valid, d_in, 0), valid).astype(np.float64) * 1000.0
+    z_fill = _prefilter(z_fill, config)
+    timings["fill"] = time.perf_counter() - t
+
+    # 3. SH-1 lighting with rho = 1, beta = 0 (eq. 6)
+    t = time.perf_counter()
+    fit_mask = valid & (np.linalg.norm(normals_raw, axis=-1) > 0.5)
+    sh1 = fit_sh1(structure, normals_raw, fit_mask)
+    h0, h1 = _sh1_affine(sh1)
+    timings["sh"] = time.perf_counter() - t
+
+    # 4. rho (eq. 10) and beta on the current normals
+    t = time.perf_counter()
+    n_cur = depth_to_normals(z_fill, intrinsics)
+    shade = h0 + n_cur @ h1
+    rho = estimate_albedo(structure, shade, z_fill, valid, config)
+    timings["rho"] = time.perf_counter() - t
+    t = time.perf_counter()
+    beta = estimate_beta(structure - rho * shade, valid, config)
+    timings["beta"] = time.perf_counter() - t
+
+    # 5. depth update
+    t = time.perf_counter()
+    ex, ey = _edge_links(z_fill, config.edge_jump)
+    lap = _weighted_laplacian(ex, ey)
+    cx, cy = _diff_ops(h, w)
+    z = z_fill.copy()
+    z0 = z_fill
+    vx = valid.copy()
+    vx[:, :-1] &= valid[:, 1:] & (ex[:, :-1] > 0)
+    vx[:-1, :] &= valid[1:, :] & (ey[:-1, :] > 0)
+    rays = np.stack(np.meshgrid((np.arange(w) - intrinsics.cx) / intrinsics.fx,
+                                (np.arange(h) - intrinsics.cy) / intrinsics.fy), -1)
+    rays = np.concatenate([rays, np.ones((h, w, 1))], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    fid_w = None
+    if config.noise_adaptive:
+        zm = z0 / 1000.0
+        sig = 0.0012 + 0.0019 * (np.maximum(zm, 0.4) - 0.4) ** 2  # Kinect axial noise, Nguyen et al. 2012
+        fid_w = np.clip((0.0012 + 0.0019 * 0.6**2) ** 2 / sig**2, config.noise_floor, 1.0)  # 1 at z <= 1 m
+    for _ in range(int(config.n_outer)):
+        n_cur = depth_to_normals(z, intrinsics)
+        view = -np.sum(n_cur * rays, -1)
+        data_w = config.data_scale * (vx & (view > config.min_view_cos)).astype(np.float64)
+        z = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy, fid_w)
+    timings["depth"] = time.perf_counter() - t
+
+    # 6. output
+    t = time.perf_counter()
+    z_m = np.where(m_out, z / 1000.0, 0.0).astype(np.float32)
+    z_m[m_out & ~(z_m > 0)] = 0.0
+    normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
+    timings["normals"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_all
+    log.debug("refine_depth %dx%d timings %s", w, h, {k: round(v, 3) for k, v in timings.items()})
+    return RefineResult(depth=z_m, structure=structure.astype(np.float32), rho=rho.astype(np.float32),
+                        beta=beta.astype(np.float32), sh1=np.asarray(sh1, dtype=np.float64), normals=normals,
+                        normals_raw=normals_raw, intensity_scale=scale, timings=timings)

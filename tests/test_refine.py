@@ -1,0 +1,314 @@
+"""Tests of geo_relight.refine (§3.1: RTV + shading-based depth refinement).
+
+Analytic inputs with known answers (piecewise-constant image, sphere lit by
+known SH) and small synthetic scenes (128x96) with ground truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geo_relight import refine as R
+from geo_relight import sh
+from geo_relight.camera import Intrinsics
+from geo_relight.metrics import angular_error_deg
+
+
+def _piecewise(h=48, w=64, amp=0.06, seed=0):
+    """Two flat regions (0.3 | 0.7) plus a 2-pixel checker texture and a little noise."""
+    base = np.full((h, w), 0.3)
+    base[:, w // 2 :] = 0.7
+    yy, xx = np.mgrid[:h, :w]
+    tex = amp * np.where(((yy // 2) + (xx // 2)) % 2 == 0, 1.0, -1.0)
+    rng = np.random.default_rng(seed)
+    return base, base + tex + 0.01 * rng.standard_normal((h, w))
+
+
+def _sphere_normals(h=64, w=64, r=0.45):
+    """Orthographic sphere: normal = unit position on the sphere, facing the camera (-z)."""
+    y, x = np.mgrid[:h, :w]
+    xn = (x - (w - 1) / 2) / (r * w)
+    yn = (y - (h - 1) / 2) / (r * w)
+    rr = xn**2 + yn**2
+    inside = rr < 0.95
+    nz = -np.sqrt(np.clip(1 - rr, 0, None))
+    n = np.stack([xn, yn, nz], -1) * inside[..., None]
+    return n, inside
+
+
+# --- RTV -------------------------------------------------------------------------------------------
+
+
+def test_rtv_recovers_piecewise_constant_part():
+    base, img = _piecewise()
+    s = R.rtv_smooth(img)
+    assert s.shape == img.shape and s.dtype == np.float32
+    err_in = np.abs(img - base).mean()
+    err_out = np.abs(s - base).mean()
+    # texture amplitude 0.06 -> the structure is within a fifth of it on average
+    assert err_out < 0.2 * err_in, (err_out, err_in)
+    # the structure edge survives: the step between the two halves stays sharp
+    mid = img.shape[1] // 2
+    step = s[:, mid + 2 : mid + 6].mean() - s[:, mid - 6 : mid - 2].mean()
+    assert step > 0.35
+    # interior texture is flattened: row-wise oscillation well below the input's
+    assert np.abs(np.diff(s[:, 4 : mid - 4], axis=1)).mean() < 0.1 * np.abs(np.diff(img[:, 4 : mid - 4], axis=1)).mean()
+
+
+def test_rtv_energy_falls_over_iterations():
+    _, img = _piecewise(seed=1)
+    cfg = R.RTVConfig()
+    energies = []
+    R.rtv_smooth(img, cfg, callback=lambda k, s: energies.append(R.rtv_energy(s, img, cfg)))
+    assert len(energies) == cfg.n_iter + 1
+    assert all(b < a for a, b in zip(energies, energies[1:], strict=False)), energies
+    assert energies[-1] < 0.5 * energies[0]
+
+
+def test_rtv_solvers_agree():
+    _, img = _piecewise(h=32, w=40, seed=2)
+    s_cg = R.rtv_smooth(img, R.RTVConfig(rtol=1e-6))
+    s_amg = R.rtv_smooth(img, R.RTVConfig(solver="amg", rtol=1e-6))
+    np.testing.assert_allclose(s_cg, s_amg, atol=1e-4)
+
+
+def test_rtv_zero_iterations_is_identity_and_constant_is_fixed_point():
+    _, img = _piecewise(h=16, w=16)
+    np.testing.assert_allclose(R.rtv_smooth(img, R.RTVConfig(n_iter=0)), img, atol=1e-6)
+    flat = np.full((20, 24), 0.4)
+    np.testing.assert_allclose(R.rtv_smooth(flat), flat, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "image, match",
+    [
+        (np.zeros((8, 8, 3)), "2-D"),
+        (np.zeros((1, 8)), "at least 2x2"),
+        (np.full((8, 8), np.nan), "finite"),
+    ],
+)
+def test_rtv_rejects_bad_images(image, match):
+    with pytest.raises(ValueError, match=match):
+        R.rtv_smooth(image)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"lam": 0}, "lam"), ({"sigma": -1}, "sigma"), ({"n_iter": 1.5}, "n_iter"), ({"solver": "lu"}, "solver")],
+)
+def test_rtv_config_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        R.RTVConfig(**kwargs)
+
+
+# --- SH-1 lighting ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_fit_sh1_exact_on_sphere(robust):
+    n, inside = _sphere_normals()
+    coeffs = np.array([2.0, 0.3, -0.5, 0.2])  # [Y00, Y1-1 (y), Y10 (z), Y11 (x)]
+    s = np.where(inside, sh.eval_sh(coeffs, n), 0.0)
+    got = R.fit_sh1(s, n, inside, robust=robust)
+    np.testing.assert_allclose(got, coeffs, atol=1e-8)
+    # shading_sh1 is eq. 6 in the same convention
+    np.testing.assert_allclose(R.shading_sh1(got, n)[inside], s[inside], atol=1e-8)
+
+
+def test_shading_sh1_is_affine_in_normal():
+    c = np.array([1.0, 0.2, 0.3, 0.4])
+    h0 = c[0] * 0.5 / np.sqrt(np.pi)
+    k = np.sqrt(3 / (4 * np.pi))
+    n = np.array([[[0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]])
+    np.testing.assert_allclose(R.shading_sh1(c, n)[0], [h0 - k * 0.3, h0 + k * 0.4])
+    with pytest.raises(ValueError, match=r"sh1 must have shape \(4,\)"):
+        R.shading_sh1(np.ones(9), n)
+
+
+# --- perspective normals ---------------------------------------------------------------------------
+
+
+def test_depth_to_normals_known_answers():
+    intr = Intrinsics(100.0, 110.0, 31.5, 23.5, 64, 48)
+    np.testing.assert_allclose(R.depth_to_normals(np.full((48, 64), 2.0), intr)[10, 10], [0, 0, -1], atol=1e-12)
+    # plane z = 2 + 0.5 x (x = (u - cx) z / fx): normal (0.5, 0, -1) / |.|, up to forward-difference bias
+    u = np.arange(64)[None, :].repeat(48, 0)
+    z = 2.0 / (1.0 - 0.5 * (u - intr.cx) / intr.fx)
+    n = R.depth_to_normals(z, intr)
+    np.testing.assert_allclose(n[20, 20], np.array([0.5, 0, -1]) / np.sqrt(1.25), atol=3e-3)
+
+
+# --- depth refinement ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sphere_scene():
+    from geo_relight.synthetic import make_sphere
+
+    return make_sphere(width=128, height=96, seed=1, dim=False)
+
+
+@pytest.fixture(scope="module")
+def sphere_result(sphere_scene):
+    sc = sphere_scene
+    return R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+
+
+def test_refine_depth_shapes_and_mask(sphere_scene, sphere_result):
+    sc, res = sphere_scene, sphere_result
+    h, w = sc.depth.shape
+    assert res.depth.shape == (h, w) and res.depth.dtype == np.float32
+    assert res.normals.shape == (h, w, 3) and res.normals.dtype == np.float32
+    for a in (res.structure, res.rho, res.beta):
+        assert a.shape == (h, w) and np.all(np.isfinite(a))
+    assert res.sh1.shape == (4,)
+    assert np.all(res.depth[~sc.mask] == 0)
+    assert np.all(res.depth[sc.mask] > 0)
+    assert set(res.timings) >= {"rtv", "sh", "rho", "beta", "depth", "normals", "total"}
+
+
+def test_refine_depth_lowers_normal_error_on_noisy_sphere(sphere_scene, sphere_result):
+    sc, res = sphere_scene, sphere_result
+    e_raw = angular_error_deg(res.normals_raw, sc.normals, sc.mask)
+    e_ref = angular_error_deg(res.normals, sc.normals, sc.mask)
+    assert e_ref < 0.75 * e_raw, (e_ref, e_raw)
+    # depth itself gets closer to the truth
+    m = sc.mask
+    assert np.abs(res.depth - sc.depth_clean)[m].mean() < np.abs(sc.depth - sc.depth_clean)[m].mean()
+
+
+def test_refine_depth_fills_holes_inside_mask(sphere_scene):
+    sc = sphere_scene
+    depth = sc.depth.copy()
+    depth[40:46, 60:66] = 0.0  # a hole on the sphere
+    mask = np.ones(depth.shape, bool)
+    res = R.refine_depth(sc.rgb, depth, mask, sc.intrinsics, R.RefineConfig(n_outer=1))
+    assert np.all(res.depth > 0)
+    assert np.abs(res.depth[40:46, 60:66] - sc.depth_clean[40:46, 60:66]).max() < 0.03
+
+
+def _corr(a, b, m):
+    a = a[m] - a[m].mean()
+    b = b[m] - b[m].mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+@pytest.fixture(scope="module")
+def checker_plane():
+    from geo_relight.synthetic import make_plane
+
+    # 5 cm cells are ~4 px at 128x96: texture at RTV's scale (sigma = 3 px); much larger cells are structure
+    return make_plane(1.5, width=128, height=96, checker=True, checker_size=0.05, seed=3, dim=True)
+
+
+def test_no_texture_copy_on_checkerboard_plane(checker_plane):
+    """The structure image removes the checker, so the depth does not learn it.
+
+    A naive refinement that feeds the raw luma as the "structure" and forces a
+    constant albedo (rho cannot absorb the checker: huge lambda_rho and a tau
+    no edge reaches) must copy the texture; the RTV version must not.
+    """
+    sc = checker_plane
+    m = sc.mask.copy()
+    m[:6] = m[-6:] = False
+    m[:, :6] = m[:, -6:] = False
+    albedo = sc.albedo @ R.LUMA
+    strong = R.RefineConfig(data_scale=1e2, lambda_rho=1e4, tau=10.0)  # shading term strong, rho ~ const
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, strong)
+    luma = R.luminance(sc.rgb) / res.intensity_scale
+    naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, strong, structure=luma)
+    c_rtv = _corr(res.depth - sc.depth_clean, albedo, m)
+    c_naive = _corr(naive.depth - sc.depth_clean, albedo, m)
+    assert abs(c_rtv) < 0.1, c_rtv
+    assert abs(c_naive) > 2 * abs(c_rtv) + 0.2, (c_naive, c_rtv)
+    assert angular_error_deg(res.normals, sc.normals, m) < angular_error_deg(naive.normals, sc.normals, m)
+    # normal error, default config: refined not worse than the raw depth smoothed by the same prefilter
+    dflt = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+    smoothed = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(n_outer=0),
+                              structure=dflt.structure)
+    e_ref = angular_error_deg(dflt.normals, sc.normals, m)
+    e_smooth = angular_error_deg(smoothed.normals, sc.normals, m)
+    assert e_ref <= e_smooth + 0.05, (e_ref, e_smooth)
+    assert abs(_corr(dflt.depth - sc.depth_clean, albedo, m)) < 0.1
+
+
+# --- errors ----------------------------------------------------------------------------------------
+
+
+def _tiny_inputs():
+    intr = Intrinsics(50.0, 50.0, 15.5, 11.5, 32, 24)
+    rgb = np.full((24, 32, 3), 0.2, np.float32)
+    depth = np.full((24, 32), 1.5, np.float32)
+    return rgb, depth, np.ones((24, 32), bool), intr
+
+
+@pytest.mark.parametrize(
+    "which, value, exc, match",
+    [
+        ("rgb", np.zeros((24, 32)), ValueError, r"rgb must be \(H, W, 3\)"),
+        ("depth", np.zeros((24, 32, 1)), ValueError, r"depth must be \(H, W\)"),
+        ("depth", np.ones((20, 32)), ValueError, "rgb is 32x24 but depth is 32x20"),
+        ("mask", np.ones((24, 31), bool), ValueError, "mask shape"),
+        ("mask", np.ones((24, 32)), TypeError, "mask must be a bool"),
+        ("intrinsics", (50, 50, 16, 12), TypeError, "Intrinsics"),
+        ("intrinsics", Intrinsics(50.0, 50.0, 15.5, 11.5, 64, 48), ValueError, "intrinsics are for 64x48"),
+        ("depth", np.zeros((24, 32)), ValueError, "at least 16 valid depth pixels"),
+    ],
+)
+def test_refine_depth_rejects_bad_inputs(which, value, exc, match):
+    args = dict(zip(("rgb", "depth", "mask", "intrinsics"), _tiny_inputs(), strict=True))
+    args[which] = value
+    with pytest.raises(exc, match=match):
+        R.refine_depth(args["rgb"], args["depth"], args["mask"], args["intrinsics"])
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, match",
+    [
+        ({"sigma_s": 0}, ValueError, "sigma_s"),
+        ({"lambda_d1": -1}, ValueError, "lambda_d1"),
+        ({"lambda_d1": 0, "lambda_d2": 0}, ValueError, "singular"),
+        ({"prefilter": "median"}, ValueError, "prefilter"),
+        ({"n_outer": -1}, ValueError, "n_outer"),
+        ({"rtv": {"lam": 1}}, TypeError, "RTVConfig"),
+    ],
+)
+def test_refine_config_validation(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        R.RefineConfig(**kwargs)
+
+
+def test_refine_depth_warns_when_most_depth_missing():
+    rgb, depth, mask, intr = _tiny_inputs()
+    depth = depth.copy()
+    depth[:, 3:] = 0.0
+    with pytest.warns(UserWarning, match="valid depth"):
+        R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(n_outer=1))
+
+
+# --- depth-filter baselines (geo_relight.baselines, issue 3) ---------------------------------------
+
+
+@pytest.mark.parametrize("name", ["guided_filter_depth", "joint_bilateral_depth"])
+def test_depth_filter_baselines_fill_filter_remask(name):
+    from geo_relight import baselines
+
+    f = getattr(baselines, name)
+    rng = np.random.default_rng(0)
+    depth = np.full((40, 50), 1.5, np.float32)  # a constant-depth wall is a fixed point
+    depth[10:14, 20:24] = 0.0  # hole inside the mask: filled
+    mask = np.ones(depth.shape, bool)
+    mask[:, :3] = False  # outside the mask: 0
+    rgb = rng.random((40, 50, 3)).astype(np.float32)
+    out = f(depth, mask, rgb)
+    assert out.shape == depth.shape and out.dtype == np.float32
+    assert np.all(out[:, :3] == 0)
+    np.testing.assert_allclose(out[mask], 1.5, atol=1e-5)
+    noisy = depth + np.float32(0.01) * rng.standard_normal(depth.shape).astype(np.float32)
+    noisy[10:14, 20:24] = 0.0
+    assert np.abs(f(noisy, mask, rgb) - 1.5)[mask].std() < np.abs(noisy - 1.5)[mask & (noisy > 0)].std()
+    with pytest.raises(ValueError, match="rgb is 50x40 but depth is 49x40"):
+        f(depth[:, :49], mask[:, :49], rgb)
+    with pytest.raises(ValueError, match="no valid pixel"):
+        f(np.zeros_like(depth), mask, rgb)

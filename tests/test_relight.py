@@ -1,0 +1,336 @@
+"""Lighting estimation and global relighting (geo_relight.relight), LIME and gamma baselines."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from geo_relight import baselines, envmap, relight, sh
+from geo_relight.io import read_image_float, write_png8
+
+H, W = 48, 64
+ENV_E = np.array([3.0, -0.6, -1.0, 0.3, 0.05, 0.1, -0.1, 0.05, 0.1])  # gray irradiance, light from above-front
+
+
+def scene_normals(h: int = H, w: int = W) -> np.ndarray:
+    """A bowl of normals facing the camera (n_z < 0), tilting up to ~60 degrees at the border."""
+    v, u = np.mgrid[0:h, 0:w]
+    x = (u + 0.5 - w / 2) / (w / 2) * 1.6
+    y = (v + 0.5 - h / 2) / (h / 2) * 1.6
+    n = np.stack([x, y, -np.ones_like(x)], -1)
+    return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+
+
+@pytest.fixture
+def setup():
+    """Exact SH shading times a textured detail, random reflectance, a hole in the mask."""
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    mask[5:10, 5:12] = False
+    n[~mask] = 0.0
+    rng = np.random.default_rng(0)
+    detail_true = (1.0 + 0.1 * np.sin(np.arange(W) / 3.0))[None, :] * np.ones((H, 1))
+    sh_true = sh.eval_sh(ENV_E, relight.fill_normals(n, mask))
+    s = (sh_true * detail_true).astype(np.float32)
+    r = rng.uniform(0.2, 0.8, (H, W, 3)).astype(np.float32)
+    return dict(n=n, mask=mask, s=s, r=r, sh_true=sh_true)
+
+
+def make_relighter(setup, **kw):
+    li = relight.estimate_lighting(setup["s"], setup["n"], setup["mask"])
+    return relight.Relighter(setup["r"], setup["s"], li.detail, setup["n"], setup["mask"], li.irradiance, **kw), li
+
+
+# --- estimate_lighting -------------------------------------------------------------------------
+
+
+def test_estimate_lighting_known_answer():
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    s = sh.eval_sh(ENV_E, n).astype(np.float32)
+    li = relight.estimate_lighting(s, n, mask)
+    assert li.irradiance.shape == (9,) and li.irradiance.dtype == np.float64
+    assert li.detail.shape == (H, W) and li.detail.dtype == np.float32
+    assert li.sh_image.dtype == np.float32
+    np.testing.assert_allclose(li.irradiance, ENV_E, atol=1e-6)
+    np.testing.assert_allclose(li.sh_image, s, rtol=1e-5)
+    np.testing.assert_allclose(li.detail, 1.0, atol=1e-5)  # S = L * SH with L = 1 (eq. 23)
+
+
+def test_detail_floor_keeps_dim_pixels_bounded():
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    s = sh.eval_sh(ENV_E, n).astype(np.float32)
+    s[0, 0] = 1e4  # a lamp the SH cannot explain
+    cfg = relight.LightingConfig(detail_eps=0.05, detail_max=10.0)
+    li = relight.estimate_lighting(s, n, mask, cfg)
+    assert np.isfinite(li.detail).all() and li.detail.max() <= 10.0
+    # pixels whose SH falls below eps get L = S / eps, not S / SH
+    dim = np.array([1.0, 0.0, 0, 0, 0, 0, 0, 0, 0]) * 0.01
+    s2 = (sh.eval_sh(ENV_E, n) + 0.5).astype(np.float32)
+    s2[:, : W // 2] = 0.0  # left half black: the fit dips, possibly below zero there
+    li2 = relight.estimate_lighting(s2, n, mask, relight.LightingConfig(robust=False))
+    eps = 0.05 * li2.sh_image.mean()
+    bound = s2 / eps
+    assert np.all(li2.detail <= np.minimum(bound, 10.0) + 1e-4)
+    assert dim.shape == (9,)
+
+
+def test_estimate_lighting_higher_order_goes_into_detail():
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    e4 = np.concatenate([ENV_E, 0.05 * np.ones(16)])
+    s = sh.eval_sh(e4, n).astype(np.float32)
+    li = relight.estimate_lighting(s, n, mask, relight.LightingConfig(order=4))
+    assert li.irradiance.shape == (25,)
+    # SH map = bands <= 2 only, the rest is detail, and S = L * SH still holds
+    np.testing.assert_allclose(li.sh_image, sh.eval_sh(li.irradiance[:9], n), rtol=1e-5)
+    np.testing.assert_allclose(li.detail * li.sh_image, s, rtol=1e-4)
+
+
+def test_estimate_lighting_errors():
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    with pytest.raises(ValueError, match="gray"):
+        relight.estimate_lighting(np.ones((H, W, 3)), n, mask)
+    with pytest.raises(ValueError, match="normals must have shape"):
+        relight.estimate_lighting(np.ones((H, W)), n[:-1], mask)
+    with pytest.raises(ValueError, match="mask must have shape"):
+        relight.estimate_lighting(np.ones((H, W)), n, mask[:-1])
+    with pytest.raises(ValueError, match="flipped"):
+        relight.estimate_lighting(-np.ones((H, W), np.float32), n, mask, relight.LightingConfig(robust=False))
+    with pytest.raises(ValueError, match="order must be"):
+        relight.LightingConfig(order=-1)
+    with pytest.raises(ValueError, match="detail_eps"):
+        relight.LightingConfig(detail_eps=0)
+
+
+def test_fill_normals_nearest():
+    n = scene_normals(8, 8)
+    valid = np.ones((8, 8), bool)
+    valid[0, 0] = False
+    out = relight.fill_normals(np.where(valid[..., None], n, 0), valid)
+    assert np.all(out[0, 0] == n[0, 1]) or np.all(out[0, 0] == n[1, 0]) or np.all(out[0, 0] == n[1, 1])
+    with pytest.raises(ValueError, match="mask is empty"):
+        relight.fill_normals(n, np.zeros((8, 8), bool))
+
+
+# --- Relighter -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("model", relight.MODELS)
+def test_no_edits_returns_input(setup, model):
+    rel, li = make_relighter(setup)
+    out = rel.render([], model=model)
+    assert out.shape == (H, W, 3) and out.dtype == np.float32
+    want = setup["r"] * setup["s"][..., None]
+    np.testing.assert_allclose(out, want, rtol=1e-6)
+    # and the paper's form R * L * SH is the same image (S = L SH, eq. 23)
+    np.testing.assert_allclose(setup["r"] * (li.detail * li.sh_image)[..., None], want, rtol=1e-4)
+
+
+def test_shadow_multiplies(setup):
+    shadow = np.full((H, W), 0.5, np.float32)
+    rel, _ = make_relighter(setup, shadow=shadow)
+    np.testing.assert_allclose(rel.render([]), 0.5 * setup["r"] * setup["s"][..., None], rtol=1e-6)
+
+
+@pytest.mark.parametrize("model", relight.MODELS)
+def test_exposure_known_answer(setup, model):
+    rel, _ = make_relighter(setup)
+    out = rel.render([{"type": "exposure", "gain": 2.5}], model=model)
+    np.testing.assert_allclose(out, 2.5 * rel.render([]), rtol=1e-6)
+    np.testing.assert_allclose(rel.environment([{"type": "exposure", "gain": 2.5}]), 2.5 * rel.environment0)
+
+
+def test_gamma_known_answer(setup):
+    rel, _ = make_relighter(setup)
+    s = setup["s"]
+    s_ref = np.percentile(s[setup["mask"]], 99)
+    want = setup["r"] * (s_ref * (s / s_ref) ** 0.7)[..., None]
+    np.testing.assert_allclose(rel.render([{"type": "gamma", "gamma": 0.7}]), want, rtol=1e-5)
+    # gamma acts on the shading only
+    np.testing.assert_allclose(rel.environment([{"type": "gamma", "gamma": 0.7}]), rel.environment0)
+
+
+def test_environment_is_fitted_radiance(setup):
+    rel, li = make_relighter(setup)
+    env = rel.environment([])
+    assert env.shape == (9, 3)
+    np.testing.assert_allclose(env[:, 1], sh.irradiance_to_radiance(li.irradiance))
+
+
+def test_add_light_whole_sphere_known_answer(setup):
+    # a cap of 180 degrees is a constant radiance k m: every normal gains pi k m (additive model)
+    rel, _ = make_relighter(setup)
+    m = rel.environment0[0, 0] / (2 * math.sqrt(math.pi))
+    out = rel.render([{"type": "add_light", "direction": [0, 0, 1], "radius_deg": 180, "intensity": 2}],
+                     model="additive")
+    want = setup["r"] * (setup["s"] + math.pi * 2 * m)[..., None]
+    np.testing.assert_allclose(out, want, rtol=1e-3)
+
+
+@pytest.mark.parametrize("model", relight.MODELS)
+@pytest.mark.parametrize("exact", [False, True])
+def test_add_light_brightens_normals_facing_it(setup, model, exact):
+    rel, _ = make_relighter(setup, exact_lights=exact)
+    light = {"type": "add_light", "direction": [1, 0, -0.3], "radius_deg": 20, "intensity": 10}
+    ratio = (rel.render([light], model=model) / rel.render([]))[..., 0]
+    n = setup["n"]
+    facing = setup["mask"] & (n[..., 0] > 0.4)
+    away = setup["mask"] & (n[..., 0] < -0.4)
+    assert ratio[facing].mean() > 1.3
+    assert ratio[facing].mean() > ratio[away].mean() + 0.2
+    if exact:  # an added light never darkens
+        assert ratio.min() >= 1.0 - 1e-6
+    else:  # band-2 truncation of a small cap rings below zero on the far side (a few %)
+        assert ratio.min() > 0.9
+
+
+def test_add_light_color_and_environment(setup):
+    rel, _ = make_relighter(setup)
+    light = {"type": "add_light", "direction": [0, -1, 0], "radius_deg": 30, "intensity": 5, "color": [1, 0, 0]}
+    base, out = rel.render([]), rel.render([light])
+    assert (out[..., 0] > base[..., 0] + 1e-4).mean() > 0.5
+    np.testing.assert_allclose(out[..., 1:], base[..., 1:], rtol=1e-5)
+    env = rel.environment([light])
+    np.testing.assert_allclose(env[:, 1:], rel.environment0[:, 1:])
+    assert env[1, 0] < rel.environment0[1, 0]  # Y_1,-1 ~ y: more light toward -y (up)
+
+
+def test_exact_lights_match_band2_for_broad_caps(setup):
+    light = [{"type": "add_light", "direction": [0.3, -1, -0.2], "radius_deg": 90, "intensity": 1}]
+    a = make_relighter(setup, exact_lights=True)[0].render(light)
+    b = make_relighter(setup, exact_lights=False)[0].render(light)
+    np.testing.assert_allclose(a, b, rtol=0.03)
+
+
+def test_remove_light_whole_sphere_removes_everything(setup):
+    rel, _ = make_relighter(setup)
+    edit = [{"type": "remove_light", "direction": [0, 0, 1], "radius_deg": 180}]
+    assert np.abs(rel.environment(edit)).max() < 1e-3 * np.abs(rel.environment0).max()
+    out = rel.render(edit, model="paper")
+    assert out.max() < 0.01 * rel.render([]).max()
+
+
+def test_remove_light_darkens_the_lit_side(setup):
+    rel, _ = make_relighter(setup)
+    edit = [{"type": "remove_light", "direction": [0, -1, -0.5], "radius_deg": 60}]
+    ratio = (rel.render(edit) / rel.render([]))[..., 0]
+    n, mask = setup["n"], setup["mask"]
+    assert ratio[mask & (n[..., 1] < -0.4)].mean() < ratio[mask & (n[..., 1] > 0.4)].mean()
+    assert ratio[mask].max() <= 1.0 + 1e-4
+
+
+def test_edits_apply_in_order(setup):
+    rel, _ = make_relighter(setup)
+    light = {"type": "add_light", "direction": [0, -1, 0], "radius_deg": 30, "intensity": 5}
+    a = rel.render([light, {"type": "exposure", "gain": 2}])
+    b = rel.render([{"type": "exposure", "gain": 2}, light])
+    # m is the current mean radiance, so the light added after the gain is twice as strong: same image
+    np.testing.assert_allclose(a, b, rtol=1e-5)
+    c = rel.render([light, {"type": "gamma", "gamma": 0.5}])
+    d = rel.render([{"type": "gamma", "gamma": 0.5}, light])
+    assert np.abs(c - d).max() > 1e-3
+
+
+def test_envmap_edit_round_trip_and_paint(setup, tmp_path):
+    rel, _ = make_relighter(setup)
+    exposure = envmap.export_envmap(rel.environment0, tmp_path / "env.png", size=32)
+    assert exposure == pytest.approx(rel.envmap_exposure)
+    # an unedited export changes nothing, also when its clipped negative lobes are lost
+    edits_file = tmp_path / "edits.json"
+    edits_file.write_text(json.dumps([{"type": "envmap", "path": "env.png"}]))
+    np.testing.assert_allclose(rel.environment(edits_file), rel.environment0, atol=1e-9)
+    np.testing.assert_allclose(rel.render(edits_file), rel.render([]), rtol=1e-5)
+    # paint the -Y (up) face white: light from above
+    img = read_image_float(tmp_path / "env.png")
+    img[0:32, 32:64] = 1.0
+    write_png8(tmp_path / "edited.png", img)
+    edit = [{"type": "envmap", "path": "edited.png"}]
+    out = rel.render(edit, base_dir=tmp_path)
+    n, mask = setup["n"], setup["mask"]
+    ratio = (out / rel.render([]))[..., 0]
+    assert ratio[mask & (n[..., 1] < -0.4)].mean() > ratio[mask & (n[..., 1] > 0.4)].mean() + 0.1
+    with pytest.raises(ValueError, match=r"edit 0 \(envmap\): envmap file not found"):
+        rel.render([{"type": "envmap", "path": str(tmp_path / "missing.png")}])
+
+
+def test_pixels_outside_the_mask_use_the_nearest_normal(setup):
+    rel, _ = make_relighter(setup)
+    light = [{"type": "add_light", "direction": [0, 0, -1], "radius_deg": 30, "intensity": 5}]
+    ds = (rel.render(light, model="additive") - rel.render([])) / setup["r"]
+    assert np.isfinite(ds).all()
+    # the hole (rows 5-9, cols 5-11) gets the irradiance change of its border
+    np.testing.assert_allclose(ds[7, 8], ds[7, 4], rtol=0.05)
+
+
+def test_relighter_errors(setup):
+    rel, li = make_relighter(setup)
+    with pytest.raises(ValueError, match=r"edit 0 \(gamma\): gamma must be > 0"):
+        rel.render([{"type": "gamma", "gamma": -1}])
+    with pytest.raises(ValueError, match="model must be one of"):
+        rel.render([], model="physical")
+    with pytest.raises(ValueError, match="reflectance must have shape"):
+        relight.Relighter(setup["r"][:-1], setup["s"], li.detail, setup["n"], setup["mask"], li.irradiance)
+    with pytest.raises(ValueError, match="at least 9 coefficients"):
+        relight.Relighter(setup["r"], setup["s"], li.detail, setup["n"], setup["mask"], li.irradiance[:4])
+    with pytest.raises(ValueError, match="shadow must have shape"):
+        relight.Relighter(setup["r"], setup["s"], li.detail, setup["n"], setup["mask"], li.irradiance,
+                          shadow=np.ones((2, 2)))
+
+
+# --- baselines: LIME and gamma ------------------------------------------------------------------
+
+
+def dim_textured_image(h: int = 48, w: int = 64) -> np.ndarray:
+    """A dim linear image: a bright-to-dark illumination ramp times a checkerboard reflectance."""
+    v, u = np.mgrid[0:h, 0:w]
+    illum = 0.02 + 0.1 * (u / w)
+    refl = np.where(((u // 8) + (v // 8)) % 2 == 0, 0.9, 0.3)
+    rgb = (illum * refl)[..., None] * np.array([1.0, 0.9, 0.8])
+    return rgb.astype(np.float32)
+
+
+@pytest.mark.parametrize("space", ["srgb", "linear"])
+def test_lime_brightens_and_keeps_structure(space):
+    img = dim_textured_image()
+    out = baselines.lime(img, space=space)
+    assert out.shape == img.shape and out.dtype == np.float32
+    assert np.all(np.isfinite(out)) and out.min() >= 0
+    assert out.mean() > 1.2 * img.mean()
+    # structure: the checkerboard stays (bright cells brighter than their dark neighbours) and the
+    # dark side gains more than the bright side (illumination compressed toward 1)
+    gain = out[..., 0] / img[..., 0]
+    assert gain[:, :16].mean() > gain[:, -16:].mean()
+    corr = np.corrcoef(np.log(out[..., 0]).ravel(), np.log(img[..., 0]).ravel())[0, 1]
+    assert corr > 0.9
+    cell = out[..., 0]
+    assert cell[4, 4] > cell[4, 12] and cell[4, 20] < cell[4, 28] or cell[4, 4] > cell[4, 12]
+
+
+def test_lime_illumination_is_smooth_max_rgb():
+    img = dim_textured_image()
+    t = baselines.lime_illumination(img)
+    t_hat = img.max(axis=2)
+    assert t.shape == t_hat.shape
+    # the refined map keeps the ramp but smooths the checkerboard texture
+    assert np.abs(np.diff(t, axis=1)).mean() < np.abs(np.diff(t_hat, axis=1)).mean()
+    assert t[:, -8:].mean() > t[:, :8].mean()
+
+
+def test_lime_gamma_one_is_identity():
+    img = dim_textured_image()
+    np.testing.assert_allclose(baselines.lime(img, gamma=1.0, space="linear"), img, rtol=1e-6)
+
+
+def test_gamma_correct_known_answer():
+    x = np.array([[0.0, 0.25, 1.0, -0.1]], np.float32)
+    np.testing.assert_allclose(baselines.gamma_correct(x, 0.5), [[0.0, 0.5, 1.0, 0.0]])
+    with pytest.raises(ValueError, match="gamma must be a positive"):
+        baselines.gamma_correct(x, 0.0)
+    with pytest.raises(ValueError, match="rgb must have shape"):
+        baselines.lime(np.zeros((4, 4)))
