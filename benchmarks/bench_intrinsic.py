@@ -1,0 +1,168 @@
+"""Intrinsic decomposition (§3.2, issue 4): accuracy on synthetic rooms, real frames, speed.
+
+Accuracy: synthetic rooms (``geo_relight.synthetic.make_room_scene``) at
+640x480 on the evaluation seeds (parameters were tuned on seed 0 only), with
+the noisy depth and its Open3D normals (refinement not applied). Reflectance
+is compared with the true albedo by scale-invariant MSE against two
+references: the input image used as albedo and the Retinex baseline. The
+shading estimate is ``S * H`` (both gray) against the true shading (si-MSE and
+Grosse et al. 2009 LMSE).
+
+Run: ``python -m benchmarks.bench_intrinsic [out_dir]``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from geo_relight.baselines import retinex
+from geo_relight.datasets import shared_frames
+from geo_relight.geometry import estimate_normals
+from geo_relight.intrinsic import IntrinsicConfig, decompose
+from geo_relight.metrics import lmse, si_mse
+from geo_relight.synthetic import make_room_scene
+
+from .common import EVAL_SEEDS, table
+
+TARGET_S = 10.0
+WIDTH, HEIGHT = 640, 480
+
+
+def _srgb(x):
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def _disp(x):
+    """Linear image -> 8-bit sRGB RGB, normalised to its 99th percentile."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 2:
+        x = np.repeat(x[..., None], 3, axis=2)
+    scale = float(np.percentile(x, 99)) or 1.0
+    return (255 * _srgb(x / scale)).astype(np.uint8)
+
+
+def _montage(path: Path, tiles, ncol: int) -> None:
+    import cv2
+
+    h, w = tiles[0].shape[:2]
+    while len(tiles) % ncol:
+        tiles.append(np.zeros((h, w, 3), np.uint8))
+    rows = [np.concatenate(tiles[i : i + ncol], axis=1) for i in range(0, len(tiles), ncol)]
+    img = np.concatenate(rows, axis=0)
+    small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(path), small[..., ::-1])
+
+
+def _timed(fn, *args, **kwargs):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def run(out_dir: Path) -> str:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    import open3d  # noqa: F401 - warm-up: the one-time import is not part of the timed decomposition
+
+    cfg = IntrinsicConfig()
+    load0 = os.getloadavg()[0]
+
+    # --- synthetic rooms -------------------------------------------------------------------
+    rows, srows, times, pics = [], [], [], []
+    for seed in EVAL_SEEDS:
+        sc = make_room_scene(seed, WIDTH, HEIGHT)
+        nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+        res, wall, cpu = _timed(decompose, sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
+        times.append((seed, wall, cpu, res.timings))
+        r_ret, s_ret = retinex(sc.rgb, None)
+        sh = res.shading * res.shadow
+        e_in, e_ours, e_ret = (si_mse(x, sc.albedo) for x in (sc.rgb, res.reflectance, r_ret))
+        rows.append([seed, e_in, e_ret, e_ours, e_ours / e_in, "yes" if e_ours <= 0.5 * e_in else "NO",
+                     "yes" if e_ours < e_ret else "NO", res.reconstruction_error])
+        const = np.ones_like(sc.shading)
+        srows.append([seed, si_mse(const, sc.shading), si_mse(s_ret, sc.shading), si_mse(sh, sc.shading),
+                      lmse(const, sc.shading), lmse(s_ret, sc.shading), lmse(sh, sc.shading)])
+        name = f"intrinsic_seed{seed}.png"
+        _montage(out_dir / name, [_disp(sc.rgb), _disp(sc.albedo), _disp(res.reflectance), _disp(r_ret),
+                                  _disp(sc.shading), _disp(sh), _disp(s_ret), _disp(res.confidence)], 4)
+        pics.append(name)
+
+    # --- real frames -----------------------------------------------------------------------
+    real_rows, real_pics = [], []
+    for frame in shared_frames():
+        if not frame.registered:
+            real_rows.append([frame.name, "-", "skipped: color and depth not registered", "-", "-"])
+            continue
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rgbd = frame.load()
+            nrm = estimate_normals(rgbd.depth, rgbd.mask, rgbd.intrinsics)
+            res, wall, cpu = _timed(decompose, rgbd.rgb, rgbd.depth, rgbd.mask, nrm, rgbd.intrinsics, cfg)
+        except Exception as exc:  # noqa: BLE001 - one bad frame must not hide the others
+            real_rows.append([frame.name, "-", f"FAILED: {type(exc).__name__}: {exc}", "-", "-"])
+            continue
+        h, w = rgbd.depth.shape
+        real_rows.append([frame.name, f"{w}x{h}", f"{res.reconstruction_error:.3f}", f"{res.lle_fraction:.2f}",
+                          f"{wall:.1f}"])
+        name = f"intrinsic_real_{frame.name}.png"
+        _montage(out_dir / name, [_disp(rgbd.rgb), _disp(res.reflectance), _disp(res.shading),
+                                  _disp(res.shadow), _disp(res.shading * res.shadow), _disp(res.confidence)], 3)
+        real_pics.append((frame.name, name))
+
+    walls = [t[1] for t in times]
+    steps = ", ".join(f"{k} {v:.1f}" for k, v in times[-1][3].items())
+    lines = [
+        "## Intrinsic decomposition (issue 4, §3.2)",
+        "",
+        f"Synthetic rooms {WIDTH}x{HEIGHT}, seeds {list(EVAL_SEEDS)} (defaults tuned on seed 0 at 320x240 only);"
+        " input: the dim noisy 8-bit rgb, the noisy Kinect-like depth and Open3D normals of that depth"
+        " (`geometry.estimate_normals`; the §3.1 refinement was not applied). Retinex: "
+        "`baselines.retinex` (sigma 15 px).",
+        "",
+        "Reflectance scale-invariant MSE against the true albedo (targets: ours <= 0.5 x input, ours < Retinex):",
+        "",
+        table(["seed", "input as albedo", "Retinex", "ours", "ours / input", "<= 0.5x", "< Retinex",
+               "rel. reconstruction err"], rows),
+        "",
+        "Shading: ours is S*H; constant shading is the trivial reference (LMSE: Grosse et al. 2009, 20-px windows,"
+        " shift 10):",
+        "",
+        table(["seed", "si-MSE const", "si-MSE Retinex", "si-MSE ours", "LMSE const", "LMSE Retinex", "LMSE ours"],
+              srows),
+        "",
+        f"Time at {WIDTH}x{HEIGHT} (wall, target < {TARGET_S:.0f} s on 2 cores): "
+        + ", ".join(f"seed {s}: {wl:.1f} s (CPU {c:.1f} s)" for s, wl, c, _ in times)
+        + f"; load average at start {load0:.1f} (other jobs share the 2 cores, so wall time is inflated)."
+        f" Steps of the last run (s): {steps}. Median wall {float(np.median(walls)):.1f} s;"
+        f" under {TARGET_S:.0f} s: {'yes' if float(np.median(walls)) < TARGET_S else 'NO'}"
+        f" (every run: {'yes' if max(walls) < TARGET_S else 'NO'}).",
+        "",
+        "Pictures (rows: input, true albedo, our R, Retinex R / true shading, our S*H, Retinex S, C_B):",
+        "",
+    ]
+    lines += [f"![seed {s}]({p})" for s, p in zip(EVAL_SEEDS, pics, strict=True)]
+    lines += [
+        "",
+        "Real frames (`datasets.shared_frames()`, registered ones; Open3D normals of the raw depth):",
+        "",
+        table(["frame", "size", "rel. reconstruction err", "LLE fraction", "wall s"], real_rows),
+        "",
+        "Pictures (rows: input, R, S / H, S*H, C_B):",
+        "",
+    ]
+    lines += [f"![{n}]({p})" for n, p in real_pics]
+    lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("benchmarks/out")
+    print(run(out))

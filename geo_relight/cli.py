@@ -1,0 +1,246 @@
+"""``geo-relight`` command line: argument parsing only; the work is in the library.
+
+Subcommands
+-----------
+``decompose RGB DEPTH --out DIR``   run the pipeline, write a scene bundle
+``envmap DIR --out FILE``           export the (edited) environment map
+``relight DIR ... --out OUT``       render the scene under edited lighting
+``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
+``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
+
+Library errors become one line on stderr and exit status 2; outputs are
+written to a temporary name first and renamed, so a failed run leaves no
+half-written file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _vec3(text: str) -> list[float]:
+    return _floats(text, 3, "a direction/color")
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` then rename onto ``path`` (same folder, same extension)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .io import DEPTH_FORMATS
+
+    p = argparse.ArgumentParser(
+        prog="geo-relight",
+        description="Relight a single indoor (low-light) RGB-D photo (Bao et al., Visual Informatics 2022).",
+    )
+    p.add_argument("--version", action="version", version=f"geo_relight {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("decompose", help="run the pipeline on a color + depth pair and write a scene bundle")
+    d.add_argument("rgb", help="color image (PNG/JPG/PPM, 8 or 16 bit, sRGB)")
+    d.add_argument("depth", help="depth map (16-bit PNG/PGM, NYU raw PGM, SUN bit-shifted PNG, .npy/.exr/.tiff metres)")
+    d.add_argument(
+        "--intrinsics",
+        help="Open3D intrinsics JSON, a preset (primesense, nyu, tum-fr1/2/3, icl-nuim, sun-xtion) "
+        "or fx,fy,cx,cy in pixels; default: primesense scaled to the image, with a warning",
+    )
+    d.add_argument("--depth-scale", type=float, help="depth units per metre for 16-bit depth (default 1000; TUM 5000)")
+    d.add_argument("--depth-format", default="auto", choices=DEPTH_FORMATS, help="depth encoding (default: auto)")
+    d.add_argument("--no-refine", action="store_true", help="skip shading-based depth refinement (paper Fig. 13 ablation)")
+    d.add_argument("--normal-radius", type=float, default=0.05, help="normal estimation search radius in metres")
+    d.add_argument("--normal-max-nn", type=int, default=30, help="normal estimation neighbour count")
+    d.add_argument("--out", required=True, help="bundle directory to write")
+    d.add_argument("--quiet", action="store_true", help="no progress messages")
+
+    e = sub.add_parser("envmap", help="export the environment map of a bundle")
+    e.add_argument("bundle", help="scene bundle directory")
+    e.add_argument("--out", required=True, help="output .png (tone-mapped) or .exr (linear)")
+    e.add_argument("--layout", default="cross", choices=("cross", "faces", "equirect"))
+    e.add_argument("--size", type=int, default=64, help="cube face size in pixels (equirect: height)")
+    e.add_argument("--edits", help="edits JSON applied before export")
+
+    r = sub.add_parser("relight", help="render a bundle under edited lighting")
+    r.add_argument("bundle", help="scene bundle directory")
+    src = r.add_mutually_exclusive_group(required=True)
+    src.add_argument("--edits", help="edits JSON file (a list of operations)")
+    src.add_argument("--add-light", type=_vec3, metavar="X,Y,Z", help="add a light toward this camera-frame direction")
+    src.add_argument("--remove-light", type=_vec3, metavar="X,Y,Z", help="remove the lighting around this direction")
+    src.add_argument("--env", metavar="EDITED", help="an edited envmap export (PNG cross/faces or EXR)")
+    src.add_argument("--gamma", type=float, help="shading gamma S_ref (S/S_ref)^g")
+    src.add_argument("--exposure", type=float, help="environment gain")
+    r.add_argument("--radius", type=float, help="cap radius in degrees (add-light default 30; required for remove-light)")
+    r.add_argument("--intensity", type=float, default=4.0, help="added radiance in units of the mean radiance (default 4)")
+    r.add_argument("--color", type=_vec3, default=None, metavar="R,G,B", help="light color (default 1,1,1)")
+    r.add_argument("--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)")
+    r.add_argument("--out", required=True, help="output .png (8-bit sRGB) or .npy/.exr (linear float32)")
+
+    n = sub.add_parser("enhance", help="LIME / gamma low-light enhancement baselines")
+    n.add_argument("rgb", help="color image")
+    n.add_argument("--method", choices=("lime", "gamma"), required=True)
+    n.add_argument("--gamma", type=float, default=0.7, help="gamma (LIME: I * T^(gamma-1); plain: I^gamma)")
+    n.add_argument("--out", required=True, help="output .png/.npy/.exr")
+
+    m = sub.add_parser("demo", help="run everything on the embedded synthetic scene")
+    m.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    m.add_argument("--size", default="640x480", help="WxH of the synthetic scene")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--quiet", action="store_true")
+    return p
+
+
+def edits_from_args(args) -> list[dict]:
+    """The edit operations a ``relight`` command line stands for (the same JSON as ``--edits``)."""
+    if args.add_light is not None:
+        op = {"type": "add_light", "direction": args.add_light, "radius_deg": args.radius or 30.0,
+              "intensity": args.intensity}
+        if args.color is not None:
+            op["color"] = args.color
+        return [op]
+    if args.remove_light is not None:
+        if args.radius is None:
+            raise ValueError("--remove-light needs --radius (degrees)")
+        return [{"type": "remove_light", "direction": args.remove_light, "radius_deg": args.radius}]
+    if args.env is not None:
+        return [{"type": "envmap", "path": str(Path(args.env).resolve())}]
+    if args.gamma is not None:
+        return [{"type": "gamma", "gamma": args.gamma}]
+    if args.exposure is not None:
+        return [{"type": "exposure", "gain": args.exposure}]
+    raise ValueError("no edit given")
+
+
+def _progress(quiet: bool):
+    if quiet:
+        return None
+    t0 = time.perf_counter()
+    return lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
+def _cmd_decompose(args) -> None:
+    from .geometry import NormalConfig
+    from .scene import PipelineConfig, Scene
+
+    config = PipelineConfig(normals=NormalConfig(args.normal_radius, args.normal_max_nn))
+    if args.no_refine:
+        config = PipelineConfig(normals=config.normals, refine=None)
+    scene = Scene.from_files(
+        args.rgb,
+        args.depth,
+        intrinsics=args.intrinsics,
+        depth_scale=args.depth_scale,
+        depth_format=args.depth_format,
+        config=config,
+        progress=_progress(args.quiet),
+    )
+    out = scene.save(args.out)
+    if not args.quiet:
+        print(f"wrote {out}", file=sys.stderr)
+
+
+def _cmd_envmap(args) -> None:
+    from .scene import Scene
+
+    scene = Scene.load(args.bundle)
+    edits = args.edits or ()
+    base = Path(args.edits).resolve().parent if args.edits else None
+    from .envmap import export_envmap
+
+    env = scene.environment(edits, base_dir=base)
+    exposure = scene.meta.get("envmap_exposure")
+    out = Path(args.out)
+    if args.layout == "faces":
+        export_envmap(env, out, layout="faces", size=args.size, exposure=exposure)
+    else:
+        _atomic_write(out, lambda t: export_envmap(env, t, layout=args.layout, size=args.size, exposure=exposure))
+
+
+def _cmd_relight(args) -> None:
+    from .io import write_image
+    from .scene import Scene
+
+    scene = Scene.load(args.bundle)
+    if args.edits:
+        edits, base = args.edits, Path(args.edits).resolve().parent
+    else:
+        edits, base = edits_from_args(args), Path.cwd()
+    img = scene.relight(edits, model=args.model, base_dir=base)
+    _atomic_write(Path(args.out), lambda t: write_image(t, img))
+
+
+def _cmd_enhance(args) -> None:
+    from .baselines import gamma_correct, lime
+    from .io import read_color, write_image
+
+    rgb = read_color(args.rgb)
+    out = lime(rgb, gamma=args.gamma) if args.method == "lime" else gamma_correct(rgb, args.gamma)
+    _atomic_write(Path(args.out), lambda t: write_image(t, out))
+
+
+def _cmd_demo(args) -> None:
+    from .demo import run_demo
+
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+    except ValueError as exc:
+        raise ValueError(f"--size must be WxH, e.g. 640x480, got {args.size!r}") from exc
+    out = run_demo(args.out, width=w, height=h, seed=args.seed, progress=_progress(args.quiet))
+    print(f"demo written to {out} (contact sheet: {out / 'contact_sheet.png'})", file=sys.stderr)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"geo-relight: warning: {message}", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``geo-relight`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    warnings.showwarning = _show_warning
+    commands = {
+        "decompose": _cmd_decompose,
+        "envmap": _cmd_envmap,
+        "relight": _cmd_relight,
+        "enhance": _cmd_enhance,
+        "demo": _cmd_demo,
+    }
+    try:
+        commands[args.command](args)
+    except (ValueError, OSError, json.JSONDecodeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"geo-relight {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,866 @@
+"""§3.2 intrinsic decomposition with depth: reflectance, shading and shadow.
+
+An RGB image is split into a reflectance ``R`` (RGB), a gray shading ``S``
+(white light) and a gray shadow ``H`` with ``I_c ~ R_c * S * H`` (Bao et al.
+2022, eq. 11), by one sparse linear least-squares solve in the log domain.
+
+Model
+-----
+With ``i_c = log(I_c + eps)``, ``r_c = log R_c``, ``s = log S``, ``h = log H``
+the energy of Bao et al. (2022) eqs. 11-22 is
+
+.. math::
+
+    E = \\sum_p \\omega_{iw}(p) \\sum_c \\omega_c (i_c - r_c - s - h)^2
+      + \\lambda_s \\Big[ \\sum_{p\\sim q} (\\beta_R + C_B)\\,\\omega^R_{pq} \\sum_c \\omega_c (r_{c,p} - r_{c,q})^2
+      + \\gamma_s \\sum_p (1 - C_B(p)) \\big(s_p - \\sum_q \\omega^N_{pq} s_q\\big)^2
+      + \\gamma_h \\sum_{p\\sim q} (1 - C_B) (h_p - h_q)^2 \\Big]
+      + \\lambda_c \\Big[ \\sum_p \\sum_c \\omega_c (\\kappa_{c,p} - \\chi_{c,p})^2
+      + \\alpha \\sum_{p \\in N_b} h_p^2 \\Big]
+
+(data eq. 12; reflectance sparsity eq. 14; shading LLE eqs. 17-18; shadow
+smoothness eq. 19; hue eq. 21; shadow constancy eq. 22), where the log
+chromaticities are ``kappa_c = i_c - sum_c w_c i_c`` and ``chi_c = r_c -
+rho`` with the gray log reflectance ``rho = sum_c w_c r_c``.
+
+Because ``sum_c w_c = 1``, writing ``r_c = rho + chi_c`` makes every cross
+term vanish and the 5N-unknown problem splits *exactly* into
+
+* a gray problem in ``(rho, s, h)`` (3N unknowns, one coupled SPD system), and
+* a chroma problem: for each channel ``(w_iw + lambda_c) (kappa_c - chi_c)^2 +
+  lambda_s (beta_R + C_B) w^R (chi_p - chi_q)^2``, three right-hand sides of
+  one screened-Laplacian matrix.
+
+Both are assembled vectorised with :mod:`scipy.sparse` (float64) and solved
+by preconditioned conjugate gradients (two-grid preconditioner for the gray
+system, Jacobi for the chroma one; see :func:`decompose`).
+
+References
+----------
+Bao, Z., Fu, G., Duan, L., et al., 2022. Interactive lighting editing system
+for single indoor low-light scene images with corresponding depth maps.
+Visual Informatics.
+Jeon, J., Cho, S., Tong, X., Lee, S., 2014. Intrinsic image decomposition
+using structure-texture separation and surface normals. ECCV.
+Chen, Q., Koltun, V., 2013. A simple model for intrinsic image decomposition
+with depth cues. ICCV.
+Roweis, S. T., Saul, L. K., 2000. Nonlinear dimensionality reduction by
+locally linear embedding. Science 290.
+Xu, L., Yan, Q., Xia, Y., Jia, J., 2012. Structure extraction from texture via
+relative total variation. ACM TOG (SIGGRAPH Asia).
+Grosse, R., Johnson, M. K., Adelson, E. H., Freeman, W. T., 2009. Ground truth
+dataset and baseline evaluations for intrinsic image algorithms. ICCV.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage
+from scipy.sparse.linalg import cg
+
+__all__ = [
+    "LUMA_WEIGHTS",
+    "IntrinsicConfig",
+    "IntrinsicResult",
+    "decompose",
+    "lle_weights",
+    "boundary_confidence",
+    "reconstruction_error",
+]
+
+log = logging.getLogger(__name__)
+
+#: Channel weights ``omega_R, omega_G, omega_B`` of eq. 12 (Rec. 601 luma).
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class IntrinsicConfig:
+    """Parameters of the §3.2 energy (Bao et al. 2022, eqs. 11-22).
+
+    The paper gives no values for §3.2; defaults were chosen on synthetic
+    scene seed 0 (320x240; ``lle_k``, ``tol`` at 640x480) by a small manual
+    search; the benchmark evaluates seeds 1-3 at 640x480.
+
+    Attributes
+    ----------
+    lambda_s : float
+        ``lambda_s`` of eq. 11, weight of the smoothness term E_smooth (eq. 13)
+        relative to the data term (eq. 12).
+    lambda_c : float
+        ``lambda_c`` of eq. 11, weight of the constant term E_const (eq. 20):
+        the hue term (eq. 21) and, times ``alpha``, the shadow term (eq. 22).
+    gamma_s : float
+        ``gamma_s`` of eq. 13, weight of the LLE shading smoothness E_ss (eq. 17).
+    gamma_h : float
+        ``gamma_h`` of eq. 13, weight of the shadow smoothness E_hs (eq. 19).
+    alpha : float
+        ``alpha`` of eq. 20, weight of the shadow constancy E_sc (eq. 22).
+    lle_k : int
+        Size of the LLE neighbourhood ``N_l(p)`` of eq. 18 (Roweis & Saul 2000).
+        6 vs 10: same metrics on the tuning scene (640x480), 2.5x fewer nonzeros.
+    gamma_nl : float
+        Weight (like ``gamma_s``) of a second, non-local LLE shading term whose
+        neighbours are searched with ``nonlocal_normal_scale`` (Jeon et al.
+        2014, non-local shading constraint: pixels with similar normals far
+        apart share shading). 0 (default) disables it: on the tuning scene
+        (seed 0, 320x240, an earlier parameter set) ``gamma_nl = 10`` lowered
+        reflectance si-MSE from 0.0158 to 0.0130 but tripled the solve time.
+    nonlocal_normal_scale : float
+        ``s`` in metres of the non-local search feature ``[p, s n]``.
+    lle_reg : float
+        Tikhonov regulariser of the local LLE Gram matrix, relative to its trace
+        (Roweis & Saul 2000; the ``reg`` of scikit-learn), plus the same value
+        absolutely so flat patches (Gram = 0) get uniform weights.
+    normal_scale : float
+        ``s`` in metres of the 6-D KD-tree feature ``[p, s n]`` used to find the
+        LLE neighbours (Chen & Koltun 2013 search position and normal jointly):
+        a normal difference of 0.1 weighs like ``0.1 s`` metres.
+    beta_r : float
+        ``beta_R``: floor added to ``C_B`` in eq. 14. The literal ``|C_B|``
+        (``beta_r = 0``) switches reflectance smoothness off wherever
+        ``C_B = 0``, i.e. on every flat surface; see Notes of :func:`decompose`.
+    rs_offsets : tuple of int
+        Pixel distances of the pairs ``p ~ q`` of eq. 14 (along rows and
+        columns). Distance 1 is the 4-neighbourhood; the longer pairs are the
+        cheap stand-in for the non-local reflectance pairs of Chen & Koltun
+        (2013): same-chromaticity, same-intensity pixels a few stripes apart
+        share reflectance, so a shading gradient across a texture is not
+        absorbed stripe by stripe. Default ``(1,)``: ``(1, 3, 9, 27)`` gave
+        no gain on the tuning scene (si-MSE 0.0157 vs 0.0158) and a 5x slower
+        solve (coarse-grid fill).
+    cb_waive : float
+        In [0, 1]: how much ``C_B`` waives the intensity factor of
+        ``omega^R`` (``w C_B + (1 - w C_B) exp(...)``), so that an intensity
+        step on a geometric edge is explained by shading. Tuning scene (seed 0,
+        320x240): 1 gives reflectance si-MSE 0.0147 / shading si-MSE 0.0389 /
+        LMSE 0.0126, 0 gives 0.0136 / 0.0365 / 0.0147; 0 is the default (the
+        reflectance target).
+    sigma_chroma : float
+        ``sigma_c`` of the reflectance weight ``omega^R`` (Jeon et al. 2014,
+        local reflectance constraint): Gaussian in the rg-chromaticity distance.
+    sigma_intensity : float
+        ``sigma_i`` of ``omega^R``: Gaussian in the log-luma difference.
+    guide_sigma : float
+        Standard deviation in pixels of the Gaussian that denoises the guidance
+        image (``structure`` if given, else ``rgb``) before its chromaticity
+        enters ``omega^R`` (chromaticity of dim pixels is noisy).
+    intensity_sigma : float
+        Same for the log luma entering ``omega^R`` and ``V^B`` (smaller: the
+        intensity term must see sharp albedo edges).
+    cb_sigma : float
+        Standard deviation in pixels of the window ``g`` of the windowed
+        intrinsic and total variations of eq. 16 (eqs. 2-3, Xu et al. 2012).
+    cb_eps_image, cb_eps_normal : float
+        ``epsilon`` of eq. 16 for the image (log-luma per pixel) and for the
+        geometry (normal change per pixel).
+    tau_b : float
+        ``C_B`` threshold defining the reliable region ``N_b`` of eq. 22
+        (dilated by one pixel: "and its adjacent pixels").
+    eps : float
+        Offset of the logarithm, relative to the 99th percentile of the luma.
+    iw_floor : float
+        Smallest image-intensity weight ``omega_iw`` (eq. 12).
+    albedo_white : float
+        Output scale: the 99th percentile of ``pi * max_c R_c`` over valid
+        pixels is set to this (``R`` absorbs ``1/pi``: ``S`` is irradiance).
+    tol : float
+        Relative residual tolerance of the conjugate-gradient solves (the gray
+        system iterates in float32, so keep it >= 1e-5; its right-hand side
+        has the mean log luma removed). Tuning scene at 640x480: 1e-4 took 55
+        iterations, 12.2 s, reflectance si-MSE 0.0120; 3e-4 31 iterations,
+        9.0 s, 0.0123.
+    maxiter : int
+        Iteration cap of each conjugate-gradient solve.
+    """
+
+    lambda_s: float = 0.3
+    lambda_c: float = 1.0
+    gamma_s: float = 30.0
+    gamma_h: float = 10.0
+    alpha: float = 10.0
+    lle_k: int = 6
+    gamma_nl: float = 0.0
+    nonlocal_normal_scale: float = 5.0
+    lle_reg: float = 0.1
+    normal_scale: float = 0.05
+    beta_r: float = 0.3
+    rs_offsets: tuple = (1,)
+    cb_waive: float = 0.0
+    sigma_chroma: float = 0.02
+    sigma_intensity: float = 0.1
+    guide_sigma: float = 1.5
+    intensity_sigma: float = 0.3
+    cb_sigma: float = 2.5
+    cb_eps_image: float = 0.05
+    cb_eps_normal: float = 1.0
+    tau_b: float = 0.5
+    eps: float = 1e-3
+    iw_floor: float = 0.05
+    albedo_white: float = 0.9
+    tol: float = 3e-4
+    maxiter: int = 400
+
+    def __post_init__(self):
+        for name in (
+            "lambda_s",
+            "lambda_c",
+            "gamma_s",
+            "gamma_h",
+            "alpha",
+            "sigma_chroma",
+            "sigma_intensity",
+            "guide_sigma",
+            "intensity_sigma",
+            "cb_sigma",
+            "cb_eps_image",
+            "cb_eps_normal",
+            "eps",
+            "albedo_white",
+            "tol",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be a finite number > 0, got {v!r}")
+        if not 0 <= self.cb_waive <= 1:
+            raise ValueError(f"IntrinsicConfig.cb_waive must be in [0, 1], got {self.cb_waive!r}")
+        for name in ("lle_reg", "beta_r", "iw_floor"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be >= 0, got {v!r}")
+        if not self.normal_scale >= 0:
+            raise ValueError(f"IntrinsicConfig.normal_scale must be >= 0 metres, got {self.normal_scale!r}")
+        offs = tuple(self.rs_offsets)
+        if not offs or any(int(d) != d or d < 1 for d in offs):
+            raise ValueError(f"IntrinsicConfig.rs_offsets must be pixel distances >= 1, got {self.rs_offsets!r}")
+        if int(self.lle_k) < 2:
+            raise ValueError(f"IntrinsicConfig.lle_k must be >= 2 neighbours, got {self.lle_k!r}")
+        if not 0 <= self.tau_b <= 1:
+            raise ValueError(f"IntrinsicConfig.tau_b must be in [0, 1], got {self.tau_b!r}")
+        if int(self.maxiter) < 1:
+            raise ValueError(f"IntrinsicConfig.maxiter must be >= 1, got {self.maxiter!r}")
+
+
+class IntrinsicResult(NamedTuple):
+    """Output of :func:`decompose`.
+
+    Attributes
+    ----------
+    reflectance : (H, W, 3) float32
+        Linear RGB reflectance ``R`` (absorbs ``1/pi``).
+    shading : (H, W) float32
+        Gray shading ``S`` (irradiance, white light).
+    shadow : (H, W) float32
+        Gray shadow ``H`` (1 = unshadowed, on ``N_b`` by eq. 22).
+    confidence : (H, W) float32
+        Boundary confidence ``C_B`` of eqs. 15-16, in [0, 1].
+    reconstruction_error : float
+        ``||R S H - I|| / ||I||`` (relative RMSE) over valid pixels.
+    lle_fraction : float
+        Fraction of pixels whose shading row is an LLE row (valid depth and
+        normal); the others use image-space 4-neighbour smoothness.
+    timings : dict
+        Seconds spent per step (``weights``, ``lle``, ``assemble``, ``solve``).
+    """
+
+    reflectance: np.ndarray
+    shading: np.ndarray
+    shadow: np.ndarray
+    confidence: np.ndarray
+    reconstruction_error: float
+    lle_fraction: float = 1.0
+    timings: dict | None = None
+
+
+# ----------------------------------------------------------------------------
+# locally linear embedding weights (eq. 18)
+# ----------------------------------------------------------------------------
+
+
+def lle_weights(
+    points: np.ndarray, normals: np.ndarray, *, k: int = 10, reg: float = 1e-3, normal_scale: float = 0.05
+) -> sp.csr_matrix:
+    """Locally linear embedding weights ``omega^N`` of eq. 18 on an Open3D KD-tree.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Camera-frame positions in metres.
+    normals : (n, 3) float
+        Unit normals.
+    k : int
+        Number of neighbours ``|N_l(p)|`` (the point itself excluded).
+    reg : float
+        Regulariser of the local Gram matrix: ``G + (reg trace(G) + reg) I``.
+    normal_scale : float
+        Metres per unit of normal in the 6-D search feature ``[p, s n]``.
+
+    Returns
+    -------
+    weights : (n, n) scipy.sparse.csr_matrix float64
+        Row ``p`` holds ``omega^N_pq`` for the ``k`` neighbours ``q``; every
+        row sums to 1.
+
+    Notes
+    -----
+    Neighbours are the ``k`` nearest points in ``[p, s n]`` found with
+    ``open3d.core.nns.NearestNeighborSearch`` (Chen & Koltun 2013 use position
+    and normal jointly for their direct-irradiance LLE term). The weights solve
+    eq. 18, the constrained LLE problem of Roweis & Saul (2000):
+
+    .. math::
+
+        \\min_w \\|n_p - \\sum_q w_q n_q\\|^2 \\quad \\text{s.t.} \\sum_q w_q = 1,
+
+    i.e. ``(G + r I) w = 1``, ``w /= sum(w)`` with the local Gram matrix
+    ``G_jk = (n_p - n_j) . (n_p - n_k)``. Shading of a Lambertian surface under
+    distant light is locally linear in the normal, so eq. 17 reconstructs
+    ``S_p`` from its neighbours with the same weights (Jeon et al. 2014).
+    """
+    import open3d as o3d
+
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got shape {p.shape}")
+    if n.shape != p.shape:
+        raise ValueError(f"normals must have the shape of points {p.shape}, got {n.shape}")
+    k = int(k)
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if p.shape[0] <= k:
+        raise ValueError(f"need more than k={k} points for LLE, got {p.shape[0]}")
+    if not (np.isfinite(reg) and reg >= 0):
+        raise ValueError(f"reg must be >= 0, got {reg}")
+    if not np.all(np.isfinite(p)) or not np.all(np.isfinite(n)):
+        raise ValueError("points and normals must be finite")
+    m = p.shape[0]
+    feat = np.concatenate([p, float(normal_scale) * n], axis=1).astype(np.float32)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(feat))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(feat), k + 1)
+    idx = idx.numpy().astype(np.int64)
+    # Drop the query itself (not necessarily column 0 when points coincide).
+    own = idx == np.arange(m)[:, None]
+    has_own = own.any(axis=1)
+    own[~has_own, -1] = True  # query not returned: drop the farthest instead
+    nbr = idx[~own].reshape(m, k)
+
+    z = n[nbr] - n[:, None, :]  # (m, k, 3)
+    gram = np.matmul(z, z.transpose(0, 2, 1))
+    tr = np.trace(gram, axis1=1, axis2=2)
+    gram[:, np.arange(k), np.arange(k)] += (reg * tr + reg + 1e-12)[:, None]
+    w = np.linalg.solve(gram, np.ones((m, k, 1)))[..., 0]
+    w /= w.sum(axis=1, keepdims=True)
+    rows = np.repeat(np.arange(m), k)
+    return sp.csr_matrix((w.ravel(), (rows, nbr.ravel())), shape=(m, m))
+
+
+# ----------------------------------------------------------------------------
+# boundary confidence C_B (eqs. 15-16)
+# ----------------------------------------------------------------------------
+
+
+def _relative_variation(channels: np.ndarray, sigma: float, eps: float) -> np.ndarray:
+    """``V = sqrt((L_x^2 + L_y^2) / (D_x^2 + D_y^2 + eps^2))`` of eq. 16 over stacked channels.
+
+    ``L_d = |g * d_d f|`` (windowed intrinsic variation, eq. 3) and ``D_d = g *
+    |d_d f|`` (windowed total variation, eq. 2) with a Gaussian window ``g``
+    (Xu et al. 2012), summed in quadrature over channels.
+    """
+    num = np.zeros(channels.shape[1:], dtype=np.float64)
+    den = np.zeros_like(num)
+    for f in channels:
+        for axis in (0, 1):
+            d = np.diff(f, axis=axis, append=np.take(f, [-1], axis=axis))
+            num += ndimage.gaussian_filter(d, sigma, mode="nearest") ** 2
+            den += ndimage.gaussian_filter(np.abs(d), sigma, mode="nearest") ** 2
+    return np.sqrt(num / (den + eps * eps))
+
+
+def boundary_confidence(
+    log_luma: np.ndarray,
+    normals: np.ndarray,
+    valid: np.ndarray,
+    *,
+    sigma: float = 2.5,
+    eps_image: float = 0.05,
+    eps_normal: float = 1.0,
+) -> np.ndarray:
+    """Boundary confidence ``C_B = sqrt(V^B V^D)`` of eqs. 15-16.
+
+    Parameters
+    ----------
+    log_luma : (H, W) float
+        Log luma of the (structure) image, the ``B`` channel of eq. 16.
+    normals : (H, W, 3) float
+        Normals of the refined depth, the ``D`` channels of eq. 16.
+    valid : (H, W) bool
+        Pixels with geometry; elsewhere ``V^D = 0``.
+    sigma : float
+        Window standard deviation in pixels.
+    eps_image, eps_normal : float
+        ``epsilon`` of eq. 16 for each variation.
+
+    Returns
+    -------
+    confidence : (H, W) float64 in [0, 1]
+
+    Notes
+    -----
+    ``|g * df| <= g * |df|``, so each ``V`` lies in [0, 1]: close to 1 on a
+    structural edge (consistent gradient direction in the window), small on
+    texture and noise, ~0 on flat areas (Xu et al. 2012). Eq. 16 names the
+    refined depth ``D``; its variation is taken on the normal field of the
+    refined depth (its first derivative) because a slanted plane has a constant
+    nonzero depth gradient and would score ``V = 1`` everywhere; creases and
+    occlusion edges are where normals change. ``C_B`` is high where the image
+    edge coincides with a geometric edge, so the image edge is explained by
+    shading: eq. 14 then keeps ``R`` smooth while eqs. 17 and 19 let ``S`` and
+    ``H`` change.
+    """
+    vb = _relative_variation(np.asarray(log_luma, dtype=np.float64)[None], sigma, eps_image)
+    nrm = np.where(np.asarray(valid)[..., None], np.asarray(normals, dtype=np.float64), 0.0)
+    vd = _relative_variation(np.moveaxis(nrm, -1, 0), sigma, eps_normal)
+    vd[~np.asarray(valid, dtype=bool)] = 0.0
+    return np.clip(np.sqrt(vb * vd), 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------
+# sparse operators
+# ----------------------------------------------------------------------------
+
+
+def _grid_edges(h: int, w: int, d: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel pairs ``(p, q)`` ``d`` pixels apart along rows and columns (flat row-major indices)."""
+    idx = np.arange(h * w).reshape(h, w)
+    if d >= w and d >= h:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    a = np.concatenate([idx[:, :-d].ravel(), idx[:-d, :].ravel()])
+    b = np.concatenate([idx[:, d:].ravel(), idx[d:, :].ravel()])
+    return a, b
+
+
+def _laplacian(a: np.ndarray, b: np.ndarray, wgt: np.ndarray, n: int) -> sp.csr_matrix:
+    """Weighted graph Laplacian ``D^T diag(w) D`` of the pairs ``(a, b)``."""
+    deg = np.bincount(a, wgt, n) + np.bincount(b, wgt, n)
+    off = sp.coo_matrix((-wgt, (a, b)), shape=(n, n))
+    return (off + off.T + sp.diags(deg)).tocsr()
+
+
+def _grid_average(h: int, w: int) -> sp.csr_matrix:
+    """Rows averaging the 4-neighbours of each pixel (rows sum to 1)."""
+    a, b = _grid_edges(h, w)
+    n = h * w
+    adj = sp.coo_matrix((np.ones(a.size), (a, b)), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return sp.diags(1.0 / deg) @ adj
+
+
+def _backproject(depth, intrinsics, valid):
+    try:
+        from .geometry import backproject
+    except ImportError:  # pragma: no cover - geometry.py is the lead's module
+        backproject = None
+    if backproject is not None:
+        return np.asarray(backproject(depth, intrinsics, valid), dtype=np.float64)
+    h, w = depth.shape
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    z = np.where(valid, depth, 0.0)
+    return np.stack([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z], -1)
+
+
+def _cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
+    count = [0]
+
+    def _count(_xk):
+        count[0] += 1
+
+    x, info = cg(a, b, x0=x0, rtol=tol, maxiter=maxiter, M=m, callback=_count)
+    log.info("%s: %d CG iterations", what, count[0])
+    if info != 0:
+        log.warning("%s: conjugate gradients stopped after %d iterations above rtol=%g", what, info, tol)
+    return x
+
+
+_COARSE_PIXELS = 20000.0
+
+
+def _two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, shape, tol, maxiter) -> np.ndarray:
+    """PCG on the interleaved gray system, two-grid preconditioned.
+
+    Preconditioner: symmetric two-grid cycle (damped 3x3 block-Jacobi pre- and
+    post-smoothing around an exact coarse correction). The coarse space holds
+    fields constant on ``f x f`` pixel blocks (piecewise-constant aggregation,
+    one aggregate per block and unknown); its Galerkin operator ``P^T A P`` is
+    factorised once with SuperLU. ``f`` keeps the coarse grid under ~20k pixels.
+    """
+    import scipy.sparse.linalg as sla
+
+    h, w = shape
+    n = h * w
+    f = max(2, int(np.ceil(np.sqrt(n / _COARSE_PIXELS))))
+    hc, wcn = -(-h // f), -(-w // f)
+    agg_idx = ((np.arange(h)[:, None] // f) * wcn + (np.arange(w)[None, :] // f)).ravel()
+    col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
+    p = sp.csr_matrix((np.ones(3 * n), (np.arange(3 * n), col)), shape=(3 * n, 3 * hc * wcn))
+    pt = p.T.tocsr()
+    ac = (pt @ big @ p).tocsc()  # assembled in float64
+    lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
+    # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5); the
+    # assembly and the coarse factorisation stay in float64.
+    big = big.astype(np.float32)
+    p = p.astype(np.float32)
+    pt = pt.astype(np.float32)
+    rhs = rhs.astype(np.float32)
+
+    def smooth(r):
+        return np.einsum("nij,nj->ni", binv, r.reshape(n, 3)).ravel()
+
+    def cycle(r):
+        x = smooth(r)
+        x += p @ lu.solve((pt @ (r - big @ x)).astype(np.float64)).astype(np.float32)
+        x += smooth(r - big @ x)
+        return x
+
+    m = sla.LinearOperator(big.shape, matvec=cycle, dtype=np.float32)
+    x0 = p @ lu.solve((pt @ rhs).astype(np.float64)).astype(np.float32)
+    return _cg(big, rhs, x0, m, tol, maxiter, "gray system").astype(np.float64)
+
+
+# ----------------------------------------------------------------------------
+# the decomposition
+# ----------------------------------------------------------------------------
+
+
+def _check_inputs(rgb, depth, mask, normals, intrinsics, structure):
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) linear RGB, got shape {rgb.shape}")
+    h, w = rgb.shape[:2]
+    if h < 3 or w < 3:
+        raise ValueError(f"rgb must be at least 3x3 pixels, got {w}x{h}")
+    depth = np.asarray(depth)
+    if depth.shape != (h, w):
+        raise ValueError(f"depth must be (H, W) = {(h, w)} like rgb, got {depth.shape}")
+    mask = np.asarray(mask)
+    if mask.shape != (h, w):
+        raise ValueError(f"mask must be (H, W) = {(h, w)} like rgb, got {mask.shape}")
+    if mask.dtype != bool:
+        raise TypeError(f"mask must be a bool array, got dtype {mask.dtype}")
+    normals = np.asarray(normals)
+    if normals.shape != (h, w, 3):
+        raise ValueError(f"normals must be (H, W, 3) = {(h, w, 3)}, got {normals.shape}")
+    for name in ("fx", "fy", "cx", "cy", "width", "height"):
+        if not hasattr(intrinsics, name):
+            raise TypeError(f"intrinsics must be a geo_relight.camera.Intrinsics, got {type(intrinsics).__name__}")
+    if (int(intrinsics.width), int(intrinsics.height)) != (w, h):
+        raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height} but rgb is {w}x{h}")
+    rgb = rgb.astype(np.float64)
+    if not np.all(np.isfinite(rgb)):
+        raise ValueError("rgb must be finite (no NaN/inf)")
+    if rgb.min() < 0:
+        raise ValueError(f"rgb must be linear and >= 0, got minimum {rgb.min():.3g}")
+    if structure is not None:
+        structure = np.asarray(structure, dtype=np.float64)
+        if structure.shape not in ((h, w), (h, w, 3)):
+            raise ValueError(f"structure must be (H, W) or (H, W, 3) = {(h, w)}, got {structure.shape}")
+        if not np.all(np.isfinite(structure)):
+            raise ValueError("structure must be finite")
+    return rgb, np.asarray(depth, dtype=np.float64), mask, normals.astype(np.float64), structure
+
+
+def decompose(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    normals: np.ndarray,
+    intrinsics,
+    config: IntrinsicConfig = IntrinsicConfig(),
+    *,
+    structure: np.ndarray | None = None,
+) -> IntrinsicResult:
+    """Split an RGB-D image into reflectance, shading and shadow (Bao et al. 2022, §3.2).
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float32
+        Linear RGB, may be dim and noisy (an 8-bit capture decoded).
+    depth : (H, W) float32
+        Refined depth in metres, 0 where missing.
+    mask : (H, W) bool
+        True where depth is valid.
+    normals : (H, W, 3) float32
+        Unit camera-frame normals of the refined depth (raw ones when no
+        refinement ran), zero where invalid.
+    intrinsics : geo_relight.camera.Intrinsics
+    config : IntrinsicConfig
+    structure : (H, W) or (H, W, 3) float, optional
+        RTV structure image from §3.1 (linear, any scale, e.g. the luma
+        divided by its 99th percentile). When given, the intensity part of
+        ``omega^R`` and ``V^B`` are computed on it instead of on a
+        Gaussian-smoothed copy of ``rgb`` (Jeon et al. 2014 compute their
+        local reflectance weights on the structure layer); a colour (H, W, 3)
+        structure also supplies the chromaticity, a gray one leaves it to
+        the smoothed ``rgb``.
+
+    Returns
+    -------
+    IntrinsicResult
+        ``reflectance`` (H, W, 3), ``shading`` and ``shadow`` (H, W) float32
+        with ``rgb ~ reflectance * shading * shadow``, the confidence ``C_B``
+        and the relative reconstruction error over ``mask``.
+
+    Raises
+    ------
+    ValueError, TypeError
+        On shape, dtype or value errors of the inputs (message names the
+        parameter, expected vs got).
+
+    Notes
+    -----
+    Choices where the paper is implicit, with their sources:
+
+    * Log domain with ``i_c = log(I_c + eps)``, ``eps`` relative to the
+      99th-percentile luma (keeps the decomposition scale-equivariant).
+    * ``omega_iw`` (eq. 12): the luma ``Y / Y_99`` clipped to
+      ``[iw_floor, 1]``; Chen & Koltun (2013) weight their data term by the
+      luminance because dark pixels are dominated by noise.
+    * ``omega^R_pq`` (eq. 14) on 4-neighbours (``rs_offsets``):
+      ``exp(-|c_p - c_q|^2 / 2 sigma_c^2) [C + (1 - C) exp(-(y_p - y_q)^2 /
+      2 sigma_i^2)]`` with rg-chromaticity ``c`` and log-luma ``y`` of the
+      guidance image (structure layer if given, else the denoised input);
+      chromaticity-and-intensity similarity
+      after Jeon et al. (2014, local reflectance constraint) and Chen & Koltun
+      (2013). ``C`` is the pair's ``C_B`` times ``cb_waive`` (0 by default):
+      the intensity factor can be waived on geometric edges so that a
+      crease's intensity step goes to shading (better LMSE, worse global
+      si-MSE on the tuning scene; see ``cb_waive``). The channel norm of
+      ``||R_p - R_q||`` is weighted by ``omega_c``, which makes the problem
+      separate exactly (module docstring); the exponent of eq. 14 is 2
+      (least squares).
+    * ``C_B`` (eqs. 15-16): :func:`boundary_confidence`. Eq. 14 multiplies by
+      ``|C_B|``, which is ~0 on every flat surface and leaves ``R`` held only
+      by the data term there; ``beta_R + C_B`` is used. Measured on the tuning
+      scene (seed 0, 320x240): literal ``beta_R = 0`` gives reflectance
+      si-MSE 0.0143 / shading si-MSE 0.0368 / LMSE 0.0129 in 19.5 s,
+      ``beta_R = 0.3`` gives 0.0146 / 0.0388 / 0.0124 in 9.4 s (the floor
+      mainly buys conditioning). Pair weights use the mean of the two
+      pixels' ``C_B``.
+    * ``omega^N`` (eqs. 17-18): :func:`lle_weights` on the Open3D cloud of the
+      valid pixels, neighbours in ``[p, s n]``. Pixels with no depth or
+      normal get image-space 4-neighbour averaging rows instead (still rows
+      summing to 1), i.e. only image-space smoothness.
+    * Hue (eq. 21) in the log domain: ``sum_c omega_c (kappa_c - chi_c)^2``,
+      the difference of log chromaticities of ``I`` and ``R``.
+    * ``N_b`` (eq. 22): pixels with ``C_B >= tau_b`` dilated by one pixel
+      ("strong confidence ... and its adjacent pixels"); if empty, the
+      brightest 5% of pixels (lit, hence unshadowed). A ridge of 1e-6 on
+      ``s`` and ``h`` fixes the remaining gauge (R vs S scale).
+    * Output scale: ``H`` is left as solved (1 on ``N_b``); ``R`` and ``S``
+      are rescaled so that the 99th percentile of ``pi max_c R_c`` equals
+      ``albedo_white``.
+    * Solver: the gray system (3N unknowns, interleaved per pixel) by
+      conjugate gradients with a symmetric two-grid preconditioner (3x3
+      block-Jacobi smoothing, exact SuperLU coarse solve on piecewise-constant
+      ``f x f`` aggregates), assembled and factorised in float64, iterated in
+      float32 (halved the solve time at 640x480, same metrics); the chroma
+      system by Jacobi-preconditioned CG.
+      pyamg smoothed aggregation was measured first (320x240 synthetic room,
+      230k unknowns): scalar SA 260-300 iterations, systems SA (3 near-null
+      vectors) 29-37 iterations but 4-12 s of setup, both slower than this.
+    """
+    cfg = config
+    if not isinstance(cfg, IntrinsicConfig):
+        raise TypeError(f"config must be an IntrinsicConfig, got {type(cfg).__name__}")
+    rgb, depth, mask, normals, structure = _check_inputs(rgb, depth, mask, normals, intrinsics, structure)
+    t0 = time.perf_counter()
+    timings = {}
+    h, w = rgb.shape[:2]
+    n = h * w
+    wc = LUMA_WEIGHTS
+
+    # --- log image, luma, data weight (eq. 12) --------------------------------
+    luma = rgb @ wc
+    y99 = float(np.percentile(luma, 99))
+    if y99 <= 0:
+        raise ValueError("rgb is black (99th-percentile luma is 0): nothing to decompose")
+    eps = cfg.eps * y99
+    logi = np.log(rgb + eps)  # (H, W, 3)
+    ibar = logi @ wc  # omega-weighted mean log, the gray part
+    kappa = logi - ibar[..., None]  # log chromaticity (hue term target)
+    w_iw = np.clip(luma / y99, cfg.iw_floor, 1.0).ravel()
+
+    # --- guidance images for omega^R and V^B ----------------------------------
+    # chromaticity from a colour structure layer or the denoised input; intensity from the
+    # structure layer (gray or colour) when given, else from the lightly denoised input
+    base_c = structure if structure is not None and structure.ndim == 3 else rgb
+    guide_c = ndimage.gaussian_filter(np.maximum(base_c, 0.0), (cfg.guide_sigma, cfg.guide_sigma, 0.0), mode="nearest")
+    eps_c = cfg.eps * max(float(np.percentile(guide_c @ wc, 99)), 1e-12)
+    chrom = (guide_c[..., :2] + eps_c) / (guide_c.sum(axis=2) + 3 * eps_c)[..., None]  # rg chromaticity
+    if structure is None:
+        base_i = rgb @ wc
+    else:
+        base_i = np.maximum(structure if structure.ndim == 2 else structure @ wc, 0.0)
+    guide_i = ndimage.gaussian_filter(base_i, cfg.intensity_sigma, mode="nearest")
+    glog = np.log(guide_i + cfg.eps * max(float(np.percentile(guide_i, 99)), 1e-12))
+
+    # --- geometry validity, confidence C_B ------------------------------------
+    nlen = np.linalg.norm(normals, axis=2)
+    geo = mask & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
+    cb = boundary_confidence(
+        glog, normals, geo, sigma=cfg.cb_sigma, eps_image=cfg.cb_eps_image, eps_normal=cfg.cb_eps_normal
+    )
+    cbf = cb.ravel()
+
+    cf = chrom.reshape(n, 2)
+    gl = glog.ravel()
+    ra, rb, w_rs = [], [], []
+    for d in cfg.rs_offsets:
+        a_d, b_d = _grid_edges(h, w, int(d))
+        wr = np.exp(-np.sum((cf[a_d] - cf[b_d]) ** 2, axis=1) / (2 * cfg.sigma_chroma**2))
+        cb_d = 0.5 * (cbf[a_d] + cbf[b_d])
+        # optionally waive the intensity similarity where C_B says the edge is geometric (shading)
+        wv = cfg.cb_waive * cb_d
+        wr *= wv + (1.0 - wv) * np.exp(-((gl[a_d] - gl[b_d]) ** 2) / (2 * cfg.sigma_intensity**2))
+        ra.append(a_d)
+        rb.append(b_d)
+        w_rs.append((cfg.beta_r + cb_d) * wr)  # eq. 14 weights
+    ra, rb, w_rs = np.concatenate(ra), np.concatenate(rb), np.concatenate(w_rs)
+    a, b = _grid_edges(h, w)
+    w_hs = 1.0 - 0.5 * (cbf[a] + cbf[b])  # eq. 19 weights
+    timings["weights"] = time.perf_counter() - t0
+
+    # --- LLE shading operator (eqs. 17-18) ------------------------------------
+    t1 = time.perf_counter()
+    geo_idx = np.flatnonzero(geo.ravel())
+    avg = _grid_average(h, w)
+    if geo_idx.size > cfg.lle_k + 1:
+        pts = _backproject(depth, intrinsics, geo).reshape(n, 3)[geo_idx]
+        nn = normals.reshape(n, 3)[geo_idx]
+        nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
+        wl = lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale).tocoo()
+        lle_full = sp.coo_matrix(
+            (wl.data, (geo_idx[wl.row], geo_idx[wl.col])), shape=(n, n)
+        ).tocsr()
+        is_geo = np.zeros(n, dtype=bool)
+        is_geo[geo_idx] = True
+        wn = lle_full + sp.diags((~is_geo).astype(np.float64)) @ avg
+        if cfg.gamma_nl > 0:
+            wl2 = lle_weights(
+                pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.nonlocal_normal_scale
+            ).tocoo()
+            wn2 = sp.coo_matrix((wl2.data, (geo_idx[wl2.row], geo_idx[wl2.col])), shape=(n, n)).tocsr()
+            m_nl = (sp.diags(is_geo.astype(np.float64)) - wn2).tocsr()
+    else:
+        is_geo = np.zeros(n, dtype=bool)
+        wn = avg
+    m_s = (sp.identity(n, format="csr") - wn).tocsr()
+    if cfg.gamma_nl <= 0 or not is_geo.any():
+        m_nl = None
+    timings["lle"] = time.perf_counter() - t1
+
+    # --- reliable region N_b (eq. 22) -----------------------------------------
+    nb = ndimage.binary_dilation(cb >= cfg.tau_b).ravel()
+    if not nb.any():
+        nb = luma.ravel() >= np.percentile(luma, 95)
+
+    # --- gray system in (rho, s, h) -------------------------------------------
+    t2 = time.perf_counter()
+    ridge = 1e-6
+    l_r = _laplacian(ra, rb, w_rs, n)
+    l_s = (m_s.T @ sp.diags(1.0 - cbf) @ m_s).tocsr()
+    if m_nl is not None:
+        l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
+    l_h = _laplacian(a, b, w_hs, n)
+    dw = sp.diags(w_iw)
+    a_rr = (dw + cfg.lambda_s * l_r).tocsr()
+    a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
+    a_hh = (
+        dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
+    ).tocsr()
+    # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel
+    unit = [sp.csr_matrix(([1.0], ([j], [j])), shape=(3, 3)) for j in range(3)]
+    off = sp.csr_matrix(np.ones((3, 3)) - np.eye(3))
+    big = (
+        sp.kron(a_rr, unit[0]) + sp.kron(a_ss, unit[1]) + sp.kron(a_hh, unit[2]) + sp.kron(dw, off)
+    ).tocsr()
+    # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
+    # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
+    # to the image content, not to the overall exposure.
+    i0 = float(np.sum(w_iw * ibar.ravel()) / np.sum(w_iw))
+    rhs_g = np.repeat(w_iw * (ibar.ravel() - i0), 3)
+    blocks = np.repeat(w_iw[:, None, None], 3, axis=1).repeat(3, axis=2)
+    for j, blk in enumerate((a_rr, a_ss, a_hh)):
+        blocks[:, j, j] = blk.diagonal()
+    # chroma system: (w_iw + lambda_c) I + lambda_s L_R, three right-hand sides
+    a_chi = (sp.diags(w_iw + cfg.lambda_c) + cfg.lambda_s * l_r).tocsr()
+    rhs_chi = (w_iw + cfg.lambda_c)[:, None] * kappa.reshape(n, 3)
+    timings["assemble"] = time.perf_counter() - t2
+
+    t3 = time.perf_counter()
+    sol = _two_grid_solve(big, rhs_g, blocks, (h, w), cfg.tol, int(cfg.maxiter)).reshape(n, 3)
+    timings["solve_gray"] = time.perf_counter() - t3
+    t4 = time.perf_counter()
+    jac = sp.diags(1.0 / a_chi.diagonal())
+    kap = kappa.reshape(n, 3)
+    chi = np.stack(
+        [_cg(a_chi, rhs_chi[:, c], kap[:, c], jac, cfg.tol, int(cfg.maxiter), "chroma") for c in range(3)], axis=1
+    )
+    timings["solve_chroma"] = time.perf_counter() - t4
+
+    rho, s, hh = sol[:, 0] + i0, sol[:, 1], sol[:, 2]
+    r_log = rho[:, None] + chi
+    # output scale: 99th percentile of pi * max_c R_c over valid pixels = albedo_white
+    sel = mask.ravel() if mask.any() else np.ones(n, dtype=bool)
+    rmax = np.max(r_log[sel], axis=1)
+    shift = np.log(cfg.albedo_white / np.pi) - np.percentile(rmax, 99)
+    refl = np.exp(r_log + shift).reshape(h, w, 3)
+    shading = np.exp(s - shift).reshape(h, w)
+    shadow = np.exp(hh).reshape(h, w)
+    err = reconstruction_error(rgb, refl, shading, shadow, mask)
+    timings["total"] = time.perf_counter() - t0
+    log.info("intrinsic decomposition %dx%d: %s", w, h, {k_: round(v, 2) for k_, v in timings.items()})
+    return IntrinsicResult(
+        reflectance=refl.astype(np.float32),
+        shading=shading.astype(np.float32),
+        shadow=shadow.astype(np.float32),
+        confidence=cb.astype(np.float32),
+        reconstruction_error=err,
+        lle_fraction=float(is_geo.mean()),
+        timings=timings,
+    )
+
+
+def reconstruction_error(rgb, reflectance, shading, shadow, mask=None) -> float:
+    """Relative RMSE ``||R S H - I|| / ||I||`` over ``mask`` (all pixels if None).
+
+    Parameters
+    ----------
+    rgb, reflectance : (H, W, 3) float
+    shading, shadow : (H, W) float
+    mask : (H, W) bool, optional
+
+    Returns
+    -------
+    error : float
+        0 for an exact reconstruction.
+    """
+    rgb = np.asarray(rgb, dtype=np.float64)
+    rec = np.asarray(reflectance, dtype=np.float64) * (
+        np.asarray(shading, dtype=np.float64) * np.asarray(shadow, dtype=np.float64)
+    )[..., None]
+    if rec.shape != rgb.shape:
+        raise ValueError(f"reconstruction {rec.shape} and rgb {rgb.shape} shapes differ")
+    m = np.ones(rgb.shape[:2], dtype=bool) if mask is None or not np.any(mask) else np.asarray(mask, bool)
+    den = float(np.sqrt(np.sum(rgb[m] ** 2)))
+    return float(np.sqrt(np.sum((rec[m] - rgb[m]) ** 2)) / den) if den > 0 else 0.0

@@ -1,0 +1,453 @@
+"""The scene bundle: the pipeline's results on disk, and the small API over them.
+
+A bundle is a directory whose file names are a contract (scripts outside the
+project read them):
+
+============================  ======================================================
+``scene.json``                inputs, intrinsics, every parameter used, versions,
+                              per-stage timings, reconstruction error, envmap exposure
+``rgb.npy``                   (H, W, 3) float32 linear input color
+``depth_raw.npy``             (H, W) float32 metres, the input depth (0 missing)
+``depth.npy``                 (H, W) float32 metres, refined (= raw with ``--no-refine``)
+``mask.npy``                  (H, W) bool, valid depth
+``normals_raw.npy``           (H, W, 3) float32 normals of the raw depth
+``normals.npy``               (H, W, 3) float32 normals of the refined depth
+``structure.npy``             (H, W) float32 RTV structure image (refinement only)
+``reflectance.npy``           (H, W, 3) float32 linear
+``shading.npy``, ``shadow.npy``, ``detail.npy``  (H, W) float32
+``sh.json``                   fitted irradiance SH (and the radiance it implies)
+``cloud.ply``                 Open3D point cloud, colored, with the refined normals
+``*.png``                     previews (color, normals, structure, R, S, H, detail, envmap)
+============================  ======================================================
+
+Outputs of stages that did not run are absent, never faked.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .camera import Intrinsics
+from .geometry import NormalConfig, check_rgbd
+from .viz import display as _display
+from .viz import normals_to_rgb
+
+__all__ = ["PipelineConfig", "Scene", "run_pipeline", "ARRAY_NAMES"]
+
+#: Arrays of a bundle, in the order they are produced.
+ARRAY_NAMES = (
+    "rgb",
+    "depth_raw",
+    "depth",
+    "mask",
+    "normals_raw",
+    "normals",
+    "structure",
+    "reflectance",
+    "shading",
+    "shadow",
+    "detail",
+)
+
+
+def _default_refine():
+    from .refine import RefineConfig
+
+    return RefineConfig()
+
+
+def _default_intrinsic():
+    from .intrinsic import IntrinsicConfig
+
+    return IntrinsicConfig()
+
+
+def _default_lighting():
+    from .relight import LightingConfig
+
+    return LightingConfig()
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every stage's configuration; ``refine=None`` skips depth refinement (paper Fig. 13 ablation)."""
+
+    normals: NormalConfig = field(default_factory=NormalConfig)
+    refine: object | None = field(default_factory=_default_refine)
+    intrinsic: object = field(default_factory=_default_intrinsic)
+    lighting: object = field(default_factory=_default_lighting)
+
+
+@dataclass
+class Scene:
+    """An RGB-D frame with everything the pipeline derived from it.
+
+    Build one with :func:`run_pipeline` (or :meth:`Scene.from_files`), store it
+    with :meth:`save`, reopen it with :meth:`load`, and relight it with
+    :meth:`relight`. Arrays follow the project's conventions (see the module
+    docstring); absent stages are ``None``.
+    """
+
+    rgb: np.ndarray
+    depth_raw: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    normals_raw: np.ndarray
+    normals: np.ndarray
+    intrinsics: Intrinsics
+    structure: np.ndarray | None = None
+    reflectance: np.ndarray | None = None
+    shading: np.ndarray | None = None
+    shadow: np.ndarray | None = None
+    detail: np.ndarray | None = None
+    irradiance: np.ndarray | None = None  # (9,) fitted irradiance SH of the gray shading
+    meta: dict = field(default_factory=dict)
+
+    # ---- construction ---------------------------------------------------------------------------
+
+    @classmethod
+    def from_files(
+        cls,
+        color,
+        depth,
+        *,
+        intrinsics=None,
+        depth_scale: float | None = None,
+        depth_format: str = "auto",
+        config: PipelineConfig | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> Scene:
+        """Load a color + depth pair (see :func:`geo_relight.datasets.load_rgbd`) and run the pipeline."""
+        from .datasets import load_rgbd
+
+        frame = load_rgbd(color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format)
+        scene = run_pipeline(*frame, config=config, progress=progress)
+        scene.meta["inputs"] = {
+            "color": str(color),
+            "depth": str(depth),
+            "depth_scale": depth_scale,
+            "depth_format": depth_format,
+            "intrinsics": intrinsics if isinstance(intrinsics, str) or intrinsics is None else str(intrinsics),
+        }
+        return scene
+
+    # ---- relighting -----------------------------------------------------------------------------
+
+    @property
+    def relighter(self):
+        """A :class:`geo_relight.relight.Relighter` over this scene (built once, SH basis precomputed)."""
+        cached = self.__dict__.get("_relighter")
+        if cached is None:
+            from .relight import Relighter
+
+            missing = [n for n in ("reflectance", "shading", "detail", "irradiance") if getattr(self, n) is None]
+            if missing:
+                raise ValueError(f"this scene has no {', '.join(missing)}: run the full pipeline first")
+            cached = Relighter(
+                self.reflectance,
+                self.shading,
+                self.detail,
+                self.normals,
+                self.mask,
+                self.irradiance,
+                shadow=self.shadow,
+                envmap_exposure=self.meta.get("envmap_exposure"),
+            )
+            # one tone mapping for every export of this scene, so edited PNGs re-import at the right scale
+            self.meta["envmap_exposure"] = float(cached.envmap_exposure)
+            self.__dict__["_relighter"] = cached
+        return cached
+
+    def relight(self, edits, *, model: str | None = None, base_dir=None) -> np.ndarray:
+        """Render the scene under edited lighting.
+
+        Parameters
+        ----------
+        edits : list of dict, or path of an edits JSON
+            The edits contract of :func:`geo_relight.envmap.parse_edits`.
+        model : {"additive", "paper"}, optional
+            ``paper``: I' = R L SH' (eq. 30); ``additive``: I' = R (S + dE) H.
+            Default: the relighter's default (the one the benchmark found closer
+            to ground truth).
+        base_dir : path, optional
+            Folder that relative ``envmap`` paths are resolved against (default:
+            the edits file's folder, or the working directory).
+
+        Returns
+        -------
+        image : (H, W, 3) float32
+            Linear RGB in the units of the decoded input.
+        """
+        kwargs = {} if model is None else {"model": model}
+        if base_dir is None and isinstance(edits, (str, os.PathLike)):
+            base_dir = Path(edits).resolve().parent
+        return self.relighter.render(edits, base_dir=base_dir, **kwargs)
+
+    def environment(self, edits=(), *, base_dir=None) -> np.ndarray:
+        """Radiance SH (9, 3) of the environment after ``edits`` (camera frame)."""
+        return self.relighter.environment(list(edits) if not isinstance(edits, (str, os.PathLike)) else edits,
+                                          base_dir=base_dir)
+
+    def export_envmap(self, path, *, edits=(), layout: str = "cross", size: int = 64) -> float:
+        """Write the (edited) environment as a cube cross / faces / equirect image; returns the exposure.
+
+        The exposure stored in ``scene.json`` (``envmap_exposure``) is reused so
+        that every export of one scene shares one tone mapping, and an edited
+        PNG re-imports with the same scale.
+        """
+        from .envmap import export_envmap
+
+        env = self.environment(edits)  # builds the relighter, which fixes meta["envmap_exposure"]
+        return float(export_envmap(env, path, layout=layout, size=size, exposure=self.meta["envmap_exposure"]))
+
+    # ---- geometry views -------------------------------------------------------------------------
+
+    def cloud(self, colors: np.ndarray | None = None, *, refined: bool = True):
+        """Open3D point cloud (valid pixels, row-major) with normals; ``colors`` (H, W, 3) linear, default the input."""
+        from .geometry import depth_to_cloud
+
+        depth, normals = (self.depth, self.normals) if refined else (self.depth_raw, self.normals_raw)
+        return depth_to_cloud(depth, self.mask, self.intrinsics, self.rgb if colors is None else colors, normals)
+
+    def mesh(self, colors: np.ndarray | None = None, *, refined: bool = True):
+        """Open3D triangle mesh of the (refined) depth, cut at discontinuities."""
+        from .geometry import depth_to_mesh
+
+        depth = self.depth if refined else self.depth_raw
+        return depth_to_mesh(depth, self.mask, self.intrinsics, rgb=self.rgb if colors is None else colors)
+
+    # ---- bundle I/O -----------------------------------------------------------------------------
+
+    def save(self, directory) -> Path:
+        """Write the bundle atomically (into a temporary folder, then renamed over ``directory``)."""
+        from . import io
+
+        target = Path(directory).resolve()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        try:
+            for name in ARRAY_NAMES:
+                arr = getattr(self, name)
+                if arr is not None:
+                    np.save(tmp / f"{name}.npy", arr)
+            meta = dict(self.meta)
+            meta["intrinsics"] = self.intrinsics.to_dict()
+            meta.setdefault("versions", _versions())
+            meta["arrays"] = [n for n in ARRAY_NAMES if getattr(self, n) is not None]
+            if self.irradiance is not None:
+                (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2))
+            self._write_previews(tmp, io)
+            if self.irradiance is not None and self.reflectance is not None:
+                self.export_envmap(tmp / "envmap.png")
+                meta["envmap_exposure"] = self.meta["envmap_exposure"]
+            io.write_ply(tmp / "cloud.ply", self.cloud())
+            (tmp / "scene.json").write_text(json.dumps(_jsonable(meta), indent=2))
+            if target.exists():
+                old = target.with_name(f".{target.name}.old.{os.getpid()}")
+                target.rename(old)
+                tmp.rename(target)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                tmp.rename(target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.meta = meta
+        return target
+
+    def _write_previews(self, d: Path, io) -> None:
+        io.write_png8(d / "color.png", self.rgb)
+        io.write_png8(d / "normals_raw.png", normals_to_rgb(self.normals_raw), srgb=False)
+        io.write_png8(d / "normals.png", normals_to_rgb(self.normals), srgb=False)
+        io.write_png8(
+            d / "normals_compare.png", np.concatenate([normals_to_rgb(self.normals_raw), normals_to_rgb(self.normals)], 1),
+            srgb=False,
+        )
+        if self.structure is not None:
+            io.write_png8(d / "structure.png", self.structure)
+        if self.reflectance is not None:
+            io.write_png8(d / "reflectance.png", _display(self.reflectance))
+        for name in ("shading", "shadow", "detail"):
+            arr = getattr(self, name)
+            if arr is not None:
+                io.write_png8(d / f"{name}.png", _display(arr) if name != "shadow" else np.clip(arr, 0, 1))
+
+    @classmethod
+    def load(cls, directory) -> Scene:
+        """Read a bundle written by :meth:`save`; arrays come back bit-identical."""
+        d = Path(directory)
+        meta_path = d / "scene.json"
+        if not meta_path.is_file():
+            raise ValueError(f"{d} is not a geo_relight scene bundle (no scene.json)")
+        meta = json.loads(meta_path.read_text())
+        arrays = {}
+        for name in ARRAY_NAMES:
+            p = d / f"{name}.npy"
+            arrays[name] = np.load(p) if p.is_file() else None
+        for name in ("rgb", "depth_raw", "depth", "mask", "normals_raw", "normals"):
+            if arrays[name] is None:
+                raise ValueError(f"bundle {d} lacks {name}.npy")
+        irr = None
+        if (d / "sh.json").is_file():
+            irr = np.asarray(json.loads((d / "sh.json").read_text())["irradiance"], dtype=np.float64)
+        return cls(intrinsics=Intrinsics.from_dict(meta["intrinsics"]), irradiance=irr, meta=meta, **arrays)
+
+
+def _sh_json(irradiance: np.ndarray) -> dict:
+    from .sh import irradiance_to_radiance, order_of
+
+    e = np.asarray(irradiance, dtype=np.float64)
+    out = {
+        "convention": "real orthonormal SH, index l*l+l+m, no Condon-Shortley phase, camera frame "
+        "(x right, y down, z forward); irradiance E_lm of the gray shading, radiance L_lm = E_lm / A_l",
+        "order": order_of(e.shape[0]),
+        "irradiance": e.tolist(),
+    }
+    if out["order"] <= 2:
+        out["radiance"] = irradiance_to_radiance(e).tolist()
+    else:
+        out["radiance"] = irradiance_to_radiance(e[:9]).tolist()
+    return out
+
+
+def _versions() -> dict:
+    import platform
+
+    v = {"geo_relight": __version__, "python": platform.python_version(), "numpy": np.__version__}
+    for mod in ("scipy", "open3d", "cv2", "pyamg"):
+        try:
+            v[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - a missing optional module is only unreported
+            pass
+    return v
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _config_dict(cfg) -> dict | None:
+    if cfg is None:
+        return None
+    try:
+        return asdict(cfg)
+    except TypeError:
+        return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+
+
+def run_pipeline(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    config: PipelineConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Scene:
+    """Run geometry, depth refinement (§3.1), intrinsic decomposition (§3.2) and lighting (§3.3).
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float32 linear
+    depth : (H, W) float32 metres, 0 missing
+    mask : (H, W) bool
+    intrinsics : Intrinsics
+    config : PipelineConfig
+    progress : callable, optional
+        Called with a one-line message as each stage starts and ends.
+
+    Returns
+    -------
+    Scene
+    """
+    from .geometry import estimate_normals
+    from .intrinsic import decompose
+    from .relight import estimate_lighting
+
+    config = PipelineConfig() if config is None else config
+    rgb = np.asarray(rgb, dtype=np.float32)
+    depth = np.asarray(depth, dtype=np.float32)
+    mask = np.asarray(mask, dtype=bool) & np.isfinite(depth) & (depth > 0)
+    check_rgbd(rgb, depth, mask, intrinsics)
+    if not mask.any():
+        raise ValueError("depth has no valid pixel: nothing to relight")
+    depth = np.where(mask, depth, 0.0).astype(np.float32)
+    timings: dict[str, float] = {}
+    say = progress or (lambda msg: None)
+
+    @contextmanager
+    def stage(name):
+        say(f"{name} ...")
+        t0 = time.perf_counter()
+        yield
+        timings[name] = round(time.perf_counter() - t0, 3)
+        say(f"{name} done in {timings[name]:.2f} s")
+
+    with stage("geometry"):
+        normals_raw = estimate_normals(depth, mask, intrinsics, config.normals)
+    structure = None
+    if config.refine is not None:
+        from .refine import refine_depth
+
+        with stage("refine"):
+            res = refine_depth(rgb, depth, mask, intrinsics, config.refine)
+            depth_ref = np.where(mask, res.depth, 0.0).astype(np.float32)
+            normals = estimate_normals(depth_ref, mask, intrinsics, config.normals)
+            structure = np.asarray(res.structure, dtype=np.float32)
+    else:
+        depth_ref, normals = depth.copy(), normals_raw
+    with stage("intrinsic"):
+        ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure)
+    with stage("lighting"):
+        li = estimate_lighting(ir.shading, normals, mask, config.lighting)
+    meta = {
+        "geo_relight": __version__,
+        "params": {
+            "normals": _config_dict(config.normals),
+            "refine": _config_dict(config.refine),
+            "intrinsic": _config_dict(config.intrinsic),
+            "lighting": _config_dict(config.lighting),
+        },
+        "timings_s": timings,
+        "reconstruction_error": float(ir.reconstruction_error),
+        "size": [int(depth.shape[1]), int(depth.shape[0])],
+        "valid_fraction": float(mask.mean()),
+        "versions": _versions(),
+    }
+    return Scene(
+        rgb=rgb,
+        depth_raw=depth,
+        depth=depth_ref,
+        mask=mask,
+        normals_raw=normals_raw,
+        normals=normals,
+        intrinsics=intrinsics,
+        structure=structure,
+        reflectance=np.asarray(ir.reflectance, dtype=np.float32),
+        shading=np.asarray(ir.shading, dtype=np.float32),
+        shadow=np.asarray(ir.shadow, dtype=np.float32),
+        detail=np.asarray(li.detail, dtype=np.float32),
+        irradiance=np.asarray(li.irradiance, dtype=np.float64),
+        meta=meta,
+    )

@@ -1,0 +1,242 @@
+"""Tests of geo_relight.intrinsic (§3.2) and the Retinex baseline.
+
+Ground truth is built by construction: a sphere in front of a wall, both with
+piecewise-constant albedo, lit by a distant light plus ambient, so the true
+shading is ``0.2 + max(0, -n . l)`` and the image is ``albedo * shading``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from geo_relight.baselines import retinex
+from geo_relight.camera import Intrinsics
+from geo_relight.intrinsic import IntrinsicConfig, IntrinsicResult, decompose, lle_weights, reconstruction_error
+from geo_relight.metrics import si_mse
+
+
+def _rays(h, w):
+    k = Intrinsics(fx=0.9 * w, fy=0.9 * w, cx=w / 2 - 0.5, cy=h / 2 - 0.5, width=w, height=h)
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    d = np.stack(np.broadcast_arrays((u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones((h, w))), -1)
+    return k, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+#: Analytic scenes have exact normals, so LLE can use Roweis & Saul's small regulariser (1e-3 of the
+#: Gram trace) and reproduce the normal-linear shading; the defaults (0.1, gamma_s 30) are tuned for
+#: noisy sensor normals, whose nearly singular Gram matrices give unstable weights. With exact
+#: geometry C_B is trustworthy, so its waiver of the intensity similarity is switched on (cb_waive),
+#: and the CG tolerance is tightened so that solver stopping does not blur the comparisons.
+EXACT = IntrinsicConfig(lle_reg=1e-3, gamma_s=4.0, cb_waive=1.0, tol=1e-5)
+
+
+def sphere_wall_scene(h=60, w=80, noise=0.0, seed=0):
+    """Sphere (radius 0.6 m at z = 2 m) before a wall at z = 3 m; returns inputs and truth."""
+    k, dn = _rays(h, w)
+    c, r = np.array([0.0, 0.0, 2.0]), 0.6
+    b = dn @ c
+    disc = b * b - (c @ c - r * r)
+    t_s = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    t_w = 3.0 / dn[..., 2]
+    on_s = t_s < t_w
+    p = dn * np.minimum(t_s, t_w)[..., None]
+    n = np.where(on_s[..., None], (p - c) / r, np.array([0.0, 0.0, -1.0]))
+    light = np.array([0.5, -0.7, 0.5])
+    light /= np.linalg.norm(light)  # direction the light travels; n . (-l) lights camera-facing surfaces
+    shading = 0.2 + np.maximum(0.0, -(n @ light))
+    albedo = np.ones((h, w, 3)) * [0.7, 0.6, 0.5]
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    checker = ((u // 10 + v // 10) % 2).astype(bool) & ~on_s
+    albedo[checker] = [0.3, 0.5, 0.7]
+    stripe = on_s & (np.floor((p[..., 1] - c[1]) / 0.15) % 2).astype(bool)
+    albedo[stripe] = [0.8, 0.3, 0.3]
+    rgb = 0.3 * albedo * shading[..., None]
+    if noise:
+        rgb = rgb + np.random.default_rng(seed).normal(0.0, noise, rgb.shape)
+    rgb = np.clip(rgb, 0.0, None).astype(np.float32)
+    mask = np.ones((h, w), bool)
+    return rgb, p[..., 2].astype(np.float32), mask, n.astype(np.float32), k, albedo, shading
+
+
+@pytest.fixture(scope="module")
+def sphere_result():
+    rgb, depth, mask, n, k, albedo, shading = sphere_wall_scene()
+    return decompose(rgb, depth, mask, n, k, EXACT), (rgb, albedo, shading, mask)
+
+
+def test_shapes_dtypes_ranges(sphere_result):
+    res, (rgb, *_rest) = sphere_result
+    assert isinstance(res, IntrinsicResult)
+    h, w = rgb.shape[:2]
+    assert res.reflectance.shape == (h, w, 3) and res.reflectance.dtype == np.float32
+    for a in (res.shading, res.shadow, res.confidence):
+        assert a.shape == (h, w) and a.dtype == np.float32
+    for a in (res.reflectance, res.shading, res.shadow):
+        assert np.all(np.isfinite(a)) and np.all(a > 0)
+    assert 0.0 <= res.confidence.min() and res.confidence.max() <= 1.0
+    assert res.lle_fraction == 1.0
+    assert isinstance(res.reconstruction_error, float)
+
+
+def test_piecewise_albedo_separates(sphere_result):
+    res, (rgb, albedo, shading, mask) = sphere_result
+    # The input image as albedo is the trivial answer: we must beat it by far.
+    base_r = si_mse(rgb, albedo, mask)
+    base_s = si_mse(np.ones_like(shading), shading, mask)
+    assert si_mse(res.reflectance, albedo, mask) < 0.2 * base_r
+    assert si_mse(res.shading * res.shadow, shading, mask) < 0.2 * base_s
+
+
+def test_reconstructs_input(sphere_result):
+    res, (rgb, _a, _s, mask) = sphere_result
+    rec = res.reflectance * (res.shading * res.shadow)[..., None]
+    # soft data term (eq. 12): the residual is what the smoothness terms could not explain
+    assert res.reconstruction_error < 0.05
+    assert res.reconstruction_error == pytest.approx(reconstruction_error(rgb, res.reflectance, res.shading,
+                                                                          res.shadow, mask), rel=1e-5)
+    assert np.corrcoef(rec.ravel(), rgb.ravel())[0, 1] > 0.99
+
+
+def test_scale_equivariant():
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
+    a = decompose(rgb, depth, mask, n, k, EXACT)
+    b = decompose(4.0 * rgb, depth, mask, n, k, EXACT)
+    # R is normalised to a fixed white level, so it is unchanged; S takes the factor 4. Exact in
+    # exact arithmetic; 2 % here because the float32 CG stops at rtol 1e-4 and the log shift of the
+    # input changes the right-hand side, so the two solves stop at different iterates.
+    np.testing.assert_allclose(b.reflectance, a.reflectance, rtol=2e-2, atol=1e-4)
+    np.testing.assert_allclose(b.shading * b.shadow, 4.0 * a.shading * a.shadow, rtol=2e-2)
+
+
+def test_textured_plane_shading_stays_smooth():
+    h, w = 48, 64
+    k, dn = _rays(h, w)
+    depth = np.full((h, w), 2.0, np.float32)  # fronto-parallel plane z = 2 m
+    n = np.zeros((h, w, 3), np.float32)
+    n[..., 2] = -1.0
+    rng = np.random.default_rng(3)
+    # random blocky texture (4x4 px blocks), same hue family: only intensity varies
+    tex = np.kron(rng.uniform(0.3, 0.9, (h // 4, w // 4)), np.ones((4, 4)))
+    albedo = tex[..., None] * np.array([0.8, 0.7, 0.6])
+    shading = np.linspace(0.6, 1.0, w)[None, :] * np.ones((h, 1))  # smooth ramp
+    rgb = (0.3 * albedo * shading[..., None]).astype(np.float32)
+    mask = np.ones((h, w), bool)
+    res = decompose(rgb, depth, mask, n, k, EXACT)
+    sh = res.shading * res.shadow
+    # The texture must go to R: the estimated shading stays close to the ramp, far smoother than the image.
+    assert si_mse(sh, shading) < 0.05 * si_mse(rgb.mean(axis=2), shading)
+    assert si_mse(res.reflectance, albedo) < 0.1 * si_mse(rgb, albedo)
+
+
+def test_invalid_depth_pixels_get_values():
+    rgb, depth, mask, n, k, albedo, shading = sphere_wall_scene(40, 52)
+    hole = np.zeros_like(mask)
+    hole[10:20, 5:15] = True
+    mask2 = mask & ~hole
+    depth2 = np.where(mask2, depth, 0).astype(np.float32)
+    n2 = np.where(mask2[..., None], n, 0).astype(np.float32)
+    res = decompose(rgb, depth2, mask2, n2, k, EXACT)
+    assert res.lle_fraction == pytest.approx(mask2.mean())
+    assert np.all(np.isfinite(res.reflectance[hole])) and np.all(res.shading[hole] > 0)
+    assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
+
+
+def test_structure_image_accepted():
+    rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
+    gray = rgb @ np.array([0.299, 0.587, 0.114], np.float32)  # an (H, W) structure layer
+    for structure in (rgb, gray):
+        res = decompose(rgb, depth, mask, n, k, EXACT, structure=structure)
+        assert np.all(np.isfinite(res.reflectance))
+        assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
+
+
+def _sphere_points(m=2000, seed=0):
+    # Fibonacci sphere, radius 0.5 m at z = 2 m: the true normal is the unit offset from the centre
+    i = np.arange(m) + 0.5
+    phi = np.arccos(1 - 2 * i / m)
+    theta = np.pi * (1 + 5**0.5) * i
+    nrm = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    return np.array([0.0, 0.0, 2.0]) + 0.5 * nrm, nrm
+
+
+def test_lle_weights_reproduce_normals():
+    pts, nrm = _sphere_points()
+    w = lle_weights(pts, nrm, k=8, reg=1e-3, normal_scale=0.05)
+    assert sp.issparse(w) and w.format == "csr" and w.shape == (len(pts), len(pts))
+    np.testing.assert_allclose(np.asarray(w.sum(axis=1)).ravel(), 1.0, atol=1e-10)
+    assert np.all(w.diagonal() == 0)  # a point is never its own neighbour
+    assert np.all(np.diff(w.indptr) == 8)
+    err = np.linalg.norm(nrm - w @ nrm, axis=1)
+    spacing = np.sqrt(4 * np.pi / len(pts))  # mean angular spacing of the normals
+    # not exact: the Tikhonov term (reg * trace) biases the weights toward the plain average
+    assert err.mean() < 0.1 * spacing
+
+
+def test_lle_weights_plane_are_uniform():
+    g = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0)), -1).reshape(-1, 2) * 0.01
+    pts = np.concatenate([g, np.full((100, 1), 2.0)], 1)
+    nrm = np.tile([0.0, 0.0, -1.0], (100, 1))
+    w = lle_weights(pts, nrm, k=4, reg=1e-3, normal_scale=0.05)
+    np.testing.assert_allclose(w.data, 0.25)  # Gram = 0: the regulariser gives the plain average
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="lambda_s"):
+        IntrinsicConfig(lambda_s=0)
+    with pytest.raises(ValueError, match="lle_k"):
+        IntrinsicConfig(lle_k=1)
+    with pytest.raises(ValueError, match="tau_b"):
+        IntrinsicConfig(tau_b=2.0)
+    with pytest.raises(ValueError, match="beta_r"):
+        IntrinsicConfig(beta_r=-1.0)
+
+
+def test_decompose_errors():
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(20, 24)
+    with pytest.raises(ValueError, match=r"rgb must be \(H, W, 3\)"):
+        decompose(rgb[..., 0], depth, mask, n, k)
+    with pytest.raises(ValueError, match="depth must be"):
+        decompose(rgb, depth[:-1], mask, n, k)
+    with pytest.raises(TypeError, match="mask must be a bool"):
+        decompose(rgb, depth, mask.astype(np.uint8), n, k)
+    with pytest.raises(ValueError, match="normals must be"):
+        decompose(rgb, depth, mask, n[..., :2], k)
+    with pytest.raises(ValueError, match="intrinsics are for"):
+        decompose(rgb, depth, mask, n, k.scaled(48, 40))
+    with pytest.raises(ValueError, match=">= 0"):
+        decompose(-rgb - 1, depth, mask, n, k)
+    with pytest.raises(ValueError, match="black"):
+        decompose(np.zeros_like(rgb), depth, mask, n, k)
+    with pytest.raises(ValueError, match="structure must be"):
+        decompose(rgb, depth, mask, n, k, structure=np.ones((3, 3)))
+    with pytest.raises(TypeError, match="IntrinsicConfig"):
+        decompose(rgb, depth, mask, n, k, config={"lambda_s": 1})
+
+
+def test_lle_weights_errors():
+    pts, nrm = _sphere_points(20)
+    with pytest.raises(ValueError, match="points must be"):
+        lle_weights(pts[:, :2], nrm, k=4, reg=1e-3, normal_scale=0.05)
+    with pytest.raises(ValueError, match="normals must have the shape"):
+        lle_weights(pts, nrm[:5], k=4, reg=1e-3, normal_scale=0.05)
+    with pytest.raises(ValueError, match="more than k"):
+        lle_weights(pts, nrm, k=25, reg=1e-3, normal_scale=0.05)
+
+
+def test_retinex_baseline():
+    rgb, *_ , albedo, shading = sphere_wall_scene(40, 52)
+    refl, shd = retinex(rgb, None, sigma=5.0)
+    assert refl.shape == rgb.shape and shd.shape == rgb.shape[:2]
+    assert refl.dtype == np.float32 and shd.dtype == np.float32
+    np.testing.assert_allclose(refl * shd[..., None], rgb, rtol=1e-4, atol=1e-7)
+    # a constant image has constant shading and reflectance
+    r0, s0 = retinex(np.full((16, 16, 3), 0.2, np.float32))
+    np.testing.assert_allclose(s0, s0[0, 0], rtol=1e-5)
+    with pytest.raises(ValueError, match="sigma"):
+        retinex(rgb, None, sigma=0)
+    with pytest.raises(ValueError, match="mask shape"):
+        retinex(rgb, np.ones((3, 3), bool))
