@@ -39,8 +39,11 @@ def _frame(name, color, depth, extra, out_dir: Path):
     gain = 0.6 / max(float(np.percentile(scene.rgb, 99)), 1e-6)
     tiles = [
         ("input", scene.rgb, True),
-        ("normals raw | refined", np.concatenate([normals_to_rgb(scene.normals_raw), normals_to_rgb(scene.normals)], 1),
-         False),
+        (
+            "normals raw | refined",
+            np.concatenate([normals_to_rgb(scene.normals_raw), normals_to_rgb(scene.normals)], 1),
+            False,
+        ),
         ("reflectance", display(scene.reflectance), True),
         ("shading x shadow", display(scene.shading * scene.shadow), True),
     ]
@@ -67,9 +70,17 @@ def run(out_dir: Path) -> str:
             extra += ["--depth-scale", str(f.depth_scale)]
         jobs.append((f.name, f.rgb_path, f.depth_path, extra))
     for seed in EVAL_SEEDS[:1]:
-        paths = synthetic.save_scene(synthetic.make_room_scene(seed=seed, width=640, height=480),
-                                     out_dir / f"synthetic_{seed}")
-        jobs.append((f"synthetic_seed{seed}", paths["color"], paths["depth"], ["--intrinsics", str(paths["intrinsics"])]))
+        paths = synthetic.save_scene(
+            synthetic.make_room_scene(seed=seed, width=640, height=480), out_dir / f"synthetic_{seed}"
+        )
+        jobs.append(
+            (
+                f"synthetic_seed{seed}",
+                paths["color"],
+                paths["depth"],
+                ["--intrinsics", str(paths["intrinsics"])],
+            )
+        )
     for name, color, depth, extra in jobs:
         res = _frame(name, color, depth, extra, out_dir)
         if res is None:
@@ -77,8 +88,18 @@ def run(out_dir: Path) -> str:
             continue
         meta, pic = res
         t = meta["timings_s"]
-        rows.append([name, "ok", t["geometry"], t.get("refine", 0.0), t["intrinsic"], t["lighting"],
-                     sum(t.values()), meta["reconstruction_error"]])
+        rows.append(
+            [
+                name,
+                "ok",
+                t["geometry"],
+                t.get("refine", 0.0),
+                t["intrinsic"],
+                t["lighting"],
+                sum(t.values()),
+                meta["reconstruction_error"],
+            ]
+        )
         pics.append(f"![{name}]({pic.name})")
     return "\n".join(
         [
@@ -89,8 +110,19 @@ def run(out_dir: Path) -> str:
             " above, the left and the front. Seconds per stage (from scene.json); reconstruction error is the"
             " relative RMSE of R*S*H against the input.",
             "",
-            table(["frame", "status", "geometry s", "refine s", "intrinsic s", "lighting s", "total s", "recon err"],
-                  rows),
+            table(
+                [
+                    "frame",
+                    "status",
+                    "geometry s",
+                    "refine s",
+                    "intrinsic s",
+                    "lighting s",
+                    "total s",
+                    "recon err",
+                ],
+                rows,
+            ),
             "",
             *pics,
             "",

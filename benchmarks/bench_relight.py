@@ -17,7 +17,8 @@ Decompositions (the ``decompose(scene, refine) -> object`` argument):
               normals (``refine=True``, a perfect refinement) or on the
               normals of the raw Kinect-like depth (``refine=False``).
               Validates the relighting itself; an upper bound for the real
-              pipeline.
+              pipeline. Cast shadows use the true depth (``refine=True``) or
+              the raw depth (``refine=False``), holes kept.
 ``pipeline``  :func:`geo_relight.scene.run_pipeline` (refinement §3.1,
               intrinsic decomposition §3.2, lighting §3.3); minutes per scene.
 """
@@ -81,8 +82,10 @@ def oracle_decomposition(scene, refine: bool = True):
             warnings.simplefilter("ignore")
             normals = estimate_normals(scene.depth, scene.mask, scene.intrinsics)
     li = relight.estimate_lighting(s, normals, scene.mask)
+    depth = np.where(scene.mask, scene.depth_clean, 0.0).astype(np.float32) if refine else scene.depth
     return SimpleNamespace(reflectance=r, shading=s, shadow=np.ones_like(s), normals=normals,
-                           mask=scene.mask, detail=li.detail, irradiance=li.irradiance)
+                           mask=scene.mask, detail=li.detail, irradiance=li.irradiance, depth=depth,
+                           intrinsics=scene.intrinsics)
 
 
 def pipeline_decomposition(scene, refine: bool = True):
@@ -100,7 +103,11 @@ DECOMPOSITIONS = {"oracle": oracle_decomposition, "pipeline": pipeline_decomposi
 
 def _relighter(d) -> relight.Relighter:
     return relight.Relighter(d.reflectance, d.shading, d.detail, d.normals, d.mask, d.irradiance,
-                             shadow=d.shadow)
+                             shadow=d.shadow, depth=d.depth, intrinsics=d.intrinsics)
+
+
+#: Column of the accuracy table that the library's defaults produce.
+DEFAULT_COLUMN = relight.DEFAULT_MODEL + ("+shadows" if relight.DEFAULT_CAST_SHADOWS else "")
 
 
 # --- sections --------------------------------------------------------------------------------
@@ -126,15 +133,34 @@ def bench_speed(size=(640, 480), repeat: int = 20) -> tuple[str, dict]:
     rows, res = [], {}
     for name, edits in cases.items():
         for model in relight.MODELS:
-            rel.render(edits, model=model)  # warm-up
+            rel.render(edits, model=model, cast_shadows=False)  # warm-up
             ts = []
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                rel.render(edits, model=model)
+                rel.render(edits, model=model, cast_shadows=False)
                 ts.append(time.perf_counter() - t0)
             ms = 1e3 * float(np.median(ts))
             res[(name, model)] = ms
             rows.append([name, model, ms, 1e3 * float(np.min(ts)), "yes" if ms < TARGET_MS else "NO"])
+    # cast shadows: the first render of a light traces its visibility (the first of all also builds
+    # the mesh), later renders of the same (direction, radius) reuse it
+    shadowed = {}
+    for name in ("ceiling", "left"):
+        edits = [ADD_LIGHTS[name]]
+        t0 = time.perf_counter()
+        rel.render(edits, cast_shadows=True)
+        first = 1e3 * (time.perf_counter() - t0)
+        ts = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            rel.render(edits, cast_shadows=True)
+            ts.append(time.perf_counter() - t0)
+        ms = 1e3 * float(np.median(ts))
+        shadowed[name] = first
+        res[(f"add_light {name} shadowed", "cached")] = ms
+        res[(f"add_light {name} shadowed", "first")] = first
+        rows.append([f"add_light {name} + shadows (first: {first:.0f} ms, tracing {rel.shadow_samples} rays/px)",
+                     relight.DEFAULT_MODEL, ms, 1e3 * float(np.min(ts)), "yes" if ms < TARGET_MS else "NO"])
     text = "\n".join([
         f"### Speed: one global edit at {w}x{h}",
         "",
@@ -200,7 +226,8 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
     decompose = DECOMPOSITIONS[decomposition]
     w, h = size
     names = list(ADD_LIGHTS) + list(OTHER_EDITS)
-    cols = ["additive", "paper", "no-refine", "input", "LIME"]
+    cols = ["additive", "paper", "additive+shadows", "paper+shadows", "no-refine", "input", "LIME"]
+    n_main = 6  # columns averaged over add_light edits (all but LIME)
     scores = {(n, c): [] for n in names for c in cols}
     t_decomp = []
     for seed in seeds:
@@ -212,8 +239,10 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
         for name in names:
             edit = {**ADD_LIGHTS, **OTHER_EDITS}[name]
             gt = synthetic.render_relit(scene, [edit])
-            scores[(name, "additive")].append(_si_psnr(rel.render([edit], model="additive"), gt))
-            scores[(name, "paper")].append(_si_psnr(rel.render([edit], model="paper"), gt))
+            for model in relight.MODELS:
+                for shadows in (False, True):
+                    col = model + ("+shadows" if shadows else "")
+                    scores[(name, col)].append(_si_psnr(rel.render([edit], model=model, cast_shadows=shadows), gt))
             scores[(name, "no-refine")].append(_si_psnr(rel_raw.render([edit]), gt))
             scores[(name, "input")].append(_si_psnr(scene.rgb, gt))
             if edit["type"] == "gamma":
@@ -222,16 +251,18 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
                 from geo_relight.io import write_png8
 
                 g = 1.0 / max(float(np.percentile(gt, 99)), 1e-6)
-                pics = [scene.rgb, rel.render([edit], model="additive"), rel.render([edit], model="paper"), gt]
+                pics = [scene.rgb, rel.render([edit], model="paper", cast_shadows=False),
+                        rel.render([edit], model="paper", cast_shadows=True), gt]
                 write_png8(out_dir / f"relight_{decomposition}_left.png", np.concatenate(pics, axis=1) * g)
     mean = {k: (float(np.mean(v)) if v else float("nan")) for k, v in scores.items()}
     rows = [[n] + [mean[(n, c)] if scores[(n, c)] else "-" for c in cols] for n in names]
-    add = {c: float(np.mean([mean[(n, c)] for n in ADD_LIGHTS])) for c in cols[:4]}
+    add = {c: float(np.mean([mean[(n, c)] for n in ADD_LIGHTS])) for c in cols[:n_main]}
     groups = {"moderate": [n for n in ADD_LIGHTS if " x" not in n],
               f"x{STRONG:g}": [n for n in ADD_LIGHTS if " x" in n]}
     for g, members in groups.items():
-        add[g] = {c: float(np.mean([mean[(n, c)] for n in members])) for c in cols[:4]}
-        rows.append([f"**mean add_light {g}**"] + [add[g][c] for c in cols[:4]] + ["-"])
+        add[g] = {c: float(np.mean([mean[(n, c)] for n in members])) for c in cols[:n_main]}
+        rows.append([f"**mean add_light {g}**"] + [add[g][c] for c in cols[:n_main]] + ["-"])
+    rows.append(["**mean add_light all**"] + [add[c] for c in cols[:n_main]] + ["-"])
     return rows, mean, add, float(np.mean(t_decomp))
 
 
@@ -243,12 +274,13 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
     rt_text, rt = bench_roundtrip(out_dir)
     rows, mean, add, t_dec = bench_accuracy(decomposition, seeds, size, out_dir)
     label = "ORACLE decomposition (true shading, R = I / S)" if decomposition == "oracle" else "real pipeline"
-    best = max(("additive", "paper"), key=lambda m: add[m])
-    gains = {g: add[g][relight.DEFAULT_MODEL] - add[g]["input"] for g in ("moderate", f"x{STRONG:g}")}
-    gain = add[relight.DEFAULT_MODEL] - add["input"]
+    best = max(("additive", "paper", "additive+shadows", "paper+shadows"), key=lambda m: add[m])
+    gains = {g: add[g][DEFAULT_COLUMN] - add[g]["input"] for g in ("moderate", f"x{STRONG:g}")}
+    gain = add[DEFAULT_COLUMN] - add["input"]
     gamma_rows = [n for n in OTHER_EDITS if OTHER_EDITS[n]["type"] == "gamma"]
-    beat_lime = all(mean[(n, relight.DEFAULT_MODEL)] > mean[(n, "LIME")] for n in gamma_rows)
-    worst_ms = max(v for (name, model), v in speed.items() if name.startswith("add_light"))
+    beat_lime = all(mean[(n, DEFAULT_COLUMN)] > mean[(n, "LIME")] for n in gamma_rows)
+    worst_ms = max(v for (name, model), v in speed.items() if name.startswith("add_light") and model in relight.MODELS)
+    shadow_ms = max(v for (name, kind), v in speed.items() if name.endswith("shadowed") and kind == "first")
     summary = {
         "decomposition": decomposition,
         "add_light_gain_db": gain,
@@ -256,6 +288,8 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
         "beats_lime_on_gamma": beat_lime,
         "best_model": best,
         "worst_add_light_ms": worst_ms,
+        "first_shadowed_add_light_ms": shadow_ms,
+        "default_column": DEFAULT_COLUMN,
     }
     (out_dir / f"bench_relight_{decomposition}.json").write_text(
         json.dumps({"summary": summary, "si_psnr": {f"{k[0]} | {k[1]}": v for k, v in mean.items()},
@@ -269,14 +303,18 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
         f"### Accuracy against ground truth: {label}",
         "",
         f"si-PSNR in dB, mean over seeds {list(seeds)} at {w}x{h} (decomposition {t_dec:.1f} s per scene)."
-        " `additive`/`paper`: the method with each model (true normals); `no-refine`: the default model"
-        " with normals of the raw depth; `input`: the input with its best global gain;"
+        " `additive`/`paper`: the method with each model (true normals), unoccluded added light;"
+        " `+shadows`: the same with cast shadows from the depth mesh (`Relighter(cast_shadows=True)`);"
+        " `no-refine`: the defaults with normals and depth of the raw capture;"
+        " `input`: the input with its best global gain;"
         " `LIME`: Guo et al. 2016 with gamma = the edit's (sRGB domain).",
         "",
-        table(["edit", "additive", "paper", "no-refine", "input", "LIME"], rows),
+        table(["edit"] + ["additive", "paper", "additive+shadows", "paper+shadows", "no-refine", "input", "LIME"],
+              rows),
         "",
-        f"Default model `{relight.DEFAULT_MODEL}`; closer to ground truth on add_light here: `{best}`"
-        f" ({add['additive']:.2f} vs {add['paper']:.2f} dB)."
+        f"Defaults `{DEFAULT_COLUMN}`; closest to ground truth on add_light here: `{best}` ("
+        + ", ".join(f"{c} {add[c]:.2f}" for c in ("additive", "paper", "additive+shadows", "paper+shadows"))
+        + " dB)."
         f" Gain over the input on add_light, all {len(ADD_LIGHTS)}: {gain:+.2f} dB (target >= {TARGET_GAIN_DB:.0f}:"
         f" {'met' if gain >= TARGET_GAIN_DB else 'NOT met'}; "
         + ", ".join(f"{g} {v:+.2f} dB" for g, v in gains.items())
@@ -285,7 +323,8 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
            " every method (moderate edits cannot gain more than that row minus the input's score)."
            if decomposition == "oracle" else "")
         + " Beats LIME on gamma edits: "
-        f"{'yes' if beat_lime else 'NO'}; slowest add_light edit {worst_ms:.1f} ms (target < {TARGET_MS:.0f}).",
+        f"{'yes' if beat_lime else 'NO'}; slowest unshadowed add_light edit {worst_ms:.1f} ms (target <"
+        f" {TARGET_MS:.0f}); first shadowed add_light at 640x480 {shadow_ms:.0f} ms (then cached).",
         "",
     ])
 

@@ -68,16 +68,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("decompose", help="run the pipeline on a color + depth pair and write a scene bundle")
     d.add_argument("rgb", help="color image (PNG/JPG/PPM, 8 or 16 bit, sRGB)")
-    d.add_argument("depth", help="depth map (16-bit PNG/PGM, NYU raw PGM, SUN bit-shifted PNG, .npy/.exr/.tiff metres)")
+    d.add_argument(
+        "depth", help="depth map (16-bit PNG/PGM, NYU raw PGM, SUN bit-shifted PNG, .npy/.exr/.tiff metres)"
+    )
     d.add_argument(
         "--intrinsics",
         help="Open3D intrinsics JSON, a preset (primesense, nyu, tum-fr1/2/3, icl-nuim, sun-xtion) "
         "or fx,fy,cx,cy in pixels; default: primesense scaled to the image, with a warning",
     )
-    d.add_argument("--depth-scale", type=float, help="depth units per metre for 16-bit depth (default 1000; TUM 5000)")
-    d.add_argument("--depth-format", default="auto", choices=DEPTH_FORMATS, help="depth encoding (default: auto)")
-    d.add_argument("--no-refine", action="store_true", help="skip shading-based depth refinement (paper Fig. 13 ablation)")
-    d.add_argument("--normal-radius", type=float, default=0.05, help="normal estimation search radius in metres")
+    d.add_argument(
+        "--depth-scale", type=float, help="depth units per metre for 16-bit depth (default 1000; TUM 5000)"
+    )
+    d.add_argument(
+        "--depth-format", default="auto", choices=DEPTH_FORMATS, help="depth encoding (default: auto)"
+    )
+    d.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="skip shading-based depth refinement (paper Fig. 13 ablation)",
+    )
+    d.add_argument(
+        "--normal-radius", type=float, default=0.05, help="normal estimation search radius in metres"
+    )
     d.add_argument("--normal-max-nn", type=int, default=30, help="normal estimation neighbour count")
     d.add_argument("--out", required=True, help="bundle directory to write")
     d.add_argument("--quiet", action="store_true", help="no progress messages")
@@ -93,15 +105,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("bundle", help="scene bundle directory")
     src = r.add_mutually_exclusive_group(required=True)
     src.add_argument("--edits", help="edits JSON file (a list of operations)")
-    src.add_argument("--add-light", type=_vec3, metavar="X,Y,Z", help="add a light toward this camera-frame direction")
-    src.add_argument("--remove-light", type=_vec3, metavar="X,Y,Z", help="remove the lighting around this direction")
+    src.add_argument(
+        "--add-light", type=_vec3, metavar="X,Y,Z", help="add a light toward this camera-frame direction"
+    )
+    src.add_argument(
+        "--remove-light", type=_vec3, metavar="X,Y,Z", help="remove the lighting around this direction"
+    )
     src.add_argument("--env", metavar="EDITED", help="an edited envmap export (PNG cross/faces or EXR)")
     src.add_argument("--gamma", type=float, help="shading gamma S_ref (S/S_ref)^g")
     src.add_argument("--exposure", type=float, help="environment gain")
-    r.add_argument("--radius", type=float, help="cap radius in degrees (add-light default 30; required for remove-light)")
-    r.add_argument("--intensity", type=float, default=4.0, help="added radiance in units of the mean radiance (default 4)")
+    r.add_argument(
+        "--radius", type=float, help="cap radius in degrees (add-light default 30; required for remove-light)"
+    )
+    r.add_argument(
+        "--intensity",
+        type=float,
+        default=4.0,
+        help="added radiance in units of the mean radiance (default 4)",
+    )
     r.add_argument("--color", type=_vec3, default=None, metavar="R,G,B", help="light color (default 1,1,1)")
-    r.add_argument("--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)")
+    r.add_argument(
+        "--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)"
+    )
     r.add_argument("--out", required=True, help="output .png (8-bit sRGB) or .npy/.exr (linear float32)")
 
     n = sub.add_parser("enhance", help="LIME / gamma low-light enhancement baselines")
@@ -121,8 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
 def edits_from_args(args) -> list[dict]:
     """The edit operations a ``relight`` command line stands for (the same JSON as ``--edits``)."""
     if args.add_light is not None:
-        op = {"type": "add_light", "direction": args.add_light, "radius_deg": args.radius or 30.0,
-              "intensity": args.intensity}
+        op = {
+            "type": "add_light",
+            "direction": args.add_light,
+            "radius_deg": args.radius or 30.0,
+            "intensity": args.intensity,
+        }
         if args.color is not None:
             op["color"] = args.color
         return [op]
@@ -181,7 +210,9 @@ def _cmd_envmap(args) -> None:
     if args.layout == "faces":
         export_envmap(env, out, layout="faces", size=args.size, exposure=exposure)
     else:
-        _atomic_write(out, lambda t: export_envmap(env, t, layout=args.layout, size=args.size, exposure=exposure))
+        _atomic_write(
+            out, lambda t: export_envmap(env, t, layout=args.layout, size=args.size, exposure=exposure)
+        )
 
 
 def _cmd_relight(args) -> None:

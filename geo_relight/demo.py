@@ -20,10 +20,18 @@ __all__ = ["DEMO_EDITS", "run_demo"]
 #: Edits shown by the demo, each in the edits-JSON contract.
 DEMO_EDITS = {
     "light_from_above": [{"type": "add_light", "direction": [0, -1, 0.3], "radius_deg": 30, "intensity": 6}],
-    "light_from_left": [{"type": "add_light", "direction": [-1, -0.3, -0.2], "radius_deg": 30, "intensity": 6}],
+    "light_from_left": [
+        {"type": "add_light", "direction": [-1, -0.3, -0.2], "radius_deg": 30, "intensity": 6}
+    ],
     "light_from_front": [{"type": "add_light", "direction": [0, -0.2, -1], "radius_deg": 30, "intensity": 6}],
     "warm_light_plus_exposure": [
-        {"type": "add_light", "direction": [0.6, -0.8, 0.0], "radius_deg": 25, "intensity": 8, "color": [1.0, 0.8, 0.55]},
+        {
+            "type": "add_light",
+            "direction": [0.6, -0.8, 0.0],
+            "radius_deg": 25,
+            "intensity": 8,
+            "color": [1.0, 0.8, 0.55],
+        },
         {"type": "exposure", "gain": 2.0},
     ],
     "gamma_0.7": [{"type": "gamma", "gamma": 0.7}],
@@ -31,7 +39,12 @@ DEMO_EDITS = {
 
 
 def run_demo(
-    out_dir, *, width: int = 640, height: int = 480, seed: int = 0, progress: Callable[[str], None] | None = None
+    out_dir,
+    *,
+    width: int = 640,
+    height: int = 480,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
 ) -> Path:
     """Generate the default scene, decompose it, relight it, write ``contact_sheet.png``.
 
@@ -52,7 +65,9 @@ def run_demo(
     say(f"generating the synthetic scene (seed {seed}, {width}x{height})")
     syn = synthetic.make_room_scene(seed=seed, width=width, height=height)
     paths = synthetic.save_scene(syn, out / "input")
-    scene = Scene.from_files(paths["color"], paths["depth"], intrinsics=str(paths["intrinsics"]), progress=say)
+    scene = Scene.from_files(
+        paths["color"], paths["depth"], intrinsics=str(paths["intrinsics"]), progress=say
+    )
     scene.save(out / "bundle")
     scene = Scene.load(out / "bundle")
 
@@ -78,5 +93,7 @@ def run_demo(
     scene.export_envmap(out / "envmap_light_from_above.png", edits=DEMO_EDITS["light_from_above"])
     tiles.append(("envmap", io.read_color(out / "envmap_original.png"), True))
     tiles.append(("envmap + light above", io.read_color(out / "envmap_light_from_above.png"), True))
-    io.write_png8(out / "contact_sheet.png", contact_sheet(tiles, cols=4).astype(np.float32) / 255.0, srgb=False)
+    io.write_png8(
+        out / "contact_sheet.png", contact_sheet(tiles, cols=4).astype(np.float32) / 255.0, srgb=False
+    )
     return out

@@ -162,7 +162,9 @@ def estimate_normals(
     if m.sum() < 3:
         return out
     cloud = depth_to_cloud(depth, m, intrinsics)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.radius, max_nn=int(config.max_nn)))
+    cloud.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=config.radius, max_nn=int(config.max_nn))
+    )
     n = np.asarray(cloud.normals, dtype=np.float32)
     p = np.asarray(cloud.points, dtype=np.float32)
     # Orientation toward the camera at the origin: flip where n . p > 0 (same rule as
@@ -214,7 +216,9 @@ def depth_to_mesh(depth, mask, intrinsics: Intrinsics, *, max_jump: float = 0.05
         o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)),
     )
     if rgb is not None:
-        mesh.vertex_colors = o3d.utility.Vector3dVector(linear_to_srgb(np.asarray(rgb).reshape(-1, 3)).astype(np.float64))
+        mesh.vertex_colors = o3d.utility.Vector3dVector(
+            linear_to_srgb(np.asarray(rgb).reshape(-1, 3)).astype(np.float64)
+        )
     mesh.compute_vertex_normals()
     return mesh
 

@@ -19,16 +19,29 @@ pixel. Two models of how an edit changes the shading:
                 distant light that the scene does not occlude).
 
 Both reproduce the input exactly without edits. The default is the model the
-benchmark (``benchmarks/bench_relight.py``) finds closer to ground truth,
-``'paper'``: with the real pipeline (refinement + intrinsic decomposition) it
-won all 10 add_light edits, by 0.7 dB on average (23.8 vs 23.1 dB si-PSNR,
-seeds 1-3, 320x240); with an oracle decomposition (true shading) the additive
-model was 0.4 dB better (29.5 vs 29.1 dB), winning 6 of 10. The reason is
-structural: since ``R S H = I``, the paper model's increment
-``R L dSH H = I dSH / SH`` depends only on the input image, the normals and
-the smooth SH fit, not on how the decomposition split ``I`` into ``R`` and
-``S``; the additive increment ``R dE H = I dE / S`` inherits every error of
-``S``.
+benchmark (``benchmarks/bench_relight.py``, 10 add_light edits, seeds 1-3,
+320x240, si-PSNR) finds closer to ground truth once cast shadows are on (the
+default): ``'additive'``, 30.5 vs 29.4 dB with an oracle decomposition (true
+shading) and 24.5 vs 24.4 dB with the real pipeline. Without shadows the real
+pipeline slightly preferred ``'paper'`` (23.9 vs 23.9 dB, ties on average;
+earlier runs 0.7 dB): the paper model's increment ``R L dSH H = I dSH / SH``
+depends only on the input, the normals and the smooth SH fit, while the
+additive increment ``R dE H = I dE / S`` inherits every error of ``S``; with
+visibility applied to ``dE`` the additive form is the physically right one.
+
+Cast shadows (``Relighter(depth=..., intrinsics=..., cast_shadows=True)``,
+the default when the depth is given): both models multiply the added
+irradiance ``dE`` of an ``add_light`` by the cap's visibility through the
+depth mesh, so surfaces behind furniture stay dark. The caster is the grid
+mesh cut at depth jumps, without the room shell (the light is distant and
+outside the room: floor, walls and ceiling must not occlude it), rays up to
+``shadow_max_distance`` = 2 m. On the benchmark (10 add_light edits, seeds 1-3,
+320x240) shadows raised si-PSNR with the oracle decomposition from 29.5 to
+30.5 dB (additive) and 29.1 to 29.4 dB (paper), with the real pipeline from
+23.7 to 24.3 dB (additive) and 23.7 to 24.2 dB (paper). Measured and rejected:
+a rubber sheet across silhouettes (objects reach back to the wall: -1.0 to
+-1.2 dB against the cut mesh on the oracle) and keeping the shell (worse than
+no shadows: floor next to a wall, ceiling above everything).
 
 References
 ----------
@@ -54,11 +67,14 @@ from geo_relight import sh as _sh
 
 __all__ = [
     "DEFAULT_MODEL",
+    "DEFAULT_CAST_SHADOWS",
     "MODELS",
     "LightingConfig",
     "Lighting",
     "estimate_lighting",
     "fill_normals",
+    "cap_samples",
+    "light_visibility",
     "Relighter",
 ]
 
@@ -66,7 +82,7 @@ log = logging.getLogger(__name__)
 
 MODELS = ("additive", "paper")
 #: Default relighting model, chosen by the ground-truth benchmark (see the module docstring).
-DEFAULT_MODEL = "paper"
+DEFAULT_MODEL = "additive"
 _Y00 = 0.5 / math.sqrt(math.pi)
 _MU_TABLE = np.linspace(-1.0, 1.0, 8193)  # cos(normal, light) samples of the exact cap irradiance
 
@@ -77,6 +93,183 @@ def _lookup_table(table: np.ndarray, mu: np.ndarray) -> np.ndarray:
     i = (mu * half + (half + np.float32(0.5))).astype(np.int32)
     np.clip(i, 0, len(_MU_TABLE) - 1, out=i)
     return table.astype(np.float32)[i]
+
+
+#: Default of ``Relighter(cast_shadows=...)`` when depth and intrinsics are given: on, because it
+#: raised si-PSNR for both models and both decompositions on the benchmark (module docstring).
+DEFAULT_CAST_SHADOWS = True
+#: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
+_SHADOW_OFFSET = 0.004
+#: Mesh of the shadow caster: triangles with a relative depth jump above this are cut (inf = rubber sheet).
+#: Shadow-caster mesh: triangles whose relative depth jump exceeds this are cut (``math.inf`` = a rubber
+#: sheet across silhouettes; it cost 1.1 dB on the oracle benchmark by making objects reach back to the wall).
+_SHADOW_MAX_JUMP = 0.05
+#: Drop the room shell (bounding planes, :func:`_shell_mask`) from the shadow caster.
+_SHADOW_DROP_SHELL = True
+_SHADOW_CHUNK = 8  # light directions per test_occlusions call
+
+
+def cap_samples(direction, radius_deg: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fibonacci directions inside a soft cap and their quadrature weights.
+
+    Parameters
+    ----------
+    direction : (3,) float
+        Cap axis (normalised here), camera frame, toward the light.
+    radius_deg : float
+        Cap radius in degrees; samples cover ``radius + SOFT_EDGE_DEG / 2``.
+    n : int
+        Number of directions, >= 1.
+
+    Returns
+    -------
+    directions : (n, 3) float32
+        Unit vectors, uniform in solid angle (a Fibonacci spiral in
+        ``cos theta`` about the axis).
+    weights : (n,) float64
+        ``w(theta_i) * Omega / n`` with ``w`` the soft cap weight
+        (:func:`geo_relight.envmap.cap_weight`) and ``Omega`` the solid angle
+        covered, so ``sum_i weights_i f(omega_i) ~ int w f d omega``.
+    """
+    d = _env._unit(direction)
+    t_max = math.radians(min(float(radius_deg) + _env.SOFT_EDGE_DEG / 2, 180.0))
+    c_min = math.cos(t_max)
+    i = np.arange(int(n)) + 0.5
+    ct = 1.0 - (1.0 - c_min) * i / n
+    st = np.sqrt(np.maximum(0.0, 1.0 - ct * ct))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(d, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    dirs = (st * np.cos(phi))[:, None] * e1 + (st * np.sin(phi))[:, None] * e2 + ct[:, None] * d
+    weights = _env.cap_weight(ct, float(radius_deg)) * (2.0 * math.pi * (1.0 - c_min) / n)
+    return dirs.astype(np.float32), weights
+
+
+def _shell_mask(points: np.ndarray, valid: np.ndarray, *, max_planes: int = 8, min_share: float = 0.03,
+                threshold: float = 0.03, behind_tol: float = 0.1, max_behind: float = 0.01) -> np.ndarray:
+    """Pixels on the room shell: large planes that bound the scene (nothing seen behind them).
+
+    RANSAC planes (``open3d`` ``segment_plane``, ``threshold`` metres) with at
+    least ``min_share`` of the valid points are peeled off one by one; a plane
+    is a shell plane (floor, wall, ceiling) when at most ``max_behind`` of all
+    valid points lie more than ``behind_tol`` metres behind it (on the side
+    away from the camera). Furniture faces have the floor or a wall behind
+    them and are kept.
+    """
+    import open3d as o3d
+
+    pts = points[valid].astype(np.float64)
+    shell = np.zeros(valid.shape, bool)
+    if len(pts) < 100:
+        return shell
+    rng = np.random.default_rng(0)
+    o3d.utility.random.seed(0)  # RANSAC: the same planes on every run
+    sub = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
+    remaining = sub
+    for _ in range(max_planes):
+        if len(remaining) < min_share * len(sub):
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+        coef, inl = cloud.segment_plane(threshold, 3, 200)
+        a, b, c, d = np.asarray(coef, dtype=np.float64).reshape(4)
+        if len(inl) < min_share * len(sub):
+            break
+        nrm = np.array([a, b, c])
+        if d < 0:  # orient the plane so that the camera (origin) is on its positive side
+            nrm, d = -nrm, -d
+        behind = np.mean(sub @ nrm + d < -behind_tol)
+        if behind <= max_behind:
+            dist = points @ nrm + d
+            shell |= np.abs(dist) < threshold  # hole pixels too (their filled depth)
+        keep = np.ones(len(remaining), bool)
+        keep[inl] = False
+        remaining = remaining[keep]
+    return shell
+
+
+def _shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, max_jump: float, drop_shell: bool = True):
+    """Ray-casting scene of the depth mesh (holes filled, room shell dropped) and the (H, W, 3) surface points."""
+    import open3d as o3d
+
+    from geo_relight import geometry as _geo
+
+    filled = _geo.fill_depth_holes(depth, valid)
+    mesh = _geo.depth_to_mesh(filled, None, intrinsics, max_jump=max_jump)
+    pts = _geo.backproject(filled, intrinsics)
+    tris = np.asarray(mesh.triangles)
+    if drop_shell:
+        shell = _shell_mask(pts, valid).reshape(-1)
+        tris = tris[~np.all(shell[tris], axis=1)]
+    rc = o3d.t.geometry.RaycastingScene()
+    if len(tris):
+        rc.add_triangles(o3d.core.Tensor(pts.reshape(-1, 3)), o3d.core.Tensor(tris.astype(np.uint32)))
+    return rc, pts
+
+
+def light_visibility(
+    scene, points: np.ndarray, normals: np.ndarray, direction, radius_deg: float, *,
+    n_samples: int = 32, max_distance: float = 2.0, offset: float = _SHADOW_OFFSET,
+) -> np.ndarray:
+    """Cosine-weighted fraction of a distant soft cap light that each point sees.
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+        The occluders (e.g. the mesh of the depth image).
+    points : (P, 3) float
+        Surface points, metres, camera frame.
+    normals : (P, 3) float
+        Their unit normals.
+    direction : (3,) float
+        Cap axis toward the light.
+    radius_deg : float
+    n_samples : int
+        Directions of :func:`cap_samples`.
+    max_distance : float
+        Occluders farther than this along a ray (metres) are ignored: the light
+        is distant and outside the room, only nearby geometry casts shadows.
+    offset : float
+        Ray origins are ``p + offset z n`` (``z`` the point's depth) so the
+        surface does not shadow itself.
+
+    Returns
+    -------
+    visibility : (P,) float32
+        ``v = sum_i q_i max(0, n . w_i) V(p, w_i) / sum_i q_i max(0, n . w_i)``
+        in [0, 1]; 0 where no sample is above the horizon (the light is
+        behind the surface, which also removes the band-2 ringing there). The
+        shadowed irradiance is ``v E_cap(n . d)``.
+    """
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if not max_distance > 0:
+        raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
+    dirs, q = cap_samples(direction, radius_deg, int(n_samples))
+    keep = q > 0
+    dirs, q = dirs[keep], q[keep].astype(np.float32)
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+    origins = p + (np.float32(offset) * np.abs(p[:, 2:3])) * n
+    num = np.zeros(p.shape[0], np.float32)
+    den = np.zeros(p.shape[0], np.float32)
+    for j in range(0, len(dirs), _SHADOW_CHUNK):
+        om = dirs[j : j + _SHADOW_CHUNK]
+        wc = np.maximum(n @ om.T, 0.0) * q[j : j + _SHADOW_CHUNK]  # (P, k)
+        lit = np.nonzero(wc.max(axis=1) > 0)[0]
+        den += wc.sum(axis=1)
+        if lit.size == 0:
+            continue
+        rays = np.empty((lit.size, len(om), 6), np.float32)
+        rays[..., :3] = origins[lit, None]
+        rays[..., 3:] = om[None]
+        occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
+        num[lit] += np.where(occ, 0.0, wc[lit]).sum(axis=1)
+    vis = np.zeros(p.shape[0], np.float32)
+    pos = den > 0
+    vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
+    return vis
 
 
 @dataclass(frozen=True)
@@ -287,6 +480,23 @@ class Relighter:
         dominate the error) and costs ~3 ms per light at 640 x 480. The
         environment (:meth:`environment`, ``m`` of later edits) stays order 2
         either way.
+    depth : (H, W) float, optional
+        The (refined) depth in metres, 0 where missing, that casts the
+        shadows of added lights. Needs ``intrinsics``; without both, shadows
+        are off.
+    intrinsics : geo_relight.camera.Intrinsics, optional
+        Pinhole intrinsics of ``depth`` (its size must be the image's).
+    cast_shadows : bool, optional
+        Default of :meth:`render`'s ``cast_shadows``: shade each ``add_light``
+        with its visibility through the depth mesh (:meth:`visibility`).
+        Default :data:`DEFAULT_CAST_SHADOWS` when ``depth`` is given, else
+        False; ``True`` without ``depth`` is a ValueError.
+    shadow_samples : int
+        Directions per light of :func:`cap_samples` (rays per pixel), >= 1.
+    shadow_max_distance : float
+        Occluders farther than this along a shadow ray (metres) are ignored.
+        The room shell is removed from the caster already; this also keeps
+        undetected walls from shadowing their neighbourhood.
 
     Notes
     -----
@@ -311,6 +521,17 @@ class Relighter:
 
     The output is ``R * max(S, 0) * shadow``. For the paper model
     ``S' = S + L dSH = L SH'`` wherever ``SH >= eps`` (eq. 30).
+
+    Cast shadows (an extension of the paper, which shadows added light only
+    through ``L``): with ``cast_shadows`` each ``add_light`` adds
+    ``D k m color V(p) E_cap(n . d)`` (``E_cap`` exact or band 2 per
+    ``exact_lights``), ``V`` the cosine-weighted visible fraction of the cap
+    (:func:`light_visibility`) through a mesh of the depth: holes filled
+    (:func:`geo_relight.geometry.fill_depth_holes`), cut at relative depth
+    jumps above 5 % (:func:`geo_relight.geometry.depth_to_mesh`), without the
+    room shell (large planes with nothing behind them: floor, walls, ceiling;
+    the light is distant and outside the room, so only furniture occludes
+    it). ``V`` is traced once per ``(direction, radius)`` and cached.
     """
 
     def __init__(
@@ -327,6 +548,11 @@ class Relighter:
         envmap_method: str = "texel",
         default_model: str | None = None,
         exact_lights: bool = True,
+        depth: np.ndarray | None = None,
+        intrinsics=None,
+        cast_shadows: bool | None = None,
+        shadow_samples: int = 32,
+        shadow_max_distance: float = 2.0,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -371,6 +597,79 @@ class Relighter:
         )
         if not self.envmap_exposure > 0:
             raise ValueError(f"envmap_exposure must be > 0, got {envmap_exposure!r}")
+        self._init_shadows(depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance)
+
+    def _init_shadows(self, depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance):
+        if (depth is None) != (intrinsics is None):
+            raise ValueError("depth and intrinsics must be given together (both or neither), got "
+                             f"depth={'None' if depth is None else 'array'}, intrinsics={intrinsics!r}")
+        if depth is not None:
+            z = np.asarray(depth, dtype=np.float32)
+            if z.shape != self.shape:
+                raise ValueError(f"depth must have shape {self.shape}, got {z.shape}")
+            size = (int(intrinsics.width), int(intrinsics.height))
+            if size != (self.shape[1], self.shape[0]):
+                raise ValueError(f"intrinsics are for {size[0]}x{size[1]} but the image is "
+                                 f"{self.shape[1]}x{self.shape[0]}")
+            zvalid = self.valid & np.isfinite(z) & (z > 0)
+            if not zvalid.any():
+                raise ValueError("depth has no valid pixel inside the mask: cannot cast shadows")
+            self._depth = np.where(zvalid, z, 0.0).astype(np.float32)
+            self._depth_valid = zvalid
+        else:
+            self._depth = self._depth_valid = None
+        self._intrinsics = intrinsics
+        if cast_shadows is None:
+            cast_shadows = DEFAULT_CAST_SHADOWS and depth is not None
+        elif cast_shadows and depth is None:
+            raise ValueError("cast_shadows=True needs depth= and intrinsics= (the geometry that casts them)")
+        self.cast_shadows = bool(cast_shadows)
+        if int(shadow_samples) != shadow_samples or shadow_samples < 1:
+            raise ValueError(f"shadow_samples must be an integer >= 1, got {shadow_samples!r}")
+        if not (math.isfinite(shadow_max_distance) and shadow_max_distance > 0):
+            raise ValueError(f"shadow_max_distance must be a positive number of metres, got {shadow_max_distance!r}")
+        self.shadow_samples = int(shadow_samples)
+        self.shadow_max_distance = float(shadow_max_distance)
+        self._caster = None  # (RaycastingScene, (H W, 3) points), built on the first shadowed render
+        self._visibility: dict = {}  # (direction, radius) -> (H W,) float32
+
+    def visibility(self, direction, radius_deg: float) -> np.ndarray:
+        """Cast-shadow visibility of a distant soft cap light at every pixel (cached).
+
+        Parameters
+        ----------
+        direction : (3,) float
+            Toward the light, camera frame (normalised here).
+        radius_deg : float
+
+        Returns
+        -------
+        visibility : (H, W) float32
+            :func:`light_visibility` of the depth mesh (holes filled, cut at
+            depth jumps, room shell removed; see the class Notes),
+            ``shadow_samples`` directions, occluders within
+            ``shadow_max_distance`` metres. Read-only; cached by
+            ``(direction, radius_deg)``. The first call also builds the mesh
+            (about 1 s at 640 x 480); each new light traces
+            ``shadow_samples`` rays per lit pixel (3-4 s at 640 x 480 with 32 on
+            a loaded 2-core machine).
+        """
+        if self._depth is None:
+            raise ValueError("this Relighter has no depth: pass depth= and intrinsics= to cast shadows")
+        d = _env._unit(direction)
+        key = (tuple(np.round(d, 12)), float(radius_deg))
+        vis = self._visibility.get(key)
+        if vis is None:
+            if self._caster is None:
+                rc, pts = _shadow_caster(self._depth, self._depth_valid, self._intrinsics, _SHADOW_MAX_JUMP,
+                                         _SHADOW_DROP_SHELL)
+                self._caster = (rc, pts.reshape(-1, 3))
+            rc, pts = self._caster
+            vis = light_visibility(rc, pts, self._normals_t.T, d, float(radius_deg), n_samples=self.shadow_samples,
+                                   max_distance=self.shadow_max_distance)
+            vis.setflags(write=False)
+            self._visibility[key] = vis
+        return vis.reshape(self.shape)
 
     # ---- the edit machine -----------------------------------------------------------------------
 
@@ -391,15 +690,19 @@ class Relighter:
             return new - env
         return None
 
-    def _run(self, edits, base_dir, model: str | None, image: bool):
+    def _run(self, edits, base_dir, model: str | None, image: bool, shadows: bool | None = None):
         model = self.default_model if model is None else model
         if model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        shadows = self.cast_shadows if shadows is None else bool(shadows)
+        if shadows and self._depth is None:
+            raise ValueError("cast_shadows=True needs a Relighter built with depth= and intrinsics=")
+        shadows = shadows and image
         ops = _env.parse_edits(edits, base_dir=base_dir)
         env = self.environment0.copy()
         s = None  # (H, W, C) shading, C = 1 while gray; materialised on the first edit that needs it
         pending = np.zeros((9, 3))  # radiance change not yet shaded
-        lights: list[list] = []  # add_light caps shaded exactly: [direction, radius, (3,) radiance scale]
+        lights: list[list] = []  # add_light caps shaded one by one: [direction, radius, (3,) radiance scale]
         dirty = False
 
         def flush(s):
@@ -418,10 +721,15 @@ class Relighter:
                     col = None if col is None else col * self._detail_flat[:, None]
             nx, ny, nz = self._normals_t
             for d, radius, scale in lights:
-                mu = nx * np.float32(d[0])
-                mu += ny * np.float32(d[1])
-                mu += nz * np.float32(d[2])
-                e = _lookup_table(_env.cap_irradiance(_MU_TABLE, radius), mu)
+                if self.exact_lights:
+                    mu = nx * np.float32(d[0])
+                    mu += ny * np.float32(d[1])
+                    mu += nz * np.float32(d[2])
+                    e = _lookup_table(_env.cap_irradiance(_MU_TABLE, radius), mu)
+                else:  # band-2 irradiance of the unit cap (only reached with shadows)
+                    e = (self._bands * _env.cap_sh(d, radius, order=2)).astype(np.float32) @ self._basis_t
+                if shadows:
+                    e *= self.visibility(d, radius).reshape(-1)
                 if model == "paper":
                     e *= self._detail_flat  # before the colour broadcast: one channel of work
                 if np.all(scale == scale[0]):
@@ -448,7 +756,7 @@ class Relighter:
             dl = self._delta_env(op, env, i)
             if dl is not None:
                 env = env + dl
-                if self.exact_lights and isinstance(op, _env.AddLight):
+                if (self.exact_lights or shadows) and isinstance(op, _env.AddLight):
                     scale = dl[0] / (_env.cap_sh(op.direction, op.radius_deg, order=0)[0] or 1.0)
                     lights.append([op.direction, op.radius_deg, scale])
                 else:
@@ -482,7 +790,8 @@ class Relighter:
 
     # ---- public API -------------------------------------------------------------------------------
 
-    def render(self, edits, *, model: str | None = None, base_dir=None) -> np.ndarray:
+    def render(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None
+               ) -> np.ndarray:
         """Relight the image after ``edits`` (global mode, eq. 30).
 
         Parameters
@@ -495,13 +804,17 @@ class Relighter:
         base_dir : path-like, optional
             Folder for relative ``envmap`` paths (default: the edits file's
             folder when a path is given).
+        cast_shadows : bool, optional
+            Shadow ``add_light`` edits by the depth mesh (see
+            :meth:`visibility`); default ``self.cast_shadows``. ``True``
+            needs a Relighter built with ``depth`` and ``intrinsics``.
 
         Returns
         -------
         image : (H, W, 3) float32
             Linear RGB.
         """
-        return self._run(edits, base_dir, model, image=True)
+        return self._run(edits, base_dir, model, image=True, shadows=cast_shadows)
 
     def environment(self, edits, base_dir=None) -> np.ndarray:
         """Radiance SH (9, 3) of the environment after ``edits`` (camera frame).

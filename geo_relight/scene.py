@@ -131,14 +131,18 @@ class Scene:
         """Load a color + depth pair (see :func:`geo_relight.datasets.load_rgbd`) and run the pipeline."""
         from .datasets import load_rgbd
 
-        frame = load_rgbd(color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format)
+        frame = load_rgbd(
+            color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format
+        )
         scene = run_pipeline(*frame, config=config, progress=progress)
         scene.meta["inputs"] = {
             "color": str(color),
             "depth": str(depth),
             "depth_scale": depth_scale,
             "depth_format": depth_format,
-            "intrinsics": intrinsics if isinstance(intrinsics, str) or intrinsics is None else str(intrinsics),
+            "intrinsics": intrinsics
+            if isinstance(intrinsics, str) or intrinsics is None
+            else str(intrinsics),
         }
         return scene
 
@@ -151,7 +155,9 @@ class Scene:
         if cached is None:
             from .relight import Relighter
 
-            missing = [n for n in ("reflectance", "shading", "detail", "irradiance") if getattr(self, n) is None]
+            missing = [
+                n for n in ("reflectance", "shading", "detail", "irradiance") if getattr(self, n) is None
+            ]
             if missing:
                 raise ValueError(f"this scene has no {', '.join(missing)}: run the full pipeline first")
             cached = Relighter(
@@ -162,6 +168,8 @@ class Scene:
                 self.mask,
                 self.irradiance,
                 shadow=self.shadow,
+                depth=self.depth,
+                intrinsics=self.intrinsics,
                 envmap_exposure=self.meta.get("envmap_exposure"),
             )
             # one tone mapping for every export of this scene, so edited PNGs re-import at the right scale
@@ -196,8 +204,9 @@ class Scene:
 
     def environment(self, edits=(), *, base_dir=None) -> np.ndarray:
         """Radiance SH (9, 3) of the environment after ``edits`` (camera frame)."""
-        return self.relighter.environment(list(edits) if not isinstance(edits, (str, os.PathLike)) else edits,
-                                          base_dir=base_dir)
+        return self.relighter.environment(
+            list(edits) if not isinstance(edits, (str, os.PathLike)) else edits, base_dir=base_dir
+        )
 
     def export_envmap(self, path, *, edits=(), layout: str = "cross", size: int = 64) -> float:
         """Write the (edited) environment as a cube cross / faces / equirect image; returns the exposure.
@@ -209,7 +218,9 @@ class Scene:
         from .envmap import export_envmap
 
         env = self.environment(edits)  # builds the relighter, which fixes meta["envmap_exposure"]
-        return float(export_envmap(env, path, layout=layout, size=size, exposure=self.meta["envmap_exposure"]))
+        return float(
+            export_envmap(env, path, layout=layout, size=size, exposure=self.meta["envmap_exposure"])
+        )
 
     # ---- geometry views -------------------------------------------------------------------------
 
@@ -218,7 +229,9 @@ class Scene:
         from .geometry import depth_to_cloud
 
         depth, normals = (self.depth, self.normals) if refined else (self.depth_raw, self.normals_raw)
-        return depth_to_cloud(depth, self.mask, self.intrinsics, self.rgb if colors is None else colors, normals)
+        return depth_to_cloud(
+            depth, self.mask, self.intrinsics, self.rgb if colors is None else colors, normals
+        )
 
     def mesh(self, colors: np.ndarray | None = None, *, refined: bool = True):
         """Open3D triangle mesh of the (refined) depth, cut at discontinuities."""
@@ -271,7 +284,8 @@ class Scene:
         io.write_png8(d / "normals_raw.png", normals_to_rgb(self.normals_raw), srgb=False)
         io.write_png8(d / "normals.png", normals_to_rgb(self.normals), srgb=False)
         io.write_png8(
-            d / "normals_compare.png", np.concatenate([normals_to_rgb(self.normals_raw), normals_to_rgb(self.normals)], 1),
+            d / "normals_compare.png",
+            np.concatenate([normals_to_rgb(self.normals_raw), normals_to_rgb(self.normals)], 1),
             srgb=False,
         )
         if self.structure is not None:

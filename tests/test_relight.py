@@ -334,3 +334,166 @@ def test_gamma_correct_known_answer():
         baselines.gamma_correct(x, 0.0)
     with pytest.raises(ValueError, match="rgb must have shape"):
         baselines.lime(np.zeros((4, 4)))
+
+
+# --- cast shadows of added lights ----------------------------------------------------------------
+
+SH_H, SH_W = 96, 128
+
+
+def box_on_floor():
+    """A 'floor' plane at z = 2 m seen from above and a box whose top is at z = 1.5 m.
+
+    Pinhole fx = fy = 100 px, centre (64, 48): the box top covers columns
+    64-109 (x in [0, 0.69) m) and rows 24-71. A light toward +x and the
+    camera, ``d = (1, 0, -0.6)``, climbs the 0.5 m to the box top while moving
+    0.83 m in x; within a 4-degree cap between 0.72 and 0.99 m. Floor points
+    with x in [-0.70, -0.31] m (columns 29-48) therefore see the box top in
+    front of the whole cap (the umbra); columns >= 112 see nothing.
+    """
+    from geo_relight.camera import Intrinsics
+
+    intr = Intrinsics(100.0, 100.0, 64.0, 48.0, SH_W, SH_H)
+    depth = np.full((SH_H, SH_W), 2.0, np.float32)
+    depth[24:72, 64:110] = 1.5
+    normals = np.zeros((SH_H, SH_W, 3), np.float32)
+    normals[..., 2] = -1.0
+    mask = np.ones((SH_H, SH_W), bool)
+    s = np.full((SH_H, SH_W), 0.5, np.float32)
+    r = np.full((SH_H, SH_W, 3), 0.4, np.float32)
+    e = np.zeros(9)
+    e[0] = 1.0
+    return dict(r=r, s=s, detail=np.ones_like(s), n=normals, mask=mask, e=e, depth=depth, intr=intr)
+
+
+def shadow_relighter(**kw):
+    b = box_on_floor()
+    kw.setdefault("shadow_max_distance", 2.0)  # the box is ~1 m from the floor along the light
+    rel = relight.Relighter(b["r"], b["s"], b["detail"], b["n"], b["mask"], b["e"], depth=b["depth"],
+                            intrinsics=b["intr"], **kw)
+    return rel, b
+
+
+SIDE_LIGHT = {"type": "add_light", "direction": [1.0, 0.0, -0.6], "radius_deg": 4, "intensity": 10}
+
+
+def test_cap_samples_integrate_the_cap():
+    d = np.array([0.3, -1.0, 0.2])
+    for radius in (2.0, 15.0, 60.0):
+        dirs, q = relight.cap_samples(d, radius, 256)
+        assert dirs.shape == (256, 3) and dirs.dtype == np.float32
+        np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-6)
+        solid = envmap.cap_sh(d, radius, order=0)[0] / sh.sh_basis(np.array([0.0, 0, 1]), 0)[0]
+        np.testing.assert_allclose(q.sum(), solid, rtol=0.02)  # int w d omega = w_00 / Y_00
+        n = np.array([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
+        quad = np.maximum(n @ dirs.T.astype(np.float64), 0) @ q
+        dn = d / np.linalg.norm(d)
+        np.testing.assert_allclose(quad, envmap.cap_irradiance(n @ dn, radius), rtol=0.03, atol=1e-4)
+
+
+@pytest.mark.parametrize("model", relight.MODELS)
+def test_cast_shadows_darken_only_the_shadowed_floor(model):
+    rel, _ = shadow_relighter()
+    base = rel.render([])
+    lit = rel.render([SIDE_LIGHT], model=model, cast_shadows=False)
+    shadowed = rel.render([SIDE_LIGHT], model=model, cast_shadows=True)
+    add_free = (lit - base)[..., 0]
+    add_shadow = (shadowed - base)[..., 0]
+    assert add_free.min() > 0  # every pixel faces the light
+    umbra = (slice(36, 60), slice(32, 46))  # floor, x in [-0.64, -0.36] m: the box blocks the whole cap
+    assert np.all(add_shadow[umbra] < 0.05 * add_free[umbra])  # 0.05: the soft edge extends the cap by 1 deg
+    # nothing between these pixels and the light: unchanged (right floor, box top)
+    for free in ((slice(0, SH_H), slice(112, SH_W)), (slice(26, 70), slice(66, 108))):
+        np.testing.assert_allclose(shadowed[free], lit[free], rtol=1e-5)
+    assert np.all(add_shadow <= add_free + 1e-6)  # shadows only remove light
+
+
+def test_small_cap_umbra_is_black_and_cached():
+    rel, _ = shadow_relighter(shadow_samples=32)
+    small = {**SIDE_LIGHT, "radius_deg": 1}
+    base = rel.render([])
+    add = (rel.render([small], cast_shadows=True) - base)[..., 0]
+    add_free = (rel.render([small], cast_shadows=False) - base)[..., 0]
+    umbra = (slice(36, 60), slice(30, 48))
+    assert np.all(add[umbra] < 0.01 * add_free[umbra])
+    assert add[36:60, 20:56].mean() < 0.5 * add_free[36:60, 20:56].mean()
+    assert len(rel._visibility) == 1
+    v = rel.visibility(small["direction"], 1)
+    assert v.shape == (SH_H, SH_W) and v.dtype == np.float32 and 0 <= v.min() and v.max() <= 1
+    np.testing.assert_array_equal(rel.visibility(np.multiply(small["direction"], 3.0), 1), v)
+    assert len(rel._visibility) == 1  # same (direction, radius): no new rays
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_light_behind_the_surfaces_adds_nothing(exact):
+    rel, _ = shadow_relighter(exact_lights=exact)
+    behind = {"type": "add_light", "direction": [0.0, 0.0, 1.0], "radius_deg": 10, "intensity": 20}
+    base = rel.render([])
+    np.testing.assert_allclose(rel.render([behind], cast_shadows=True), base, rtol=1e-5, atol=1e-6)
+
+
+def test_shadows_keep_the_environment_and_other_edits():
+    rel, _ = shadow_relighter()
+    assert rel.cast_shadows == relight.DEFAULT_CAST_SHADOWS
+    np.testing.assert_allclose(rel.environment([SIDE_LIGHT]), shadow_relighter(cast_shadows=False)[0]
+                               .environment([SIDE_LIGHT]))
+    edits = [{"type": "exposure", "gain": 2.0}, {"type": "gamma", "gamma": 0.8}]
+    np.testing.assert_allclose(rel.render(edits, cast_shadows=True), rel.render(edits, cast_shadows=False))
+
+
+def test_shadow_errors(setup):
+    b = box_on_floor()
+    args = (b["r"], b["s"], b["detail"], b["n"], b["mask"], b["e"])
+    with pytest.raises(ValueError, match="cast_shadows=True needs depth"):
+        relight.Relighter(*args, cast_shadows=True)
+    with pytest.raises(ValueError, match="together"):
+        relight.Relighter(*args, depth=b["depth"])
+    with pytest.raises(ValueError, match="depth must have shape"):
+        relight.Relighter(*args, depth=b["depth"][:-1], intrinsics=b["intr"])
+    with pytest.raises(ValueError, match="shadow_samples"):
+        relight.Relighter(*args, depth=b["depth"], intrinsics=b["intr"], shadow_samples=0)
+    with pytest.raises(ValueError, match="shadow_max_distance"):
+        relight.Relighter(*args, depth=b["depth"], intrinsics=b["intr"], shadow_max_distance=-1.0)
+    rel, _ = make_relighter(setup)  # no depth: no shadows
+    assert not rel.cast_shadows
+    with pytest.raises(ValueError, match="cast_shadows=True needs"):
+        rel.render([SIDE_LIGHT], cast_shadows=True)
+
+
+def room_corner():
+    """A side wall x = -0.5 m (columns < 39, normal +x) meeting a back wall z = 2 m: the room shell only."""
+    from geo_relight.camera import Intrinsics
+
+    intr = Intrinsics(100.0, 100.0, 64.0, 48.0, SH_W, SH_H)
+    u = np.arange(SH_W, dtype=np.float32)
+    z_side = np.where(u < 64, 0.5 * 100.0 / np.maximum(64.0 - u, 1e-3), np.inf)
+    side = z_side < 2.0
+    depth = np.broadcast_to(np.where(side, z_side, 2.0), (SH_H, SH_W)).astype(np.float32)
+    normals = np.zeros((SH_H, SH_W, 3), np.float32)
+    normals[:, side, 0] = 1.0
+    normals[:, ~side, 2] = -1.0
+    return depth, normals, intr
+
+
+@pytest.mark.parametrize("drop_shell", [True, False])
+def test_room_shell_does_not_cast_shadows(monkeypatch, drop_shell):
+    # the distant light is outside the room: walls must not shadow each other (they do not in
+    # geo_relight.synthetic.render_relit either); only with the shell kept would the side wall shadow
+    # the back wall next to the corner
+    monkeypatch.setattr(relight, "_SHADOW_DROP_SHELL", drop_shell)
+    depth, normals, intr = room_corner()
+    s = np.full(depth.shape, 0.5, np.float32)
+    r = np.full(depth.shape + (3,), 0.4, np.float32)
+    e = np.zeros(9)
+    e[0] = 1.0
+    rel = relight.Relighter(r, s, np.ones_like(s), normals, np.ones(depth.shape, bool), e, depth=depth,
+                            intrinsics=intr)
+    light = [{"type": "add_light", "direction": [-1.0, 0.0, -0.5], "radius_deg": 5, "intensity": 10}]
+    back = (slice(20, 76), slice(40, 60))  # back wall within 0.5 m of the corner
+    base = rel.render([])[back]
+    a, b = rel.render(light, cast_shadows=True)[back] - base, rel.render(light, cast_shadows=False)[back] - base
+    assert b.min() > 0
+    if drop_shell:
+        np.testing.assert_allclose(a, b, rtol=1e-4)
+    else:
+        assert a.mean() < 0.5 * b.mean()
