@@ -2,7 +2,9 @@
 
 Accuracy: synthetic rooms (``geo_relight.synthetic.make_room_scene``) at
 640x480 on the evaluation seeds (parameters were tuned on seed 0 only), with
-the noisy depth and its Open3D normals (refinement not applied). Reflectance
+the noisy depth and its Open3D normals (refinement not applied), and with
+what ``scene.run_pipeline`` feeds the stage (``refine.refine_depth`` depth,
+Open3D normals of it, the RTV structure image). Reflectance
 is compared with the true albedo by scale-invariant MSE against two
 references: the input image used as albedo and the Retinex baseline. The
 shading estimate is ``S * H`` (both gray) against the true shading (si-MSE and
@@ -26,6 +28,7 @@ from geo_relight.datasets import shared_frames
 from geo_relight.geometry import estimate_normals
 from geo_relight.intrinsic import IntrinsicConfig, decompose
 from geo_relight.metrics import lmse, si_mse
+from geo_relight.refine import refine_depth
 from geo_relight.synthetic import make_room_scene
 
 from .common import EVAL_SEEDS, table
@@ -75,20 +78,30 @@ def run(out_dir: Path) -> str:
     load0 = os.getloadavg()[0]
 
     # --- synthetic rooms -------------------------------------------------------------------
-    rows, srows, times, pics = [], [], [], []
+    rows, srows, times, times_ref, pics = [], [], [], [], []
     for seed in EVAL_SEEDS:
         sc = make_room_scene(seed, WIDTH, HEIGHT)
         nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
         res, wall, cpu = _timed(decompose, sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
         times.append((seed, wall, cpu, res.timings))
+        # what the pipeline feeds it (scene.run_pipeline): refined depth, its normals, the RTV structure
+        ref = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+        d_ref = np.where(sc.mask, ref.depth, 0.0).astype(np.float32)
+        n_ref = estimate_normals(d_ref, sc.mask, sc.intrinsics)
+        res_ref, wall_ref, cpu_ref = _timed(decompose, sc.rgb, d_ref, sc.mask, n_ref, sc.intrinsics, cfg,
+                                            structure=np.asarray(ref.structure, np.float32))
+        times_ref.append((seed, wall_ref, cpu_ref, res_ref.timings))
         r_ret, s_ret = retinex(sc.rgb, None)
-        sh = res.shading * res.shadow
-        e_in, e_ours, e_ret = (si_mse(x, sc.albedo) for x in (sc.rgb, res.reflectance, r_ret))
-        rows.append([seed, e_in, e_ret, e_ours, e_ours / e_in, "yes" if e_ours <= 0.5 * e_in else "NO",
-                     "yes" if e_ours < e_ret else "NO", res.reconstruction_error])
+        e_in, e_ret = si_mse(sc.rgb, sc.albedo), si_mse(r_ret, sc.albedo)
         const = np.ones_like(sc.shading)
-        srows.append([seed, si_mse(const, sc.shading), si_mse(s_ret, sc.shading), si_mse(sh, sc.shading),
-                      lmse(const, sc.shading), lmse(s_ret, sc.shading), lmse(sh, sc.shading)])
+        for inp, rr in (("raw", res), ("refined", res_ref)):
+            sh = rr.shading * rr.shadow
+            e_ours = si_mse(rr.reflectance, sc.albedo)
+            rows.append([seed, inp, e_in, e_ret, e_ours, e_ours / e_in, "yes" if e_ours <= 0.5 * e_in else "NO",
+                         "yes" if e_ours < e_ret else "NO", rr.reconstruction_error])
+            srows.append([seed, inp, si_mse(const, sc.shading), si_mse(s_ret, sc.shading), si_mse(sh, sc.shading),
+                          lmse(const, sc.shading), lmse(s_ret, sc.shading), lmse(sh, sc.shading)])
+        sh = res.shading * res.shadow
         name = f"intrinsic_seed{seed}.png"
         _montage(out_dir / name, [_disp(sc.rgb), _disp(sc.albedo), _disp(res.reflectance), _disp(r_ret),
                                   _disp(sc.shading), _disp(sh), _disp(s_ret), _disp(res.confidence)], 4)
@@ -124,26 +137,29 @@ def run(out_dir: Path) -> str:
         "",
         f"Synthetic rooms {WIDTH}x{HEIGHT}, seeds {list(EVAL_SEEDS)} (defaults tuned on seed 0 at 320x240 only);"
         " input: the dim noisy 8-bit rgb, the noisy Kinect-like depth and Open3D normals of that depth"
-        " (`geometry.estimate_normals`; the §3.1 refinement was not applied). Retinex: "
-        "`baselines.retinex` (sigma 15 px).",
+        " (`geometry.estimate_normals`; the §3.1 refinement not applied) = input `raw`; input `refined`: what"
+        " `scene.run_pipeline` feeds the stage, i.e. `refine.refine_depth` (default config) depth, Open3D normals"
+        " of that depth and its RTV structure image. Retinex: `baselines.retinex` (sigma 15 px).",
         "",
         "Reflectance scale-invariant MSE against the true albedo (targets: ours <= 0.5 x input, ours < Retinex):",
         "",
-        table(["seed", "input as albedo", "Retinex", "ours", "ours / input", "<= 0.5x", "< Retinex",
-               "rel. reconstruction err"], rows),
+        table(["seed", "depth/normals", "input as albedo", "Retinex", "ours", "ours / input", "<= 0.5x",
+               "< Retinex", "rel. reconstruction err"], rows),
         "",
         "Shading: ours is S*H; constant shading is the trivial reference (LMSE: Grosse et al. 2009, 20-px windows,"
         " shift 10):",
         "",
-        table(["seed", "si-MSE const", "si-MSE Retinex", "si-MSE ours", "LMSE const", "LMSE Retinex", "LMSE ours"],
-              srows),
+        table(["seed", "depth/normals", "si-MSE const", "si-MSE Retinex", "si-MSE ours", "LMSE const",
+               "LMSE Retinex", "LMSE ours"], srows),
         "",
         f"Time at {WIDTH}x{HEIGHT} (wall, target < {TARGET_S:.0f} s on 2 cores): "
         + ", ".join(f"seed {s}: {wl:.1f} s (CPU {c:.1f} s)" for s, wl, c, _ in times)
         + f"; load average at start {load0:.1f} (other jobs share the 2 cores, so wall time is inflated)."
         f" Steps of the last run (s): {steps}. Median wall {float(np.median(walls)):.1f} s;"
         f" under {TARGET_S:.0f} s: {'yes' if float(np.median(walls)) < TARGET_S else 'NO'}"
-        f" (every run: {'yes' if max(walls) < TARGET_S else 'NO'}).",
+        f" (every run: {'yes' if max(walls) < TARGET_S else 'NO'})."
+        " With the refined inputs (decomposition only, refinement not timed): "
+        + ", ".join(f"seed {s}: {wl:.1f} s (CPU {c:.1f} s)" for s, wl, c, _ in times_ref) + ".",
         "",
         "Pictures (rows: input, true albedo, our R, Retinex R / true shading, our S*H, Retinex S, C_B):",
         "",

@@ -64,6 +64,8 @@ import scipy.sparse as sp
 from scipy import ndimage
 from scipy.sparse.linalg import cg
 
+from .geometry import backproject
+
 __all__ = [
     "LUMA_WEIGHTS",
     "IntrinsicConfig",
@@ -178,6 +180,61 @@ class IntrinsicConfig:
         9.0 s, 0.0123.
     maxiter : int
         Iteration cap of each conjugate-gradient solve.
+    lambda_sh : float
+        Weight of an optional global geometric shading prior (not in §3.2; it
+        borrows the §3.3 model ``S = SH(n)``): ``lambda_sh sum_p (1 - C_B(p))
+        (s_p - log SH(n_p))^2`` over pixels with valid depth and normal
+        (``1 - C_B``: normals are unreliable on creases and occlusion edges;
+        pixels without normals get weight 0). It ties the shading levels of
+        surfaces with different orientations, which the local terms cannot
+        (an intensity step on a crease otherwise goes to ``R``). 0 (default)
+        disables it. Measured on the tuning scene (seed 0, 640x480, noisy
+        depth and normals), reflectance si-MSE / input-as-albedo: 0.86 without
+        it; 1.50 / 1.54 / 1.57 with ``lambda_sh`` 0.3 / 1 / 3 (``sh_init
+        "luma"``, ``sh_iters`` 1); 0.98 with 0.1, ``sh_init "solve"``, ``sh_iters`` 0. It
+        hurts there because the room's shading is not low-order in the
+        normal: even the SH fit of the *true* shading on the true normals
+        leaves ``I / SH`` at 0.82 x input on seed 0 (point light with
+        ``1/d^2`` falloff, cast shadows, ambient occlusion), and the floor
+        and wall albedos are tied to one orientation each, so a fit to the
+        image puts them into ``S``. On a two-plane corner under a distant
+        light (equal albedo, shading ratio 3.5) it brings the right/left
+        reflectance ratio from 3.49 to 1.005 (tests/test_intrinsic.py).
+    sh_order : int
+        Band limit of that SH fit (2: nine coefficients, Ramamoorthi &
+        Hanrahan 2001 and §3.3).
+    sh_iters : int
+        Outer iterations: after each solve the SH is refitted to ``I / R`` of
+        the current solution and the system re-solved, warm-started, with the
+        same matrix (only the right-hand side changes). 0 = one solve.
+    sh_ridge : float
+        ``ridge`` of :func:`geo_relight.sh.fit_sh` (Huber-robust fit), 1e-2 as
+        measured there (stable constant term on a hemisphere of normals).
+    sh_floor : float
+        The fitted SH is clamped below at this fraction of its 99th percentile
+        before the logarithm (an order-2 fit can dip to <= 0).
+    structure_rs : bool
+        Whether a given ``structure`` image also supplies the intensity factor
+        of ``omega^R`` (eq. 14), as the colleague's first version did (after
+        Jeon et al. 2014). Default False: the structure image only enters
+        ``V^B`` of ``C_B`` (eq. 16) and ``omega^R`` keeps the lightly denoised
+        input. RTV (Xu et al. 2012) removes texture by design, and texture
+        edges are reflectance edges, so with it ``omega^R`` links across them
+        and the texture leaks into ``S``. Measured with the pipeline's inputs
+        (refined depth, its normals, the RTV structure of
+        ``refine.refine_depth``), reflectance si-MSE / input-as-albedo:
+        seed 0 (tuning, 640x480) 2.14 with it, 1.13 without (the refined
+        geometry alone, no structure image: 1.11; raw depth and normals with
+        the structure image 0.858, without 0.856). The remaining gap to the
+        raw inputs comes from the refined normals (the defaults were tuned
+        on raw normals); single-parameter changes on seed 0 with the refined
+        inputs moved it little (``normal_scale`` 0.5: 1.02, ``gamma_s`` 100:
+        1.07, ``cb_eps_normal`` 3: 1.10) and were not adopted.
+    sh_init : {"luma", "solve"}
+        First SH target: ``"luma"`` fits the luma itself (albedo varies
+        independently of the normal, so the fit is the albedo-averaged
+        shading); ``"solve"`` first solves the energy without the prior and
+        fits ``I / R`` of that solution (costs a second preconditioner setup).
     """
 
     lambda_s: float = 0.3
@@ -206,6 +263,13 @@ class IntrinsicConfig:
     albedo_white: float = 0.9
     tol: float = 3e-4
     maxiter: int = 400
+    lambda_sh: float = 0.0
+    sh_order: int = 2
+    sh_iters: int = 1
+    sh_ridge: float = 1e-2
+    sh_floor: float = 0.02
+    sh_init: str = "luma"
+    structure_rs: bool = False
 
     def __post_init__(self):
         for name in (
@@ -245,6 +309,18 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.tau_b must be in [0, 1], got {self.tau_b!r}")
         if int(self.maxiter) < 1:
             raise ValueError(f"IntrinsicConfig.maxiter must be >= 1, got {self.maxiter!r}")
+        for name in ("lambda_sh", "sh_ridge"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be >= 0, got {v!r}")
+        if not 0 < self.sh_floor < 1:
+            raise ValueError(f"IntrinsicConfig.sh_floor must be in (0, 1), got {self.sh_floor!r}")
+        if int(self.sh_order) != self.sh_order or not 0 <= self.sh_order <= 4:
+            raise ValueError(f"IntrinsicConfig.sh_order must be an integer in [0, 4], got {self.sh_order!r}")
+        if int(self.sh_iters) != self.sh_iters or self.sh_iters < 0:
+            raise ValueError(f"IntrinsicConfig.sh_iters must be an integer >= 0, got {self.sh_iters!r}")
+        if self.sh_init not in ("luma", "solve"):
+            raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
 
 class IntrinsicResult(NamedTuple):
@@ -464,20 +540,6 @@ def _grid_average(h: int, w: int) -> sp.csr_matrix:
     return sp.diags(1.0 / deg) @ adj
 
 
-def _backproject(depth, intrinsics, valid):
-    try:
-        from .geometry import backproject
-    except ImportError:  # pragma: no cover - geometry.py is the lead's module
-        backproject = None
-    if backproject is not None:
-        return np.asarray(backproject(depth, intrinsics, valid), dtype=np.float64)
-    h, w = depth.shape
-    u = np.arange(w)[None, :]
-    v = np.arange(h)[:, None]
-    z = np.where(valid, depth, 0.0)
-    return np.stack([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z], -1)
-
-
 def _cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
     count = [0]
 
@@ -494,14 +556,18 @@ def _cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 _COARSE_PIXELS = 20000.0
 
 
-def _two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, shape, tol, maxiter) -> np.ndarray:
-    """PCG on the interleaved gray system, two-grid preconditioned.
+def _two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
+    """PCG solver of the interleaved gray system, two-grid preconditioned.
 
     Preconditioner: symmetric two-grid cycle (damped 3x3 block-Jacobi pre- and
     post-smoothing around an exact coarse correction). The coarse space holds
     fields constant on ``f x f`` pixel blocks (piecewise-constant aggregation,
     one aggregate per block and unknown); its Galerkin operator ``P^T A P`` is
     factorised once with SuperLU. ``f`` keeps the coarse grid under ~20k pixels.
+
+    Returns a function ``solve(rhs, x0=None, tol, maxiter)`` that reuses the
+    factorisation, so the outer SH iterations of :func:`decompose` (same matrix,
+    new right-hand side) pay the setup once.
     """
     import scipy.sparse.linalg as sla
 
@@ -521,7 +587,6 @@ def _two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, sha
     big = big.astype(np.float32)
     p = p.astype(np.float32)
     pt = pt.astype(np.float32)
-    rhs = rhs.astype(np.float32)
 
     def smooth(r):
         return np.einsum("nij,nj->ni", binv, r.reshape(n, 3)).ravel()
@@ -533,8 +598,36 @@ def _two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, sha
         return x
 
     m = sla.LinearOperator(big.shape, matvec=cycle, dtype=np.float32)
-    x0 = p @ lu.solve((pt @ rhs).astype(np.float64)).astype(np.float32)
-    return _cg(big, rhs, x0, m, tol, maxiter, "gray system").astype(np.float64)
+
+    def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
+        rhs = np.asarray(rhs, dtype=np.float32)
+        if x0 is None:
+            x0 = p @ lu.solve((pt @ rhs).astype(np.float64)).astype(np.float32)
+        return _cg(big, rhs, np.asarray(x0, dtype=np.float32), m, tol, maxiter, what).astype(np.float64)
+
+    return solve
+
+
+def _two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, shape, tol, maxiter) -> np.ndarray:
+    """One PCG solve with :func:`_two_grid_solver` (coarse-grid initial guess)."""
+    return _two_grid_solver(big, blocks, shape)(rhs, None, tol, maxiter)
+
+
+def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
+    """Log of the robust order-``sh_order`` SH fit of a linear gray shading on the normals.
+
+    ``sh.fit_sh`` (Huber IRLS, ridge ``sh_ridge`` on bands >= 1) over ``valid``;
+    the fit is clamped below at ``sh_floor`` times its 99th percentile on
+    ``valid`` (a band-limited fit can dip to <= 0) before the logarithm.
+    """
+    from . import sh
+
+    h, w = valid.shape
+    coeffs = sh.fit_sh(shading_lin.reshape(h, w), normals, valid, order=int(cfg.sh_order), robust=True,
+                       ridge=cfg.sh_ridge)
+    val = sh.eval_sh(coeffs, normals).ravel()
+    top = float(np.percentile(val[valid.ravel()], 99))
+    return np.log(np.maximum(val, cfg.sh_floor * max(top, 1e-12)))
 
 
 # ----------------------------------------------------------------------------
@@ -606,12 +699,14 @@ def decompose(
     config : IntrinsicConfig
     structure : (H, W) or (H, W, 3) float, optional
         RTV structure image from §3.1 (linear, any scale, e.g. the luma
-        divided by its 99th percentile). When given, the intensity part of
-        ``omega^R`` and ``V^B`` are computed on it instead of on a
-        Gaussian-smoothed copy of ``rgb`` (Jeon et al. 2014 compute their
-        local reflectance weights on the structure layer); a colour (H, W, 3)
-        structure also supplies the chromaticity, a gray one leaves it to
-        the smoothed ``rgb``.
+        divided by its 99th percentile). When given, ``V^B`` of ``C_B``
+        (eq. 16) is computed on it instead of on a Gaussian-smoothed copy of
+        ``rgb``, and, only with ``config.structure_rs``, also the intensity
+        part of ``omega^R`` (Jeon et al. 2014 compute their local reflectance
+        weights on the structure layer; off by default, see
+        ``IntrinsicConfig.structure_rs``); a colour (H, W, 3) structure also
+        supplies the chromaticity, a gray one leaves it to the smoothed
+        ``rgb``.
 
     Returns
     -------
@@ -638,7 +733,8 @@ def decompose(
     * ``omega^R_pq`` (eq. 14) on 4-neighbours (``rs_offsets``):
       ``exp(-|c_p - c_q|^2 / 2 sigma_c^2) [C + (1 - C) exp(-(y_p - y_q)^2 /
       2 sigma_i^2)]`` with rg-chromaticity ``c`` and log-luma ``y`` of the
-      guidance image (structure layer if given, else the denoised input);
+      guidance image (the denoised input; the structure layer only with
+      ``structure_rs``);
       chromaticity-and-intensity similarity
       after Jeon et al. (2014, local reflectance constraint) and Chen & Koltun
       (2013). ``C`` is the pair's ``C_B`` times ``cb_waive`` (0 by default):
@@ -675,6 +771,10 @@ def decompose(
       ``f x f`` aggregates), assembled and factorised in float64, iterated in
       float32 (halved the solve time at 640x480, same metrics); the chroma
       system by Jacobi-preconditioned CG.
+      With ``lambda_sh > 0`` the gray matrix gains ``lambda_sh (1 - C_B)`` on
+      the ``s`` diagonal and the right-hand side ``lambda_sh (1 - C_B) log
+      SH(n)``; the preconditioner is built once and reused by the outer SH
+      iterations (warm-started CG).
       pyamg smoothed aggregation was measured first (320x240 synthetic room,
       230k unknowns): scalar SA 260-300 iterations, systems SA (3 near-null
       vectors) 29-37 iterations but 4-12 s of setup, both slower than this.
@@ -712,7 +812,12 @@ def decompose(
     else:
         base_i = np.maximum(structure if structure.ndim == 2 else structure @ wc, 0.0)
     guide_i = ndimage.gaussian_filter(base_i, cfg.intensity_sigma, mode="nearest")
-    glog = np.log(guide_i + cfg.eps * max(float(np.percentile(guide_i, 99)), 1e-12))
+    glog = np.log(guide_i + cfg.eps * max(float(np.percentile(guide_i, 99)), 1e-12))  # V^B of C_B (eq. 16)
+    glog_r = glog  # intensity factor of omega^R (eq. 14)
+    if structure is not None and not cfg.structure_rs:
+        # RTV removes texture, i.e. exactly the albedo edges omega^R must see: keep the input there
+        gi = ndimage.gaussian_filter(rgb @ wc, cfg.intensity_sigma, mode="nearest")
+        glog_r = np.log(gi + cfg.eps * max(float(np.percentile(gi, 99)), 1e-12))
 
     # --- geometry validity, confidence C_B ------------------------------------
     nlen = np.linalg.norm(normals, axis=2)
@@ -723,7 +828,7 @@ def decompose(
     cbf = cb.ravel()
 
     cf = chrom.reshape(n, 2)
-    gl = glog.ravel()
+    gl = glog_r.ravel()
     ra, rb, w_rs = [], [], []
     for d in cfg.rs_offsets:
         a_d, b_d = _grid_edges(h, w, int(d))
@@ -745,7 +850,7 @@ def decompose(
     geo_idx = np.flatnonzero(geo.ravel())
     avg = _grid_average(h, w)
     if geo_idx.size > cfg.lle_k + 1:
-        pts = _backproject(depth, intrinsics, geo).reshape(n, 3)[geo_idx]
+        pts = backproject(depth, intrinsics, geo).astype(np.float64).reshape(n, 3)[geo_idx]
         nn = normals.reshape(n, 3)[geo_idx]
         nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
         wl = lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale).tocoo()
@@ -785,6 +890,11 @@ def decompose(
     dw = sp.diags(w_iw)
     a_rr = (dw + cfg.lambda_s * l_r).tocsr()
     a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
+    w_sh = None
+    if cfg.lambda_sh > 0 and geo.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
+        # global geometric shading prior: lambda_sh (1 - C_B) (s - log SH(n))^2 on pixels with normals
+        w_sh = cfg.lambda_sh * geo.ravel() * (1.0 - cbf)
+        a_ss = (a_ss + sp.diags(w_sh)).tocsr()
     a_hh = (
         dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
     ).tocsr()
@@ -794,6 +904,8 @@ def decompose(
     big = (
         sp.kron(a_rr, unit[0]) + sp.kron(a_ss, unit[1]) + sp.kron(a_hh, unit[2]) + sp.kron(dw, off)
     ).tocsr()
+    if w_sh is not None and cfg.sh_init == "solve":
+        big_plain = (big - sp.kron(sp.diags(w_sh), unit[1])).tocsr()
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
     # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
     # to the image content, not to the overall exposure.
@@ -802,13 +914,34 @@ def decompose(
     blocks = np.repeat(w_iw[:, None, None], 3, axis=1).repeat(3, axis=2)
     for j, blk in enumerate((a_rr, a_ss, a_hh)):
         blocks[:, j, j] = blk.diagonal()
+    if w_sh is not None and cfg.sh_init == "solve":
+        blocks_plain = blocks.copy()
+        blocks_plain[:, 1, 1] -= w_sh
     # chroma system: (w_iw + lambda_c) I + lambda_s L_R, three right-hand sides
     a_chi = (sp.diags(w_iw + cfg.lambda_c) + cfg.lambda_s * l_r).tocsr()
     rhs_chi = (w_iw + cfg.lambda_c)[:, None] * kappa.reshape(n, 3)
     timings["assemble"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
-    sol = _two_grid_solve(big, rhs_g, blocks, (h, w), cfg.tol, int(cfg.maxiter)).reshape(n, 3)
+    solve = _two_grid_solver(big, blocks, (h, w))
+    if w_sh is None:
+        sol = solve(rhs_g, None, cfg.tol, int(cfg.maxiter)).reshape(n, 3)
+    else:
+        # (b) first target: SH fit to the luma itself; albedo varies independently of the normal,
+        # so the fit is the albedo-averaged shading. (a) then refit to I / R and re-solve, warm.
+        if cfg.sh_init == "luma":
+            t_sh, sol = _sh_target(luma.ravel(), normals, geo, cfg), None
+        else:  # "solve": first the plain energy, then the SH fit to I / R of that solution
+            sol = _two_grid_solver(big_plain, blocks_plain, (h, w))(rhs_g, None, cfg.tol, int(cfg.maxiter))
+            sol = sol.reshape(n, 3)
+            t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, geo, cfg)
+        for it in range(int(cfg.sh_iters) + 1):
+            rhs_it = rhs_g.copy()
+            rhs_it[1::3] += w_sh * t_sh
+            x0 = None if sol is None else sol.ravel()
+            sol = solve(rhs_it, x0, cfg.tol, int(cfg.maxiter), f"gray system (SH pass {it})").reshape(n, 3)
+            if it < int(cfg.sh_iters):
+                t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, geo, cfg)
     timings["solve_gray"] = time.perf_counter() - t3
     t4 = time.perf_counter()
     jac = sp.diags(1.0 / a_chi.diagonal())

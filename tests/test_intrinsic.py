@@ -7,6 +7,8 @@ shading is ``0.2 + max(0, -n . l)`` and the image is ``albedo * shading``.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -240,3 +242,77 @@ def test_retinex_baseline():
         retinex(rgb, None, sigma=0)
     with pytest.raises(ValueError, match="mask shape"):
         retinex(rgb, np.ones((3, 3), bool))
+
+
+def corner_scene(h=64, w=96, angle=35.0):
+    """Concave corner (two planes meeting at x = 0, z = 2.5 m) with the same checker albedo on both.
+
+    A distant light makes the right plane 3.5x brighter than the left one: the step at the crease
+    is pure shading, and the normals are the only cue for it.
+    """
+    k, dn = _rays(h, w)
+    t = np.tan(np.radians(angle))
+    left = dn[..., 0] < 0
+    z = 2.5 / (1 - np.where(left, 1.0, -1.0) * dn[..., 0] / dn[..., 2] * t)
+    n = np.where(left[..., None], [t, 0.0, -1.0], [-t, 0.0, -1.0]) / np.hypot(t, 1.0)
+    light = np.array([0.7, 0.1, 0.7])
+    light /= np.linalg.norm(light)
+    shading = 0.15 + np.maximum(0.0, -(n @ light))
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    odd = ((u // 8 + v // 8) % 2).astype(bool)
+    albedo = np.where(odd[..., None], [0.6, 0.5, 0.4], [0.3, 0.45, 0.6])
+    rgb = (0.3 * albedo * shading[..., None]).astype(np.float32)
+    return rgb, z.astype(np.float32), np.ones((h, w), bool), n.astype(np.float32), k, albedo, shading, left
+
+
+def _side_ratio(res, albedo, left):
+    """Mean estimated/true luma reflectance on the right plane over the same on the left (1 = equal)."""
+    wy = np.array([0.299, 0.587, 0.114])
+    q = (res.reflectance @ wy) / (albedo @ wy)
+    return float(q[~left].mean() / q[left].mean())
+
+
+def test_sh_prior_equalises_reflectance_across_orientations():
+    rgb, depth, mask, n, k, albedo, shading, left = corner_scene()
+    assert shading[~left].mean() / shading[left].mean() == pytest.approx(3.5, rel=0.01)
+    # local priors only (lambda_sh = 0): the crease step goes to R (measured ratio 3.49)
+    plain = decompose(rgb, depth, mask, n, k, IntrinsicConfig())
+    assert _side_ratio(plain, albedo, left) > 2.0
+    # the global SH shading prior explains it by the normals (measured 1.005 with and 1.001 without the
+    # refit); tolerance 5 %: the crease pixels (1 - C_B small) are weakly tied to the SH target
+    for iters in (0, 1):
+        res = decompose(rgb, depth, mask, n, k, IntrinsicConfig(lambda_sh=0.3, sh_iters=iters))
+        assert _side_ratio(res, albedo, left) == pytest.approx(1.0, abs=0.05)
+        assert si_mse(res.reflectance, albedo) < 0.1 * si_mse(plain.reflectance, albedo)
+        assert res.reconstruction_error < 0.05
+
+
+def test_sh_prior_config_validation():
+    for kw, name in (({"lambda_sh": -1.0}, "lambda_sh"), ({"sh_order": 7}, "sh_order"),
+                     ({"sh_iters": -1}, "sh_iters"), ({"sh_floor": 0.0}, "sh_floor"),
+                     ({"sh_init": "x"}, "sh_init")):
+        with pytest.raises(ValueError, match=name):
+            IntrinsicConfig(**kw)
+
+
+def test_structure_image_does_not_hide_texture_from_reflectance_weights():
+    # An RTV structure layer is texture-free by design; if it also drove omega^R (structure_rs), the
+    # reflectance smoothness would link across the albedo edges and push the texture into S
+    # (measured: reflectance si-MSE 1.5e-4 without, 5.0e-3 with structure_rs; input as albedo 3.9e-3).
+    h, w = 48, 64
+    k, _dn = _rays(h, w)
+    depth = np.full((h, w), 2.0, np.float32)
+    n = np.zeros((h, w, 3), np.float32)
+    n[..., 2] = -1.0
+    tex = np.kron(np.random.default_rng(3).uniform(0.3, 0.9, (h // 4, w // 4)), np.ones((4, 4)))
+    albedo = tex[..., None] * np.array([0.8, 0.7, 0.6])
+    shading = np.linspace(0.6, 1.0, w)[None, :] * np.ones((h, 1))
+    rgb = (0.3 * albedo * shading[..., None]).astype(np.float32)
+    structure = (shading / shading.max()).astype(np.float32)  # an ideal texture-free structure layer
+    mask = np.ones((h, w), bool)
+    res = decompose(rgb, depth, mask, n, k, EXACT, structure=structure)
+    leak = decompose(rgb, depth, mask, n, k, replace(EXACT, structure_rs=True), structure=structure)
+    e, e_leak = (si_mse(r.reflectance, albedo) for r in (res, leak))
+    assert e < 0.1 * si_mse(rgb, albedo)
+    assert e < 0.5 * e_leak
