@@ -16,7 +16,14 @@ import time
 import traceback
 from pathlib import Path
 
-BENCHES = ["bench_geometry", "bench_refine", "bench_intrinsic", "bench_relight", "bench_pipeline"]
+BENCHES = [
+    "bench_geometry",
+    "bench_refine",
+    "bench_intrinsic",
+    "bench_relight",
+    "bench_relight_pipeline",
+    "bench_pipeline",
+]
 
 
 def machine() -> str:
