@@ -422,12 +422,20 @@ def run_pipeline(
         normals_raw = estimate_normals(depth, mask, intrinsics, config.normals)
     structure = None
     if config.refine is not None:
+        from dataclasses import replace
+
         from .refine import refine_depth
 
+        # the refinement estimates the refined normals itself, with the pipeline's estimator settings,
+        # so normals_raw.npy and normals.npy stay a fair comparison and nothing is computed twice
+        config = replace(
+            config,
+            refine=replace(config.refine, normal_radius=config.normals.radius, normal_max_nn=config.normals.max_nn),
+        )
         with stage("refine"):
             res = refine_depth(rgb, depth, mask, intrinsics, config.refine)
             depth_ref = np.where(mask, res.depth, 0.0).astype(np.float32)
-            normals = estimate_normals(depth_ref, mask, intrinsics, config.normals)
+            normals = np.where(mask[..., None], res.normals, 0.0).astype(np.float32)
             structure = np.asarray(res.structure, dtype=np.float32)
     else:
         depth_ref, normals = depth.copy(), normals_raw
