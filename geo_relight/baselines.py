@@ -279,7 +279,9 @@ def lime(
     floor = t_min * max(float(np.max(img)), 1e-12)
     out = img * np.power(np.maximum(t, floor), gamma - 1.0)[..., None]
     if space == "srgb":  # decode with the sRGB curve extended above 1 (no clipping)
-        out = np.where(out <= 0.04045, out / 12.92, ((np.maximum(out, 0.0) + 0.055) / 1.055) ** 2.4)
+        from geo_relight.io import srgb_to_linear
+
+        out = srgb_to_linear(out)
     return out.astype(np.float32)
 
 

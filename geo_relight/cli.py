@@ -202,17 +202,15 @@ def _cmd_envmap(args) -> None:
     scene = Scene.load(args.bundle)
     edits = args.edits or ()
     base = Path(args.edits).resolve().parent if args.edits else None
-    from .envmap import export_envmap
-
-    env = scene.environment(edits, base_dir=base)
-    exposure = scene.meta.get("envmap_exposure")
     out = Path(args.out)
-    if args.layout == "faces":
-        export_envmap(env, out, layout="faces", size=args.size, exposure=exposure)
+
+    def export(path):
+        scene.export_envmap(path, edits=edits, layout=args.layout, size=args.size, base_dir=base)
+
+    if args.layout == "faces":  # six files named after ``out``: written as they are
+        export(out)
     else:
-        _atomic_write(
-            out, lambda t: export_envmap(env, t, layout=args.layout, size=args.size, exposure=exposure)
-        )
+        _atomic_write(out, export)
 
 
 def _cmd_relight(args) -> None:

@@ -27,6 +27,7 @@ __all__ = [
     "estimate_normals",
     "depth_to_mesh",
     "fill_depth_holes",
+    "kinect_sigma",
     "Geometry",
     "run",
 ]
@@ -258,6 +259,17 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray | None, *, method: str 
     near = d[iy, ix]
     smooth = ndimage.gaussian_filter(near, 2.0)
     return np.where(m, d, smooth).astype(np.float32)
+
+
+def kinect_sigma(z: np.ndarray) -> np.ndarray:
+    """Axial depth noise of a Kinect, ``sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2`` metres.
+
+    Nguyen, Izadi & Lovell (2012), eq. for the axial noise at incidence angles
+    below 60 degrees (z in metres). Used by the synthetic sensor and by the
+    noise-adaptive fidelity of the depth refinement.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    return 0.0012 + 0.0019 * (z - 0.4) ** 2
 
 
 class Geometry(NamedTuple):

@@ -59,7 +59,7 @@ def _cv2():
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """Decode sRGB-encoded values in [0, 1] to linear float32 (IEC 61966-2-1)."""
+    """Decode sRGB-encoded values to linear float32 (IEC 61966-2-1); not clipped, so values above 1 extend the curve."""
     x = np.asarray(x, dtype=np.float32)
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
 

@@ -894,7 +894,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     ----------
     Bao et al. 2022 §3.1; Or-El et al. 2015; Xu et al. 2012; Wu et al. 2014.
     """
-    from .geometry import estimate_normals, fill_depth_holes
+    from .geometry import estimate_normals, fill_depth_holes, kinect_sigma
 
     if not isinstance(config, RefineConfig):
         raise TypeError(f"config must be a RefineConfig, got {type(config).__name__}")
@@ -968,8 +968,8 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     fid_w = None
     if config.noise_adaptive:
         zm = z0 / 1000.0
-        sig = 0.0012 + 0.0019 * (np.maximum(zm, 0.4) - 0.4) ** 2  # Kinect axial noise, Nguyen et al. 2012
-        fid_w = np.clip((0.0012 + 0.0019 * 0.6**2) ** 2 / sig**2, config.noise_floor, 1.0)  # 1 at z <= 1 m
+        sig = kinect_sigma(np.maximum(zm, 0.4))  # Kinect axial noise, Nguyen et al. 2012
+        fid_w = np.clip(kinect_sigma(1.0) ** 2 / sig**2, config.noise_floor, 1.0)  # 1 at z <= 1 m
     for _ in range(int(config.n_outer)):
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)

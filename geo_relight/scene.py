@@ -208,16 +208,17 @@ class Scene:
             list(edits) if not isinstance(edits, (str, os.PathLike)) else edits, base_dir=base_dir
         )
 
-    def export_envmap(self, path, *, edits=(), layout: str = "cross", size: int = 64) -> float:
+    def export_envmap(self, path, *, edits=(), layout: str = "cross", size: int = 64, base_dir=None) -> float:
         """Write the (edited) environment as a cube cross / faces / equirect image; returns the exposure.
 
         The exposure stored in ``scene.json`` (``envmap_exposure``) is reused so
         that every export of one scene shares one tone mapping, and an edited
-        PNG re-imports with the same scale.
+        PNG re-imports with the same scale. ``base_dir`` resolves relative
+        ``envmap`` paths in ``edits`` (see :meth:`relight`).
         """
         from .envmap import export_envmap
 
-        env = self.environment(edits)  # builds the relighter, which fixes meta["envmap_exposure"]
+        env = self.environment(edits, base_dir=base_dir)  # builds the relighter, which fixes meta["envmap_exposure"]
         return float(
             export_envmap(env, path, layout=layout, size=size, exposure=self.meta["envmap_exposure"])
         )

@@ -38,6 +38,7 @@ import numpy as np
 
 from geo_relight import sh
 from geo_relight.camera import PRESET_SIZE, PRESETS, Intrinsics
+from geo_relight.geometry import kinect_sigma
 from geo_relight.io import linear_to_srgb, srgb_to_linear
 
 __all__ = [
@@ -171,16 +172,6 @@ class SyntheticScene:
         """(H, W) bool: pixels that see furniture (not the room shell)."""
         is_furn = np.array([p.furniture for p in self.primitives])
         return is_furn[self.geometry_ids]
-
-
-def kinect_sigma(z: np.ndarray) -> np.ndarray:
-    """Axial depth noise of a Kinect, ``sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2`` metres.
-
-    Nguyen, Izadi & Lovell (2012), eq. for the axial noise at incidence angles
-    below 60 degrees (z in metres).
-    """
-    z = np.asarray(z, dtype=np.float64)
-    return 0.0012 + 0.0019 * (z - 0.4) ** 2
 
 
 # --- geometry -----------------------------------------------------------------------------------
