@@ -230,6 +230,17 @@ class IntrinsicConfig:
         on raw normals); single-parameter changes on seed 0 with the refined
         inputs moved it little (``normal_scale`` 0.5: 1.02, ``gamma_s`` 100:
         1.07, ``cb_eps_normal`` 3: 1.10) and were not adopted.
+    fill_geometry : bool
+        Give pixels without depth or normal (holes of the sensor, which sit
+        mostly on silhouettes) the depth and normal of the nearest measured
+        pixel, on their own pixel ray, so they get LLE rows (eq. 17) and
+        ``C_B`` like the others. Off, they get image-space 4-neighbour
+        averaging rows, which tie the shading of the two sides of an
+        occlusion edge: on seed 0 (320x240, refined inputs) 55 % of the LLE
+        energy of the *true* shading sat on those 4.4 % of the pixels.
+        Measured on seed 0 at 640x480, reflectance si-MSE / input-as-albedo:
+        raw inputs 0.856 off, 0.832 on; refined inputs 1.127 off, 1.081 on;
+        same time.
     sh_init : {"luma", "solve"}
         First SH target: ``"luma"`` fits the luma itself (albedo varies
         independently of the normal, so the fit is the albedo-averaged
@@ -270,6 +281,7 @@ class IntrinsicConfig:
     sh_floor: float = 0.02
     sh_init: str = "luma"
     structure_rs: bool = False
+    fill_geometry: bool = True
 
     def __post_init__(self):
         for name in (
@@ -339,8 +351,10 @@ class IntrinsicResult(NamedTuple):
     reconstruction_error : float
         ``||R S H - I|| / ||I||`` (relative RMSE) over valid pixels.
     lle_fraction : float
-        Fraction of pixels whose shading row is an LLE row (valid depth and
-        normal); the others use image-space 4-neighbour smoothness.
+        Fraction of pixels with measured geometry (valid depth and normal).
+        The others get LLE rows on filled geometry
+        (``IntrinsicConfig.fill_geometry``), or, with that off, image-space
+        4-neighbour smoothness.
     timings : dict
         Seconds spent per step (``weights``, ``lle``, ``assemble``, ``solve``).
     """
@@ -754,8 +768,9 @@ def decompose(
       pixels' ``C_B``.
     * ``omega^N`` (eqs. 17-18): :func:`lle_weights` on the Open3D cloud of the
       valid pixels, neighbours in ``[p, s n]``. Pixels with no depth or
-      normal get image-space 4-neighbour averaging rows instead (still rows
-      summing to 1), i.e. only image-space smoothness.
+      normal take the nearest measured pixel's depth and normal
+      (``fill_geometry``); with that off they get image-space 4-neighbour
+      averaging rows instead (still rows summing to 1).
     * Hue (eq. 21) in the log domain: ``sum_c omega_c (kappa_c - chi_c)^2``,
       the difference of log chromaticities of ``I`` and ``R``.
     * ``N_b`` (eq. 22): pixels with ``C_B >= tau_b`` dilated by one pixel
@@ -822,6 +837,14 @@ def decompose(
     # --- geometry validity, confidence C_B ------------------------------------
     nlen = np.linalg.norm(normals, axis=2)
     geo = mask & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
+    measured_fraction = float(geo.mean())
+    if cfg.fill_geometry and geo.any() and not geo.all():
+        # nearest measured pixel's depth and normal (on the hole pixel's own ray): holes sit on
+        # silhouettes, and image-space averaging there would tie the shading of both sides
+        iy, ix = ndimage.distance_transform_edt(~geo, return_distances=False, return_indices=True)
+        depth = np.where(geo, depth, depth[iy, ix]).astype(np.float32)
+        normals = np.where(geo[..., None], normals, normals[iy, ix]).astype(np.float32)
+        geo = np.ones_like(geo)
     cb = boundary_confidence(
         glog, normals, geo, sigma=cfg.cb_sigma, eps_image=cfg.cb_eps_image, eps_normal=cfg.cb_eps_normal
     )
@@ -969,7 +992,7 @@ def decompose(
         shadow=shadow.astype(np.float32),
         confidence=cb.astype(np.float32),
         reconstruction_error=err,
-        lle_fraction=float(is_geo.mean()),
+        lle_fraction=measured_fraction,
         timings=timings,
     )
 

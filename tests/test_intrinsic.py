@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from scipy import ndimage
 
 from geo_relight.baselines import retinex
 from geo_relight.camera import Intrinsics
@@ -145,6 +146,24 @@ def test_invalid_depth_pixels_get_values():
     assert res.lle_fraction == pytest.approx(mask2.mean())
     assert np.all(np.isfinite(res.reflectance[hole])) and np.all(res.shading[hole] > 0)
     assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
+
+
+def test_silhouette_holes_filled_from_nearest_surface():
+    # Kinect-like: no depth on a 4-px band around the sphere's silhouette. Image-space averaging
+    # there (fill_geometry off) ties the sphere's shading to the wall's; the nearest-surface fill
+    # keeps the occlusion edge. Measured (60x80): reflectance si-MSE 0.044 off, 0.0028 on, input 0.022.
+    rgb, depth, mask, n, k, albedo, shading = sphere_wall_scene()
+    on_s = n[..., 2] > -0.999
+    band = ndimage.binary_dilation(on_s, iterations=2) & ~ndimage.binary_erosion(on_s, iterations=2)
+    mask2 = mask & ~band
+    depth2 = np.where(mask2, depth, 0).astype(np.float32)
+    n2 = np.where(mask2[..., None], n, 0).astype(np.float32)
+    on = decompose(rgb, depth2, mask2, n2, k, EXACT)
+    off = decompose(rgb, depth2, mask2, n2, k, replace(EXACT, fill_geometry=False))
+    e_in, e_on, e_off = (si_mse(x, albedo) for x in (rgb, on.reflectance, off.reflectance))
+    assert on.lle_fraction == pytest.approx(mask2.mean())
+    assert e_on < 0.25 * e_in
+    assert e_on < 0.2 * e_off
 
 
 def test_structure_image_accepted():
