@@ -837,7 +837,8 @@ def decompose(
     # --- geometry validity, confidence C_B ------------------------------------
     nlen = np.linalg.norm(normals, axis=2)
     geo = mask & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
-    measured_fraction = float(geo.mean())
+    measured = geo.copy()  # before the fill: the SH prior only trusts measured normals
+    measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():
         # nearest measured pixel's depth and normal (on the hole pixel's own ray): holes sit on
         # silhouettes, and image-space averaging there would tie the shading of both sides
@@ -914,9 +915,9 @@ def decompose(
     a_rr = (dw + cfg.lambda_s * l_r).tocsr()
     a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
     w_sh = None
-    if cfg.lambda_sh > 0 and geo.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
+    if cfg.lambda_sh > 0 and measured.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
         # global geometric shading prior: lambda_sh (1 - C_B) (s - log SH(n))^2 on pixels with normals
-        w_sh = cfg.lambda_sh * geo.ravel() * (1.0 - cbf)
+        w_sh = cfg.lambda_sh * measured.ravel() * (1.0 - cbf)
         a_ss = (a_ss + sp.diags(w_sh)).tocsr()
     a_hh = (
         dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
@@ -953,18 +954,18 @@ def decompose(
         # (b) first target: SH fit to the luma itself; albedo varies independently of the normal,
         # so the fit is the albedo-averaged shading. (a) then refit to I / R and re-solve, warm.
         if cfg.sh_init == "luma":
-            t_sh, sol = _sh_target(luma.ravel(), normals, geo, cfg), None
+            t_sh, sol = _sh_target(luma.ravel(), normals, measured, cfg), None
         else:  # "solve": first the plain energy, then the SH fit to I / R of that solution
             sol = _two_grid_solver(big_plain, blocks_plain, (h, w))(rhs_g, None, cfg.tol, int(cfg.maxiter))
             sol = sol.reshape(n, 3)
-            t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, geo, cfg)
+            t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, measured, cfg)
         for it in range(int(cfg.sh_iters) + 1):
             rhs_it = rhs_g.copy()
             rhs_it[1::3] += w_sh * t_sh
             x0 = None if sol is None else sol.ravel()
             sol = solve(rhs_it, x0, cfg.tol, int(cfg.maxiter), f"gray system (SH pass {it})").reshape(n, 3)
             if it < int(cfg.sh_iters):
-                t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, geo, cfg)
+                t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, measured, cfg)
     timings["solve_gray"] = time.perf_counter() - t3
     t4 = time.perf_counter()
     jac = sp.diags(1.0 / a_chi.diagonal())
