@@ -27,6 +27,7 @@ __all__ = [
     "estimate_normals",
     "depth_to_mesh",
     "fill_depth_holes",
+    "fill_nearest",
     "kinect_sigma",
     "Geometry",
     "run",
@@ -259,6 +260,35 @@ def fill_depth_holes(depth: np.ndarray, mask: np.ndarray | None, *, method: str 
     near = d[iy, ix]
     smooth = ndimage.gaussian_filter(near, 2.0)
     return np.where(m, d, smooth).astype(np.float32)
+
+
+def fill_nearest(valid: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Give every invalid pixel of each array the value of its nearest valid pixel.
+
+    Parameters
+    ----------
+    valid : (H, W) bool
+        Pixels to copy from; at least one must be True.
+    *arrays : (H, W, ...) arrays
+        Per-pixel arrays (depth, normals, ...), all filled from the same
+        nearest valid pixel (one ``scipy.ndimage.distance_transform_edt``).
+
+    Returns
+    -------
+    filled : tuple of arrays
+        Copies, unchanged where ``valid``. Unlike :func:`fill_depth_holes`
+        nothing is smoothed: a hole on a silhouette takes one side's values
+        and does not bridge the two surfaces.
+    """
+    from scipy import ndimage
+
+    v = np.asarray(valid, dtype=bool)
+    if not v.any():
+        raise ValueError("no valid pixel to fill from (mask is empty)")
+    if v.all():
+        return tuple(np.array(a, copy=True) for a in arrays)
+    iy, ix = ndimage.distance_transform_edt(~v, return_distances=False, return_indices=True)
+    return tuple(np.asarray(a)[iy, ix] for a in arrays)
 
 
 def kinect_sigma(z: np.ndarray) -> np.ndarray:

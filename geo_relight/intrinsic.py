@@ -64,7 +64,7 @@ import scipy.sparse as sp
 from scipy import ndimage
 from scipy.sparse.linalg import cg
 
-from .geometry import backproject
+from .geometry import backproject, fill_nearest
 
 __all__ = [
     "LUMA_WEIGHTS",
@@ -842,9 +842,7 @@ def decompose(
     if cfg.fill_geometry and geo.any() and not geo.all():
         # nearest measured pixel's depth and normal (on the hole pixel's own ray): holes sit on
         # silhouettes, and image-space averaging there would tie the shading of both sides
-        iy, ix = ndimage.distance_transform_edt(~geo, return_distances=False, return_indices=True)
-        depth = np.where(geo, depth, depth[iy, ix]).astype(np.float32)
-        normals = np.where(geo[..., None], normals, normals[iy, ix]).astype(np.float32)
+        depth, normals = fill_nearest(geo, depth.astype(np.float32), normals.astype(np.float32))
         geo = np.ones_like(geo)
     cb = boundary_confidence(
         glog, normals, geo, sigma=cfg.cb_sigma, eps_image=cfg.cb_eps_image, eps_normal=cfg.cb_eps_normal

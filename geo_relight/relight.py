@@ -64,6 +64,7 @@ import numpy as np
 
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
+from geo_relight.geometry import fill_nearest
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -366,16 +367,10 @@ def fill_normals(normals: np.ndarray, valid: np.ndarray) -> np.ndarray:
         relit: with the edit's irradiance at the nearest valid surface, so
         edits stay continuous across depth holes.
     """
-    n = np.asarray(normals, dtype=np.float32)
     v = np.asarray(valid, dtype=bool)
     if not v.any():
         raise ValueError("no valid normal to fill from (mask is empty)")
-    if v.all():
-        return n.copy()
-    from scipy.ndimage import distance_transform_edt
-
-    idx = distance_transform_edt(~v, return_distances=False, return_indices=True)
-    return n[idx[0], idx[1]]
+    return fill_nearest(v, np.asarray(normals, dtype=np.float32))[0]
 
 
 def estimate_lighting(
