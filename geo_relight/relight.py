@@ -173,7 +173,10 @@ def _shell_mask(points: np.ndarray, valid: np.ndarray, *, max_planes: int = 8, m
         if len(remaining) < min_share * len(sub):
             break
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        coef, inl = cloud.segment_plane(threshold, 3, 200)
+        # probability=1.0 runs all 200 iterations: with the default early stop the
+        # parallel RANSAC's result depended on thread timing, despite the seed
+        # (measured: 3 of 12 runs under CPU contention gave another shell).
+        coef, inl = cloud.segment_plane(threshold, 3, 200, probability=1.0)
         a, b, c, d = np.asarray(coef, dtype=np.float64).reshape(4)
         if len(inl) < min_share * len(sub):
             break
