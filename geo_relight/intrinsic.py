@@ -55,7 +55,9 @@ dataset and baseline evaluations for intrinsic image algorithms. ICCV.
 from __future__ import annotations
 
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -568,6 +570,69 @@ def _cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 
 
 _COARSE_PIXELS = 20000.0
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _n_threads() -> int:
+    """CPUs this process may run on (at most 4: the products are memory-bound)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=_n_threads(), thread_name_prefix="geo_relight-intrinsic")
+    return _POOL
+
+
+def _forget_pool() -> None:
+    global _POOL
+    _POOL = None  # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _row_slices(n_rows: int, parts: int) -> list[slice]:
+    bounds = np.linspace(0, n_rows, parts + 1).astype(int)
+    return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def _in_parallel(fn, items) -> None:
+    """Run ``fn(item)`` for every item, the first on this thread, the rest on the pool."""
+    futures = [_pool().submit(fn, it) for it in items[1:]]
+    fn(items[0])
+    for fut in futures:
+        fut.result()
+
+
+class _RowSplitMatrix:
+    """``A @ x`` of a CSR matrix with its row blocks multiplied on a thread pool.
+
+    Written by hand because scipy's sparse product is single-threaded. Its C kernel
+    releases the GIL, so row blocks run in parallel (921k unknowns on 2 cores: 26 ->
+    16 ms per product). The result is bit-identical to ``A @ x``, because every row is
+    computed exactly as before.
+    """
+
+    def __init__(self, a: sp.csr_matrix, parts: int):
+        self.shape, self.dtype = a.shape, a.dtype
+        self._parts = [(sl, a[sl]) for sl in _row_slices(a.shape[0], parts)]
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype))
+
+        def part(item):
+            sl, block = item
+            out[sl] = block @ x
+
+        _in_parallel(part, self._parts)
+        return out
 
 
 def _two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
@@ -598,12 +663,20 @@ def _two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
     # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5); the
     # assembly and the coarse factorisation stay in float64.
-    big = big.astype(np.float32)
+    threads = _n_threads()
+    big = _RowSplitMatrix(big.astype(np.float32), threads)
     p = p.astype(np.float32)
     pt = pt.astype(np.float32)
+    pixel_slices = _row_slices(n, threads)
 
     def smooth(r):
-        return np.einsum("nij,nj->ni", binv, r.reshape(n, 3)).ravel()
+        r3, out = r.reshape(n, 3), np.empty((n, 3), np.float32)
+
+        def part(sl):
+            np.einsum("nij,nj->ni", binv[sl], r3[sl], out=out[sl])
+
+        _in_parallel(part, pixel_slices)
+        return out.ravel()
 
     def cycle(r):
         x = smooth(r)
@@ -612,12 +685,13 @@ def _two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
         return x
 
     m = sla.LinearOperator(big.shape, matvec=cycle, dtype=np.float32)
+    a_op = sla.LinearOperator(big.shape, matvec=big.__matmul__, dtype=np.float32)
 
     def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
         rhs = np.asarray(rhs, dtype=np.float32)
         if x0 is None:
             x0 = p @ lu.solve((pt @ rhs).astype(np.float64)).astype(np.float32)
-        return _cg(big, rhs, np.asarray(x0, dtype=np.float32), m, tol, maxiter, what).astype(np.float64)
+        return _cg(a_op, rhs, np.asarray(x0, dtype=np.float32), m, tol, maxiter, what).astype(np.float64)
 
     return solve
 
@@ -784,8 +858,11 @@ def decompose(
       conjugate gradients with a symmetric two-grid preconditioner (3x3
       block-Jacobi smoothing, exact SuperLU coarse solve on piecewise-constant
       ``f x f`` aggregates), assembled and factorised in float64, iterated in
-      float32 (halved the solve time at 640x480, same metrics); the chroma
-      system by Jacobi-preconditioned CG.
+      float32 (halved the solve time at 640x480, same metrics); the matrix
+      products and the block smoothing run on row blocks in a thread pool,
+      bit-identical to one thread (seed 1 at 640x480 on 2 cores, four
+      interleaved runs each: gray solve 4.6-4.9 s on one thread, 3.6-4.2 s on
+      two); the chroma system by Jacobi-preconditioned CG.
       With ``lambda_sh > 0`` the gray matrix gains ``lambda_sh (1 - C_B)`` on
       the ``s`` diagonal and the right-hand side ``lambda_sh (1 - C_B) log
       SH(n)``; the preconditioner is built once and reused by the outer SH

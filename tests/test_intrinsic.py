@@ -335,3 +335,37 @@ def test_structure_image_does_not_hide_texture_from_reflectance_weights():
     e, e_leak = (si_mse(r.reflectance, albedo) for r in (res, leak))
     assert e < 0.1 * si_mse(rgb, albedo)
     assert e < 0.5 * e_leak
+
+
+def test_threaded_solver_matches_serial(monkeypatch):
+    """The row-split products (threads) give exactly the single-thread result."""
+    from geo_relight import intrinsic
+
+    rng = np.random.default_rng(0)
+    a = sp.random(1001, 1001, density=0.01, format="csr", random_state=1, dtype=np.float32)
+    x = rng.random(1001).astype(np.float32)
+    for parts in (1, 2, 3, 7):
+        np.testing.assert_array_equal(intrinsic._RowSplitMatrix(a, parts) @ x, a @ x)
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
+    threaded = decompose(rgb, depth, mask, n, k)
+    monkeypatch.setattr(intrinsic, "_n_threads", lambda: 1)
+    serial = decompose(rgb, depth, mask, n, k)
+    for name in ("reflectance", "shading", "shadow"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name))
+
+
+def _decompose_small(_):
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(30, 40)
+    return float(decompose(rgb, depth, mask, n, k).shading.mean())
+
+
+def test_decompose_in_forked_worker_after_parent_used_threads():
+    """A forked worker (multiprocessing, Dask) gets a fresh thread pool instead of hanging."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    parent = _decompose_small(0)
+    with mp.get_context("fork").Pool(1) as pool:
+        child = pool.map_async(_decompose_small, [0]).get(timeout=120)
+    assert child == [parent]
