@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -571,6 +572,7 @@ def _cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 
 _COARSE_PIXELS = 20000.0
 _POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
 
 
 def _n_threads() -> int:
@@ -584,14 +586,16 @@ def _n_threads() -> int:
 
 def _pool() -> ThreadPoolExecutor:
     global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=_n_threads(), thread_name_prefix="geo_relight-intrinsic")
-    return _POOL
+    with _POOL_LOCK:  # decompose may run on several threads at once (e.g. a threaded Dask scheduler)
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=_n_threads(), thread_name_prefix="geo_relight-intrinsic")
+        return _POOL
 
 
 def _forget_pool() -> None:
-    global _POOL
-    _POOL = None  # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
+    # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
