@@ -26,6 +26,7 @@ __all__ = [
     "depth_to_cloud",
     "estimate_normals",
     "depth_to_mesh",
+    "depth_raycaster",
     "fill_depth_holes",
     "fill_nearest",
     "kinect_sigma",
@@ -223,6 +224,44 @@ def depth_to_mesh(depth, mask, intrinsics: Intrinsics, *, max_jump: float = 0.05
         )
     mesh.compute_vertex_normals()
     return mesh
+
+
+def depth_raycaster(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, *, max_jump: float = 0.05,
+                    keep_triangle=None):
+    """Open3D ray-casting scene of the depth mesh, holes filled, and the (H, W, 3) surface points.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres, 0 where missing (filled by :func:`fill_depth_holes` first so
+        that sensor holes do not let rays through).
+    valid : (H, W) bool
+        Measured pixels.
+    intrinsics : Intrinsics
+    max_jump : float
+        Relative depth step at which the mesh is cut (:func:`depth_to_mesh`).
+    keep_triangle : callable, optional
+        ``keep_triangle(points, triangles) -> (T,) bool`` selects the
+        occluders (e.g. without the room shell).
+
+    Returns
+    -------
+    scene : open3d.t.geometry.RaycastingScene
+    points : (H, W, 3) float32
+        Camera-frame points of the filled depth.
+    """
+    import open3d as o3d
+
+    filled = fill_depth_holes(depth, valid)
+    mesh = depth_to_mesh(filled, None, intrinsics, max_jump=max_jump)
+    pts = backproject(filled, intrinsics)
+    tris = np.asarray(mesh.triangles)
+    if keep_triangle is not None:
+        tris = tris[np.asarray(keep_triangle(pts, tris), dtype=bool)]
+    rc = o3d.t.geometry.RaycastingScene()
+    if len(tris):
+        rc.add_triangles(o3d.core.Tensor(pts.reshape(-1, 3)), o3d.core.Tensor(tris.astype(np.uint32)))
+    return rc, pts
 
 
 def fill_depth_holes(depth: np.ndarray, mask: np.ndarray | None, *, method: str = "nearest") -> np.ndarray:

@@ -31,6 +31,12 @@ term vanish and the 5N-unknown problem splits *exactly* into
   lambda_s (beta_R + C_B) w^R (chi_p - chi_q)^2``, three right-hand sides of
   one screened-Laplacian matrix.
 
+Beyond the paper, eq. 17 acts by default on ``s - g`` instead of ``s``, with
+``g`` the blurred log shading of a room lighting (SH ambient plus one point
+light with cast shadows) fitted to the image by :func:`estimate_room_light`:
+the local terms alone leave the shading nearly flat in a dim, noisy image
+(Notes of :func:`decompose`).
+
 Both are assembled vectorised with :mod:`scipy.sparse` (float64) and solved
 by preconditioned conjugate gradients (two-grid preconditioner for the gray
 system, Jacobi for the chroma one; see :func:`decompose`).
@@ -77,6 +83,8 @@ __all__ = [
     "lle_weights",
     "boundary_confidence",
     "reconstruction_error",
+    "RoomLight",
+    "estimate_room_light",
 ]
 
 log = logging.getLogger(__name__)
@@ -103,6 +111,11 @@ class IntrinsicConfig:
         the hue term (eq. 21) and, times ``alpha``, the shadow term (eq. 22).
     gamma_s : float
         ``gamma_s`` of eq. 13, weight of the LLE shading smoothness E_ss (eq. 17).
+        With the room-light guide, eq. 17 smooths ``s - g``, so a strong
+        weight holds the shading to the guide's shape. Seed 0 at 640x480
+        (``tol`` 1e-3), reflectance si-MSE / input-as-albedo, raw | refined
+        inputs: 30: 0.650 | 0.648; 100: 0.645 | 0.607; 300: 0.639 | 0.575;
+        1000: 0.664 | 0.636. Without the guide 30 was best.
     gamma_h : float
         ``gamma_h`` of eq. 13, weight of the shadow smoothness E_hs (eq. 19).
     alpha : float
@@ -178,9 +191,13 @@ class IntrinsicConfig:
     tol : float
         Relative residual tolerance of the conjugate-gradient solves (the gray
         system iterates in float32, so keep it >= 1e-5; its right-hand side
-        has the mean log luma removed). Tuning scene at 640x480: 1e-4 took 55
-        iterations, 12.2 s, reflectance si-MSE 0.0120; 3e-4 31 iterations,
-        9.0 s, 0.0123.
+        has the mean log luma removed). Tuning scene at 640x480, no guide:
+        1e-4 took 55 iterations, 12.2 s, reflectance si-MSE 0.0120; 3e-4 31
+        iterations, 9.0 s, 0.0123. With a guide the gray solve starts at it
+        (``s = g``, ``rho = i - g``, ``h = 0``), and 1e-3 suffices: seed 0 at
+        640x480 (``gamma_s`` 30), si-MSE / input-as-albedo raw | refined,
+        3e-4: 0.642 | 0.666 in 9.6 | 9.1 s; 1e-3: 0.650 | 0.648 in 7.4 | 6.4 s.
+        (Without the guide 1e-3 gives 0.875 | 1.061 against 0.832 | 1.081.)
     maxiter : int
         Iteration cap of each conjugate-gradient solve.
     lambda_sh : float
@@ -244,6 +261,22 @@ class IntrinsicConfig:
         Measured on seed 0 at 640x480, reflectance si-MSE / input-as-albedo:
         raw inputs 0.856 off, 0.832 on; refined inputs 1.127 off, 1.081 on;
         same time.
+    room_light : bool
+        Without a ``shading_guide`` argument, fit a room lighting to the
+        image on the given geometry (:func:`estimate_room_light`: SH ambient
+        plus one point light with cast shadows, one albedo per chromaticity
+        segment) and use its shading as the guide of eq. 17 (not in §3.2; see
+        Notes of :func:`decompose`). Seed 0 (tuning, 640x480), reflectance
+        si-MSE / input-as-albedo, raw | refined inputs: 0.832 | 1.081
+        without (and ``gamma_s`` 30), 0.639 | 0.575 with.
+    room_light_clusters : int
+        ``clusters`` of :func:`estimate_room_light`.
+    guide_blur : float
+        Standard deviation of the Gaussian applied to the log of the guide,
+        as a fraction of the image width (3 px at 320 px): the guide is
+        evaluated on noisy normals, and unblurred that noise goes straight
+        into ``S`` (seed 0, raw inputs, true lighting: 1.88 unblurred, 0.48
+        blurred).
     sh_init : {"luma", "solve"}
         First SH target: ``"luma"`` fits the luma itself (albedo varies
         independently of the normal, so the fit is the albedo-averaged
@@ -253,7 +286,7 @@ class IntrinsicConfig:
 
     lambda_s: float = 0.3
     lambda_c: float = 1.0
-    gamma_s: float = 30.0
+    gamma_s: float = 300.0
     gamma_h: float = 10.0
     alpha: float = 10.0
     lle_k: int = 6
@@ -275,7 +308,7 @@ class IntrinsicConfig:
     eps: float = 1e-3
     iw_floor: float = 0.05
     albedo_white: float = 0.9
-    tol: float = 3e-4
+    tol: float = 1e-3
     maxiter: int = 400
     lambda_sh: float = 0.0
     sh_order: int = 2
@@ -285,6 +318,9 @@ class IntrinsicConfig:
     sh_init: str = "luma"
     structure_rs: bool = False
     fill_geometry: bool = True
+    room_light: bool = True
+    room_light_clusters: int = 8
+    guide_blur: float = 0.005
 
     def __post_init__(self):
         for name in (
@@ -334,8 +370,39 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.sh_order must be an integer in [0, 4], got {self.sh_order!r}")
         if int(self.sh_iters) != self.sh_iters or self.sh_iters < 0:
             raise ValueError(f"IntrinsicConfig.sh_iters must be an integer >= 0, got {self.sh_iters!r}")
+        if int(self.room_light_clusters) != self.room_light_clusters or self.room_light_clusters < 1:
+            raise ValueError(
+                f"IntrinsicConfig.room_light_clusters must be an integer >= 1, got {self.room_light_clusters!r}"
+            )
+        if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
+            raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
+
+
+class RoomLight(NamedTuple):
+    """Room lighting fitted by :func:`estimate_room_light` (gray, up to the albedo scale).
+
+    Attributes
+    ----------
+    irradiance : (9,) float64
+        SH irradiance ``E_lm`` (order 2, index ``l*l+l+m``) of the ambient;
+        bands above the fitted order are 0.
+    light_position : (3,) float64
+        Point light, metres, camera frame.
+    light_intensity : float
+        ``P`` of ``S = E(n) + P max(0, n.(l - p)) / |l - p|^3 V(p)``.
+    shading : (H, W) float32
+        That model on the given geometry, floored at 1 % of its 99th percentile.
+    segments : int
+        Number of chromaticity segments that entered the fit.
+    """
+
+    irradiance: np.ndarray
+    light_position: np.ndarray
+    light_intensity: float
+    shading: np.ndarray
+    segments: int
 
 
 class IntrinsicResult(NamedTuple):
@@ -359,7 +426,11 @@ class IntrinsicResult(NamedTuple):
         (``IntrinsicConfig.fill_geometry``), or, with that off, image-space
         4-neighbour smoothness.
     timings : dict
-        Seconds spent per step (``weights``, ``lle``, ``assemble``, ``solve``).
+        Seconds spent per step (``weights``, ``lle``, ``assemble``, ``guide``
+        (waiting for the room-light fit), ``solve_gray``, ``solve_chroma``).
+    room_light : RoomLight or None
+        The room lighting fitted for the guide (``config.room_light`` and no
+        ``shading_guide`` given), else None.
     """
 
     reflectance: np.ndarray
@@ -369,6 +440,7 @@ class IntrinsicResult(NamedTuple):
     reconstruction_error: float
     lle_fraction: float = 1.0
     timings: dict | None = None
+    room_light: RoomLight | None = None
 
 
 # ----------------------------------------------------------------------------
@@ -523,6 +595,231 @@ def boundary_confidence(
     vd = _relative_variation(np.moveaxis(nrm, -1, 0), sigma, eps_normal)
     vd[~np.asarray(valid, dtype=bool)] = 0.0
     return np.clip(np.sqrt(vb * vd), 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------
+# room-lighting shading guide (not in §3.2)
+# ----------------------------------------------------------------------------
+
+
+def _point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """``max(0, n.(l - p)) / |l - p|^3`` times the visibility of ``l`` through the depth mesh.
+
+    ``positions`` (C, 3) light candidates; returns (C, P). All shadow rays go
+    to Open3D in one call (its per-call overhead dominates small batches).
+    """
+    import open3d as o3d
+
+    to = positions[:, None, :] - pts[None, :, :]  # (C, P, 3)
+    d2 = np.maximum(np.sum(to * to, axis=2), 1e-6)
+    g = np.maximum(0.0, np.sum(nrm[None] * to, axis=2)) / (d2 * np.sqrt(d2))
+    ci, pi = np.nonzero(g > 0)
+    if ci.size:
+        # origin lifted off the surface by 1 % of the depth (Kinect noise grows with z)
+        o = pts[pi] + 0.01 * np.abs(pts[pi, 2:3]) * nrm[pi]
+        rays = np.concatenate([o, positions[ci] - o], axis=1).astype(np.float32)
+        hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 - 1e-3).numpy()
+        g[ci[hit], pi[hit]] = 0.0
+    return g
+
+
+def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int):
+    """Alternating least squares of ``y = rho[seg] * (basis @ theta)``; returns theta, rho, weighted SSE.
+
+    Written by hand: the bilinear model (one free albedo per segment times a
+    shared linear lighting model) has no library solver; each half-step is a
+    closed-form weighted least-squares solve (``q x q`` normal equations, then
+    a per-segment ratio).
+    """
+    rho = np.ones(k)
+    q = basis.shape[1]
+    for _ in range(iters):
+        a = rho[seg, None] * basis
+        aw = a * w[:, None]
+        theta = np.linalg.solve(aw.T @ a + 1e-9 * np.eye(q), aw.T @ y)
+        sfit = basis @ theta
+        rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
+        pos = rho[rho > 0]
+        rho = rho / (np.median(pos) if pos.size else 1.0)
+    r = y - rho[seg] * (basis @ theta)
+    return theta, rho, float(np.sum(w * r * r))
+
+
+def estimate_room_light(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    normals: np.ndarray,
+    intrinsics,
+    *,
+    clusters: int = 8,
+    samples: int = 3000,
+    candidates: int = 100,
+    refine_rounds: int = 5,
+    seed: int = 0,
+    max_jump: float = 0.05,
+) -> RoomLight:
+    """Fit an SH ambient plus one point light with cast shadows to the image (inverse rendering).
+
+    The model is the synthetic rooms' image formation without ambient
+    occlusion: ``Y(p) = rho_k(p) [E(n_p) + P g(p; l)]`` with ``E`` an order-2
+    SH irradiance, ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)``, ``V`` ray cast
+    through the depth mesh (Open3D), and one free albedo ``rho_k`` per
+    *chromaticity segment*: k-means (scipy) of the Gaussian-smoothed rg
+    chromaticity into ``clusters`` groups, not necessarily connected. Same
+    chromaticity is taken for the same albedo up to texture, which then acts as
+    noise of the fit; grouping surfaces of several orientations (the walls of
+    a room) in one segment is what makes ``E`` and ``l`` identifiable.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Linear RGB.
+    depth, mask, normals, intrinsics
+        As for :func:`decompose` (the raw sensor geometry works best; see
+        ``IntrinsicConfig.room_light``).
+    clusters : int
+        Number of chromaticity segments.
+    samples : int
+        About this many pixels (a regular stride) enter the fit.
+    candidates : int
+        Random light positions tried in the box of the points (2nd-98th
+        percentiles, 10 % margin).
+    refine_rounds : int
+        Then this many rounds of ``candidates / 2`` Gaussian samples around the
+        best position so far, the radius shrinking from 10 % of the box
+        diagonal by 0.6 per round.
+    seed : int
+        Seed of the k-means and of the candidates (the result is deterministic).
+    max_jump : float
+        Relative depth step at which the occluder mesh is cut.
+
+    Returns
+    -------
+    RoomLight
+
+    Notes
+    -----
+    The light search scores each candidate position with a constant ambient
+    (order 0): then the per-segment albedos have a closed form for every
+    ratio of point light to ambient, and the score is one pass over the
+    samples (variable projection). The final fit at the found position uses
+    order 2 by alternating least squares and drops outliers beyond 2.5
+    robust standard deviations of the log residual, twice; if that ambient
+    has a negative mean or is negative on more than 2 % of the samples,
+    orders 1 and then 0 are fitted instead (never on the synthetic rooms;
+    on 2 of the 9 real frames with their raw depth and normals). Measured at
+    640x480 on the synthetic rooms, distance of the found light to the true
+    one, raw | refined depth and normals: seed 0 (tuning) 0.43 | 0.36 m,
+    seeds 1-3 0.25-0.40 | 0.09-0.55 m, 1.0-1.3 s each (2 cores).
+    """
+    from scipy.cluster.vq import kmeans2
+
+    from .geometry import depth_raycaster
+    from .sh import lambert_bands, sh_basis
+
+    rgb = np.asarray(rgb, dtype=np.float64)
+    h, w = rgb.shape[:2]
+    nlen = np.linalg.norm(normals, axis=2)
+    geo = np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
+    if geo.sum() < 50 * 10:
+        raise ValueError(f"estimate_room_light needs >= 500 pixels with depth and normal, got {int(geo.sum())}")
+    dfill, nfill = fill_nearest(geo, np.asarray(depth, np.float32), np.asarray(normals, np.float32))
+    scene, _ = depth_raycaster(np.where(geo, depth, 0).astype(np.float32), geo, intrinsics, max_jump=max_jump)
+    pts = backproject(dfill, intrinsics).reshape(-1, 3).astype(np.float64)
+    nrm = nfill.reshape(-1, 3).astype(np.float64)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+
+    # chromaticity segments
+    sig = max(1.0, 3.0 * w / 320.0)
+    blur = ndimage.gaussian_filter(np.maximum(rgb, 0.0), (sig, sig, 0.0), mode="nearest")
+    eps = 1e-3 * max(float(np.percentile(blur @ LUMA_WEIGHTS, 99)), 1e-12)
+    chrom = ((blur[..., :2] + eps) / (blur.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)
+    flat_geo = geo.ravel()
+    _, lab = kmeans2(chrom[flat_geo], int(clusters), minit="++", seed=np.random.default_rng(seed))
+    seg_full = np.full(h * w, -1)
+    seg_full[flat_geo] = lab
+
+    stride = max(1, int(round(np.sqrt(flat_geo.sum() / float(samples)))))
+    sub = np.zeros((h, w), bool)
+    sub[::stride, ::stride] = True
+    idx = np.flatnonzero(sub.ravel() & flat_geo)
+    _, seg = np.unique(seg_full[idx], return_inverse=True)
+    k = int(seg.max()) + 1
+    y = (rgb @ LUMA_WEIGHTS).ravel()[idx]
+    p_s, n_s = pts[idx], nrm[idx]
+    bands = lambert_bands(2)
+    b_env = sh_basis(n_s, 2) * bands[None, :]
+    wts = np.ones(idx.size)
+
+    ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
+    onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))
+    b_ = np.bincount(seg, y, k)
+    d_ = np.bincount(seg, None, k).astype(np.float64)
+    yy = float(np.sum(y * y))
+
+    def energies(positions):
+        # constant ambient + point light, y = c_k (1 + t g): for a fixed ratio t the per-segment
+        # scales c_k are closed-form, so SSE(t) follows from per-segment sums (variable projection)
+        g = _point_light_terms(scene, p_s, n_s, positions)  # (C, P)
+        c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
+        e_ = np.asarray(onehot.T @ g.T).T
+        f_ = np.asarray(onehot.T @ (g * g).T).T
+        gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
+        t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
+        num = (b_[None, None] + t * c_[:, None]) ** 2
+        den = np.maximum(d_[None, None] + 2 * t * e_[:, None] + t * t * f_[:, None], 1e-12)
+        return yy - (num / den).sum(axis=2).max(axis=1)
+
+    # search: random candidates in the box of the points, then shrinking random balls around the best
+    lo, hi = np.percentile(pts[flat_geo], 2, axis=0), np.percentile(pts[flat_geo], 98, axis=0)
+    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    rng = np.random.default_rng(seed)
+    cand = lo + rng.random((int(candidates), 3)) * (hi - lo)
+    e = energies(cand)
+    pos, best = cand[int(np.argmin(e))], float(np.min(e))
+    radius = 0.1 * float(np.linalg.norm(hi - lo))
+    for _ in range(int(refine_rounds)):
+        cand = pos[None] + rng.normal(0.0, radius, (int(candidates) // 2, 3))
+        e = energies(cand)
+        if float(np.min(e)) < best:
+            pos, best = cand[int(np.argmin(e))], float(np.min(e))
+        radius *= 0.6
+    pos = np.asarray(pos, dtype=np.float64)
+
+    g_s = _point_light_terms(scene, p_s, n_s, pos[None])[0]
+    for order in (2, 1, 0):
+        nb = (order + 1) ** 2
+        basis = np.concatenate([b_env[:, :nb], g_s[:, None]], axis=1)
+        wts = np.ones(idx.size)
+        theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30)
+        for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
+            r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
+            med = np.median(r)
+            mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
+            wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
+            theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30)
+        if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
+            theta = -theta
+        # an ambient that is negative for many normals is an over-fit: drop to a lower order
+        if theta[0] > 0 and np.mean(b_env[:, :nb] @ theta[:nb] <= 0) <= 0.02:
+            break
+    irr = np.zeros(9)
+    irr[:nb] = theta[:nb]
+    p_int = max(float(theta[-1]), 0.0)
+    g_all = _point_light_terms(scene, pts, nrm, pos[None])[0]
+    s_all = (sh_basis(nrm, 2) * bands[None, :]) @ irr + p_int * g_all
+    top = float(np.percentile(s_all, 99))
+    if not np.isfinite(top) or top <= 0:
+        raise ValueError("estimate_room_light: the fitted shading is not positive")
+    s_all = np.maximum(s_all, 0.01 * top).reshape(h, w)
+    return RoomLight(
+        irradiance=irr,
+        light_position=pos,
+        light_intensity=p_int,
+        shading=s_all.astype(np.float32),
+        segments=k,
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -773,6 +1070,7 @@ def decompose(
     config: IntrinsicConfig = IntrinsicConfig(),
     *,
     structure: np.ndarray | None = None,
+    shading_guide: np.ndarray | None = None,
 ) -> IntrinsicResult:
     """Split an RGB-D image into reflectance, shading and shadow (Bao et al. 2022, §3.2).
 
@@ -799,6 +1097,12 @@ def decompose(
         ``IntrinsicConfig.structure_rs``); a colour (H, W, 3) structure also
         supplies the chromaticity, a gray one leaves it to the smoothed
         ``rgb``.
+    shading_guide : (H, W) float, optional
+        A shading estimate (any scale, > 0) that eq. 17 smooths the shading
+        *relative to*: ``sum_p (1 - C_B) ((s - g)_p - sum_q w_pq (s - g)_q)^2``
+        with ``g`` its blurred log (``guide_blur``). Default: the shading of
+        :func:`estimate_room_light` on the given geometry when
+        ``config.room_light``, else none (plain eq. 17).
 
     Returns
     -------
@@ -855,6 +1159,19 @@ def decompose(
       ("strong confidence ... and its adjacent pixels"); if empty, the
       brightest 5% of pixels (lit, hence unshadowed). A ridge of 1e-6 on
       ``s`` and ``h`` fixes the remaining gauge (R vs S scale).
+    * Room-light guide (not in §3.2): the local terms cannot tell a smooth
+      shading gradient from reflectance in a dim, noisy image, nor tie the
+      shading levels of surfaces of different orientation and albedo; the
+      solution's shading came out nearly flat (log std 0.02 within a surface
+      against the truth's 0.21-0.24). :func:`estimate_room_light` fits a
+      physical room lighting to the image instead, and eq. 17 is applied to
+      ``s - g`` with ``g`` its blurred log (one extra right-hand side, same
+      matrix). The fit runs on a worker thread beside the weights, the LLE
+      and the assembly. Measured at 640x480, reflectance si-MSE /
+      input-as-albedo, raw | refined inputs: seed 0 (tuning) 0.832 | 1.081
+      without, 0.639 | 0.575 with (``gamma_s`` 300); the true lighting
+      evaluated on our geometry would give about 0.48 on raw inputs
+      (320x240).
     * Output scale: ``H`` is left as solved (1 on ``N_b``); ``R`` and ``S``
       are rescaled so that the 99th percentile of ``pi max_c R_c`` equals
       ``albedo_white``.
@@ -879,6 +1196,12 @@ def decompose(
     if not isinstance(cfg, IntrinsicConfig):
         raise TypeError(f"config must be an IntrinsicConfig, got {type(cfg).__name__}")
     rgb, depth, mask, normals, structure = _check_inputs(rgb, depth, mask, normals, intrinsics, structure)
+    if shading_guide is not None:
+        shading_guide = np.asarray(shading_guide, dtype=np.float64)
+        if shading_guide.shape != rgb.shape[:2]:
+            raise ValueError(f"shading_guide must be (H, W) = {rgb.shape[:2]}, got {shading_guide.shape}")
+        if not (np.all(np.isfinite(shading_guide)) and shading_guide.min() > 0):
+            raise ValueError("shading_guide must be finite and > 0 everywhere")
     t0 = time.perf_counter()
     timings = {}
     h, w = rgb.shape[:2]
@@ -919,6 +1242,12 @@ def decompose(
     nlen = np.linalg.norm(normals, axis=2)
     geo = mask & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
     measured = geo.copy()  # before the fill: the SH prior only trusts measured normals
+    guide_job = None
+    if shading_guide is None and cfg.room_light and measured.sum() >= 500:
+        # the room-light fit (ray casting, small dense fits) runs beside the weights, LLE and assembly
+        guide_job = _pool().submit(
+            estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters)
+        )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():
         # nearest measured pixel's depth and normal (on the hole pixel's own ray): holes sit on
@@ -1025,10 +1354,32 @@ def decompose(
     rhs_chi = (w_iw + cfg.lambda_c)[:, None] * kappa.reshape(n, 3)
     timings["assemble"] = time.perf_counter() - t2
 
+    # --- shading guide: eq. 17 on s - g instead of s (one right-hand-side term) --
+    t_g = time.perf_counter()
+    room_light = None
+    if guide_job is not None:
+        try:
+            room_light = guide_job.result()
+            shading_guide = room_light.shading
+        except ValueError as exc:  # no usable lighting fit (e.g. a frame without positive shading)
+            log.warning("room-light guide skipped: %s", exc)
+    if shading_guide is not None:
+        g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
+        if cfg.guide_blur > 0:
+            g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
+        g_log = (g_log - g_log.mean()).ravel()
+        rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * (l_s @ g_log)
+    timings["guide"] = time.perf_counter() - t_g
+
     t3 = time.perf_counter()
     solve = _two_grid_solver(big, blocks, (h, w))
     if w_sh is None:
-        sol = solve(rhs_g, None, cfg.tol, int(cfg.maxiter)).reshape(n, 3)
+        x0 = None
+        if shading_guide is not None:  # warm start at the guide: s = g, rho = i - g, h = 0
+            x0 = np.zeros(3 * n)
+            x0[0::3] = ibar.ravel() - i0 - g_log
+            x0[1::3] = g_log
+        sol = solve(rhs_g, x0, cfg.tol, int(cfg.maxiter)).reshape(n, 3)
     else:
         # (b) first target: SH fit to the luma itself; albedo varies independently of the normal,
         # so the fit is the albedo-averaged shading. (a) then refit to I / R and re-solve, warm.
@@ -1074,6 +1425,7 @@ def decompose(
         reconstruction_error=err,
         lle_fraction=measured_fraction,
         timings=timings,
+        room_light=room_light,
     )
 
 

@@ -195,21 +195,13 @@ def _shell_mask(points: np.ndarray, valid: np.ndarray, *, max_planes: int = 8, m
 
 def _shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, max_jump: float, drop_shell: bool = True):
     """Ray-casting scene of the depth mesh (holes filled, room shell dropped) and the (H, W, 3) surface points."""
-    import open3d as o3d
+    from geo_relight.geometry import depth_raycaster
 
-    from geo_relight import geometry as _geo
-
-    filled = _geo.fill_depth_holes(depth, valid)
-    mesh = _geo.depth_to_mesh(filled, None, intrinsics, max_jump=max_jump)
-    pts = _geo.backproject(filled, intrinsics)
-    tris = np.asarray(mesh.triangles)
-    if drop_shell:
+    def off_shell(pts, tris):
         shell = _shell_mask(pts, valid).reshape(-1)
-        tris = tris[~np.all(shell[tris], axis=1)]
-    rc = o3d.t.geometry.RaycastingScene()
-    if len(tris):
-        rc.add_triangles(o3d.core.Tensor(pts.reshape(-1, 3)), o3d.core.Tensor(tris.astype(np.uint32)))
-    return rc, pts
+        return ~np.all(shell[tris], axis=1)
+
+    return depth_raycaster(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=off_shell if drop_shell else None)
 
 
 def light_visibility(

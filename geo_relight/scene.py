@@ -5,7 +5,8 @@ project read them):
 
 ============================  ======================================================
 ``scene.json``                inputs, intrinsics, every parameter used, versions,
-                              per-stage timings, reconstruction error, envmap exposure
+                              per-stage timings, reconstruction error, envmap exposure,
+                              the room light fitted for the intrinsic guide
 ``rgb.npy``                   (H, W, 3) float32 linear input color
 ``depth_raw.npy``             (H, W) float32 metres, the input depth (0 missing)
 ``depth.npy``                 (H, W) float32 metres, refined (= raw with ``--no-refine``)
@@ -454,6 +455,13 @@ def run_pipeline(
         },
         "timings_s": timings,
         "reconstruction_error": float(ir.reconstruction_error),
+        # the lighting fitted for the decomposition's guide (intensities up to the albedo scale)
+        "room_light": None if ir.room_light is None else {
+            "light_position": [float(v) for v in ir.room_light.light_position],
+            "light_intensity": float(ir.room_light.light_intensity),
+            "irradiance": [float(v) for v in ir.room_light.irradiance],
+            "segments": int(ir.room_light.segments),
+        },
         "size": [int(depth.shape[1]), int(depth.shape[0])],
         "valid_fraction": float(mask.mean()),
         "versions": _versions(),

@@ -16,8 +16,17 @@ from scipy import ndimage
 
 from geo_relight.baselines import retinex
 from geo_relight.camera import Intrinsics
-from geo_relight.intrinsic import IntrinsicConfig, IntrinsicResult, decompose, lle_weights, reconstruction_error
+from geo_relight.geometry import estimate_normals
+from geo_relight.intrinsic import (
+    IntrinsicConfig,
+    IntrinsicResult,
+    decompose,
+    estimate_room_light,
+    lle_weights,
+    reconstruction_error,
+)
 from geo_relight.metrics import si_mse
+from geo_relight.synthetic import make_room_scene
 
 
 def _rays(h, w):
@@ -158,8 +167,10 @@ def test_silhouette_holes_filled_from_nearest_surface():
     mask2 = mask & ~band
     depth2 = np.where(mask2, depth, 0).astype(np.float32)
     n2 = np.where(mask2[..., None], n, 0).astype(np.float32)
-    on = decompose(rgb, depth2, mask2, n2, k, EXACT)
-    off = decompose(rgb, depth2, mask2, n2, k, replace(EXACT, fill_geometry=False))
+    # without the room-light guide, which would mask what the fill does
+    plain = replace(EXACT, room_light=False)
+    on = decompose(rgb, depth2, mask2, n2, k, plain)
+    off = decompose(rgb, depth2, mask2, n2, k, replace(plain, fill_geometry=False))
     e_in, e_on, e_off = (si_mse(x, albedo) for x in (rgb, on.reflectance, off.reflectance))
     assert on.lle_fraction == pytest.approx(mask2.mean())
     assert e_on < 0.25 * e_in
@@ -295,13 +306,13 @@ def _side_ratio(res, albedo, left):
 def test_sh_prior_equalises_reflectance_across_orientations():
     rgb, depth, mask, n, k, albedo, shading, left = corner_scene()
     assert shading[~left].mean() / shading[left].mean() == pytest.approx(3.5, rel=0.01)
-    # local priors only (lambda_sh = 0): the crease step goes to R (measured ratio 3.49)
-    plain = decompose(rgb, depth, mask, n, k, IntrinsicConfig())
+    # local priors only (lambda_sh = 0, no room-light guide): the crease step goes to R (measured 3.49)
+    plain = decompose(rgb, depth, mask, n, k, IntrinsicConfig(room_light=False))
     assert _side_ratio(plain, albedo, left) > 2.0
     # the global SH shading prior explains it by the normals (measured 1.005 with and 1.001 without the
     # refit); tolerance 5 %: the crease pixels (1 - C_B small) are weakly tied to the SH target
     for iters in (0, 1):
-        res = decompose(rgb, depth, mask, n, k, IntrinsicConfig(lambda_sh=0.3, sh_iters=iters))
+        res = decompose(rgb, depth, mask, n, k, IntrinsicConfig(lambda_sh=0.3, sh_iters=iters, room_light=False))
         assert _side_ratio(res, albedo, left) == pytest.approx(1.0, abs=0.05)
         assert si_mse(res.reflectance, albedo) < 0.1 * si_mse(plain.reflectance, albedo)
         assert res.reconstruction_error < 0.05
@@ -369,3 +380,57 @@ def test_decompose_in_forked_worker_after_parent_used_threads():
     with mp.get_context("fork").Pool(1) as pool:
         child = pool.map_async(_decompose_small, [0]).get(timeout=120)
     assert child == [parent]
+
+
+def test_room_light_guide_equalises_reflectance_across_orientations():
+    # the default guide (estimate_room_light: SH ambient + point light, one albedo per chromaticity
+    # segment) explains the crease step by the normals too; measured ratio 0.996
+    rgb, depth, mask, n, k, albedo, shading, left = corner_scene()
+    res = decompose(rgb, depth, mask, n, k, IntrinsicConfig())
+    assert _side_ratio(res, albedo, left) == pytest.approx(1.0, abs=0.05)
+    plain = decompose(rgb, depth, mask, n, k, IntrinsicConfig(room_light=False))
+    assert si_mse(res.reflectance, albedo) < 0.1 * si_mse(plain.reflectance, albedo)
+
+
+def test_estimate_room_light_finds_the_point_light():
+    # synthetic room with its Kinect-like depth and the normals a user would estimate from it
+    sc = make_room_scene(0, 160, 120)
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    a = estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics)
+    b = estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics)
+    assert np.array_equal(a.light_position, b.light_position) and np.array_equal(a.shading, b.shading)
+    # measured 0.59 m off at this size (0.2-0.6 m at 640x480, seeds 0-3); the median point of
+    # the cloud is 1.87 m off
+    assert np.linalg.norm(a.light_position - sc.light_position) < 0.9
+    assert a.light_intensity > 0 and a.shading.shape == sc.mask.shape and np.all(a.shading > 0)
+    # the fitted shading follows the true one (log correlation; measured 0.40, AO is not modelled)
+    ls, lt = np.log(a.shading[sc.mask]), np.log(sc.shading[sc.mask])
+    assert np.corrcoef(ls, lt)[0, 1] > 0.25
+
+
+def test_shading_guide_and_room_light_validation():
+    rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
+    with pytest.raises(ValueError, match="shading_guide"):
+        decompose(rgb, depth, mask, n, k, shading_guide=np.ones((10, 10)))
+    with pytest.raises(ValueError, match="shading_guide"):
+        decompose(rgb, depth, mask, n, k, shading_guide=np.zeros(mask.shape))
+    for kw, name in (({"room_light_clusters": 0}, "room_light_clusters"), ({"guide_blur": -1.0}, "guide_blur")):
+        with pytest.raises(ValueError, match=name):
+            IntrinsicConfig(**kw)
+    with pytest.raises(ValueError, match="500 pixels"):
+        estimate_room_light(rgb, depth, np.zeros_like(mask), n, k)
+
+
+def test_shading_guide_recovers_albedo():
+    # a perfect guide leaves only noise in R; with the plain energy the room's shading leaks into R.
+    # Measured (seed 1, 160x120), reflectance si-MSE / input-as-albedo: true shading as the guide
+    # 0.12, the default room-light guide 0.76, no guide 0.98.
+    sc = make_room_scene(1, 160, 120)
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    true_guide = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, shading_guide=sc.shading)
+    default = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics)
+    plain = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, IntrinsicConfig(room_light=False))
+    e_in, e_true, e_def, e_plain = (si_mse(x, sc.albedo) for x in (sc.rgb, true_guide.reflectance,
+                                                                   default.reflectance, plain.reflectance))
+    assert e_true < 0.3 * min(e_in, e_plain)
+    assert e_def < 0.9 * e_plain

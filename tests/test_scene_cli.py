@@ -41,6 +41,8 @@ def test_bundle_contract(bundle):
     assert meta["params"]["refine"]["lambda_d1"] == 0.004
     assert 0 <= meta["reconstruction_error"] < 0.2
     assert meta["intrinsics"]["width"] == 160
+    rl = meta["room_light"]  # the lighting fitted for the intrinsic guide
+    assert len(rl["light_position"]) == 3 and len(rl["irradiance"]) == 9 and rl["light_intensity"] >= 0
     sh = json.loads((bundle / "sh.json").read_text())
     assert len(sh["irradiance"]) == 9 and len(sh["radiance"]) == 9
     refl = np.load(bundle / "reflectance.npy")
