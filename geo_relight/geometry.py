@@ -27,6 +27,7 @@ __all__ = [
     "estimate_normals",
     "depth_to_mesh",
     "depth_raycaster",
+    "ambient_obscurance",
     "fill_depth_holes",
     "fill_nearest",
     "kinect_sigma",
@@ -262,6 +263,53 @@ def depth_raycaster(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics
     if len(tris):
         rc.add_triangles(o3d.core.Tensor(pts.reshape(-1, 3)), o3d.core.Tensor(tris.astype(np.uint32)))
     return rc, pts
+
+
+def ambient_obscurance(scene, points: np.ndarray, normals: np.ndarray, *, n_rays: int = 32,
+                       max_dist: float = 0.6, t_min: float = 0.0, offset: float = 0.01) -> np.ndarray:
+    """Ambient obscurance ``mean_i min(1, t_i / max_dist)`` over cosine-weighted rays (Open3D ray casting).
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+        The occluders, e.g. from :func:`depth_raycaster`.
+    points, normals : (P, 3) float
+        Surface points (metres) and unit normals.
+    n_rays : int
+        Rays per point: one golden-angle spiral of cosine-weighted directions
+        in a tangent frame that is constant on planes (no Monte Carlo grain).
+    max_dist : float
+        Hits at ``t >= max_dist`` count as open sky.
+    t_min : float
+        Rays start ``t_min`` metres out, so occluders closer than that (the
+        noise of a sensor's own surface) are ignored; a hit counts from the
+        point.
+    offset : float
+        Ray origins are lifted along the normal by ``offset * z``.
+
+    Returns
+    -------
+    ao : (P,) float64 in [0, 1]
+    """
+    import open3d as o3d
+
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    i = np.arange(n_rays) + 0.5
+    r, phi = np.sqrt(i / n_rays), i * np.pi * (3.0 - np.sqrt(5.0))
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1.0 - r * r)], -1)
+    ref = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = np.cross(n, ref)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
+    t2 = np.cross(n, t1)
+    o = p + offset * np.abs(p[:, 2:3]) * n
+    acc = np.zeros(len(p))
+    for lx, ly, lz in local:
+        d = lx * t1 + ly * t2 + lz * n
+        rays = np.concatenate([o + t_min * d, d], axis=1).astype(np.float32)
+        th = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() + t_min
+        acc += np.minimum(1.0, th / max_dist)
+    return acc / n_rays
 
 
 def fill_depth_holes(depth: np.ndarray, mask: np.ndarray | None, *, method: str = "nearest") -> np.ndarray:

@@ -32,8 +32,8 @@ term vanish and the 5N-unknown problem splits *exactly* into
   one screened-Laplacian matrix.
 
 Beyond the paper, eq. 17 acts by default on ``s - g`` instead of ``s``, with
-``g`` the blurred log shading of a room lighting (SH ambient plus one point
-light with cast shadows) fitted to the image by :func:`estimate_room_light`:
+``g`` the blurred log shading of a room lighting (SH ambient with ambient
+obscurance plus one point light with cast shadows) fitted to the image by :func:`estimate_room_light`:
 the local terms alone leave the shading nearly flat in a dim, noisy image
 (Notes of :func:`decompose`).
 
@@ -115,7 +115,7 @@ class IntrinsicConfig:
         weight holds the shading to the guide's shape. Seed 0 at 640x480
         (``tol`` 1e-3), reflectance si-MSE / input-as-albedo, raw | refined
         inputs: 30: 0.650 | 0.648; 100: 0.645 | 0.607; 300: 0.639 | 0.575;
-        1000: 0.664 | 0.636. Without the guide 30 was best.
+        1000: 0.664 | 0.636 (guide without AO). Without the guide 30 was best.
     gamma_h : float
         ``gamma_h`` of eq. 13, weight of the shadow smoothness E_hs (eq. 19).
     alpha : float
@@ -268,7 +268,7 @@ class IntrinsicConfig:
         segment) and use its shading as the guide of eq. 17 (not in §3.2; see
         Notes of :func:`decompose`). Seed 0 (tuning, 640x480), reflectance
         si-MSE / input-as-albedo, raw | refined inputs: 0.832 | 1.081
-        without (and ``gamma_s`` 30), 0.639 | 0.575 with.
+        without (and ``gamma_s`` 30), 0.555 | 0.531 with.
     room_light_clusters : int
         ``clusters`` of :func:`estimate_room_light`.
     guide_blur : float
@@ -658,12 +658,16 @@ def estimate_room_light(
     refine_rounds: int = 5,
     seed: int = 0,
     max_jump: float = 0.05,
+    max_width: int = 640,
+    ao: bool = True,
+    ao_t_min: float = 0.1,
 ) -> RoomLight:
     """Fit an SH ambient plus one point light with cast shadows to the image (inverse rendering).
 
-    The model is the synthetic rooms' image formation without ambient
-    occlusion: ``Y(p) = rho_k(p) [E(n_p) + P g(p; l)]`` with ``E`` an order-2
-    SH irradiance, ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)``, ``V`` ray cast
+    The model is the synthetic rooms' image formation:
+    ``Y(p) = rho_k(p) [E(n_p) AO(p) + P g(p; l)]`` with ``E`` an order-2
+    SH irradiance, ``AO`` an ambient obscurance ray cast through the depth
+    mesh (``ao``), ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)``, ``V`` ray cast
     through the depth mesh (Open3D), and one free albedo ``rho_k`` per
     *chromaticity segment*: k-means (scipy) of the Gaussian-smoothed rg
     chromaticity into ``clusters`` groups, not necessarily connected. Same
@@ -693,6 +697,18 @@ def estimate_room_light(
         Seed of the k-means and of the candidates (the result is deterministic).
     max_jump : float
         Relative depth step at which the occluder mesh is cut.
+    max_width : int
+        The fit runs on the image reduced by an integer factor to at most
+        this width (colour block-averaged, geometry sampled), and its shading
+        is resized back bilinearly in the log.
+    ao : bool
+        Multiply the ambient by an ambient obscurance ray cast through the
+        depth mesh (:func:`geo_relight.geometry.ambient_obscurance`, 32 rays,
+        0.6 m; on every 4th pixel for the output, resized).
+    ao_t_min : float
+        Occluders nearer than this along an AO ray are ignored (metres): on a
+        raw Kinect-like depth the surface's own noise otherwise darkens it
+        everywhere.
 
     Returns
     -------
@@ -710,15 +726,28 @@ def estimate_room_light(
     orders 1 and then 0 are fitted instead (never on the synthetic rooms;
     on 2 of the 9 real frames with their raw depth and normals). Measured at
     640x480 on the synthetic rooms, distance of the found light to the true
-    one, raw | refined depth and normals: seed 0 (tuning) 0.43 | 0.36 m,
-    seeds 1-3 0.25-0.40 | 0.09-0.55 m, 1.0-1.3 s each (2 cores).
+    one, raw | refined depth and normals: seed 0 (tuning) 0.50 | 0.37 m,
+    seeds 1-3 0.28-1.26 | 0.02-0.27 m, 1.5-2.0 s each (2 cores). With
+    ``ao`` (``ao_t_min`` 0.1 m) seed 0's reflectance si-MSE / input-as-albedo
+    in :func:`decompose` went from 0.639 | 0.575 to 0.555 | 0.531
+    (``ao_t_min`` 0.2: 0.580 | 0.555; 0.05 at 320x240: worse than none on raw
+    inputs).
     """
+    import cv2
     from scipy.cluster.vq import kmeans2
 
-    from .geometry import depth_raycaster
+    from .geometry import ambient_obscurance, depth_raycaster
     from .sh import lambert_bands, sh_basis
 
     rgb = np.asarray(rgb, dtype=np.float64)
+    h_full, w_full = rgb.shape[:2]
+    f = max(1, int(np.ceil(w_full / float(max_width))))
+    if f > 1:  # work at <= max_width: colour block-averaged, geometry sampled at the block centres
+        h, w = h_full // f, w_full // f
+        rgb = cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        sl = (slice(f // 2, h * f, f), slice(f // 2, w * f, f))
+        depth, mask, normals = np.asarray(depth)[sl], np.asarray(mask)[sl], np.asarray(normals)[sl]
+        intrinsics = intrinsics.scaled(w, h)
     h, w = rgb.shape[:2]
     nlen = np.linalg.norm(normals, axis=2)
     geo = np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
@@ -750,20 +779,26 @@ def estimate_room_light(
     p_s, n_s = pts[idx], nrm[idx]
     bands = lambert_bands(2)
     b_env = sh_basis(n_s, 2) * bands[None, :]
+    ao_s = np.ones(idx.size)
+    if ao:
+        # occluders nearer than ao_t_min are the sensor's own noisy surface: ignored
+        ao_s = ambient_obscurance(scene, p_s, n_s, t_min=ao_t_min)
+        b_env = b_env * ao_s[:, None]
     wts = np.ones(idx.size)
 
     ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
     onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))
-    b_ = np.bincount(seg, y, k)
-    d_ = np.bincount(seg, None, k).astype(np.float64)
+    b_ = np.bincount(seg, y * ao_s, k)
+    d_ = np.bincount(seg, ao_s * ao_s, k)
     yy = float(np.sum(y * y))
 
     def energies(positions):
-        # constant ambient + point light, y = c_k (1 + t g): for a fixed ratio t the per-segment
-        # scales c_k are closed-form, so SSE(t) follows from per-segment sums (variable projection)
+        # constant ambient (times AO a) + point light, y = c_k (a + t g): for a fixed ratio t the
+        # per-segment scales c_k are closed-form, so SSE(t) follows from per-segment sums
+        # (variable projection)
         g = _point_light_terms(scene, p_s, n_s, positions)  # (C, P)
         c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
-        e_ = np.asarray(onehot.T @ g.T).T
+        e_ = np.asarray(onehot.T @ (g * ao_s).T).T
         f_ = np.asarray(onehot.T @ (g * g).T).T
         gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
         t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
@@ -808,11 +843,20 @@ def estimate_room_light(
     irr[:nb] = theta[:nb]
     p_int = max(float(theta[-1]), 0.0)
     g_all = _point_light_terms(scene, pts, nrm, pos[None])[0]
-    s_all = (sh_basis(nrm, 2) * bands[None, :]) @ irr + p_int * g_all
+    ao_all = np.ones(h * w)
+    if ao:  # on every 4th pixel, resized bilinearly: AO is smooth and the guide is blurred
+        q = np.zeros((h, w), bool)
+        q[::4, ::4] = True
+        hq, wq = (h + 3) // 4, (w + 3) // 4
+        ao_q = ambient_obscurance(scene, pts[q.ravel()], nrm[q.ravel()], t_min=ao_t_min).reshape(hq, wq)
+        ao_all = cv2.resize(ao_q, (wq * 4, hq * 4), interpolation=cv2.INTER_LINEAR)[:h, :w].ravel()
+    s_all = (sh_basis(nrm, 2) * bands[None, :]) @ irr * ao_all + p_int * g_all
     top = float(np.percentile(s_all, 99))
     if not np.isfinite(top) or top <= 0:
         raise ValueError("estimate_room_light: the fitted shading is not positive")
     s_all = np.maximum(s_all, 0.01 * top).reshape(h, w)
+    if f > 1:  # back to the input size, bilinear in the log (the guide is blurred further anyway)
+        s_all = np.exp(cv2.resize(np.log(s_all), (w_full, h_full), interpolation=cv2.INTER_LINEAR))
     return RoomLight(
         irradiance=irr,
         light_position=pos,
@@ -1169,9 +1213,8 @@ def decompose(
       matrix). The fit runs on a worker thread beside the weights, the LLE
       and the assembly. Measured at 640x480, reflectance si-MSE /
       input-as-albedo, raw | refined inputs: seed 0 (tuning) 0.832 | 1.081
-      without, 0.639 | 0.575 with (``gamma_s`` 300); the true lighting
-      evaluated on our geometry would give about 0.48 on raw inputs
-      (320x240).
+      without, 0.555 | 0.531 with (``gamma_s`` 300); the true lighting
+      and AO evaluated on our geometry would give 0.378 | 0.481 (320x240).
     * Output scale: ``H`` is left as solved (1 on ``N_b``); ``R`` and ``S``
       are rescaled so that the 99th percentile of ``pi max_c R_c`` equals
       ``albedo_white``.

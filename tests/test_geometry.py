@@ -125,3 +125,23 @@ def test_errors():
         g.depth_to_cloud(z, None, INTR, rgb=np.zeros((96, 10, 3)))
     with pytest.raises(ValueError, match="radius must be > 0"):
         g.NormalConfig(radius=0)
+
+
+def test_ambient_obscurance_under_a_ceiling():
+    # a point facing up (-y) under an infinite ceiling 0.3 m above, max_dist 0.6 m: a cosine-weighted
+    # ray at polar angle t hits at 0.3 / cos t, so AO = E[min(1, 0.5 / sqrt(u))], u = cos^2 t uniform,
+    # = 0.25 + 0.5 = 0.75; t_min = 0.1 m < 0.3 m changes nothing, and with no occluder AO = 1
+    import open3d as o3d
+
+    big = 100.0
+    verts = np.array([[-big, -0.3, -big], [big, -0.3, -big], [big, -0.3, big], [-big, -0.3, big]], np.float32)
+    tris = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tris))
+    p = np.array([[0.0, 0.0, 1.0]])
+    n = np.array([[0.0, -1.0, 0.0]])
+    for t_min in (0.0, 0.1):
+        ao = g.ambient_obscurance(rc, p, n, n_rays=64, max_dist=0.6, t_min=t_min, offset=0.0)
+        assert ao[0] == pytest.approx(0.75, abs=0.02)
+    # facing away from the ceiling: nothing is hit
+    assert g.ambient_obscurance(rc, p, -n, max_dist=0.6)[0] == pytest.approx(1.0)

@@ -399,13 +399,13 @@ def test_estimate_room_light_finds_the_point_light():
     a = estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics)
     b = estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics)
     assert np.array_equal(a.light_position, b.light_position) and np.array_equal(a.shading, b.shading)
-    # measured 0.59 m off at this size (0.2-0.6 m at 640x480, seeds 0-3); the median point of
+    # measured 0.71 m off at this size (0.02-1.26 m at 640x480, seeds 0-3); the median point of
     # the cloud is 1.87 m off
-    assert np.linalg.norm(a.light_position - sc.light_position) < 0.9
+    assert np.linalg.norm(a.light_position - sc.light_position) < 1.0
     assert a.light_intensity > 0 and a.shading.shape == sc.mask.shape and np.all(a.shading > 0)
-    # the fitted shading follows the true one (log correlation; measured 0.40, AO is not modelled)
+    # the fitted shading follows the true one (log correlation; measured 0.59)
     ls, lt = np.log(a.shading[sc.mask]), np.log(sc.shading[sc.mask])
-    assert np.corrcoef(ls, lt)[0, 1] > 0.25
+    assert np.corrcoef(ls, lt)[0, 1] > 0.4
 
 
 def test_shading_guide_and_room_light_validation():
