@@ -135,7 +135,8 @@ def run(out_dir: Path) -> str:
     lines = [
         "## Intrinsic decomposition (issue 4, §3.2)",
         "",
-        f"Synthetic rooms {WIDTH}x{HEIGHT}, seeds {list(EVAL_SEEDS)} (defaults tuned on seed 0 at 320x240 only);"
+        f"Synthetic rooms {WIDTH}x{HEIGHT}, seeds {list(EVAL_SEEDS)}"
+        " (defaults tuned on seed 0 only, at 320x240 and 640x480);"
         " input: the dim noisy 8-bit rgb, the noisy Kinect-like depth and Open3D normals of that depth"
         " (`geometry.estimate_normals`; the §3.1 refinement not applied) = input `raw`; input `refined`: what"
         " `scene.run_pipeline` feeds the stage, i.e. `refine.refine_depth` (default config) depth, Open3D normals"
