@@ -680,8 +680,7 @@ def estimate_room_light(
     rgb : (H, W, 3) float
         Linear RGB.
     depth, mask, normals, intrinsics
-        As for :func:`decompose` (the raw sensor geometry works best; see
-        ``IntrinsicConfig.room_light``).
+        As for :func:`decompose` (raw or refined geometry).
     clusters : int
         Number of chromaticity segments.
     samples : int
@@ -739,7 +738,7 @@ def estimate_room_light(
     from .geometry import ambient_obscurance, depth_raycaster
     from .sh import lambert_bands, sh_basis
 
-    rgb = np.asarray(rgb, dtype=np.float64)
+    rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
     if f > 1:  # work at <= max_width: colour block-averaged, geometry sampled at the block centres
@@ -784,7 +783,6 @@ def estimate_room_light(
         # occluders nearer than ao_t_min are the sensor's own noisy surface: ignored
         ao_s = ambient_obscurance(scene, p_s, n_s, t_min=ao_t_min)
         b_env = b_env * ao_s[:, None]
-    wts = np.ones(idx.size)
 
     ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
     onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))

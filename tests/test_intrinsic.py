@@ -419,6 +419,8 @@ def test_shading_guide_and_room_light_validation():
             IntrinsicConfig(**kw)
     with pytest.raises(ValueError, match="500 pixels"):
         estimate_room_light(rgb, depth, np.zeros_like(mask), n, k)
+    with pytest.raises(ValueError, match="depth must be"):
+        estimate_room_light(rgb, depth[:, :-1], mask, n, k)
 
 
 def test_shading_guide_recovers_albedo():
