@@ -602,6 +602,15 @@ def boundary_confidence(
 # ----------------------------------------------------------------------------
 
 
+#: Fewest pixels with depth and normal that :func:`estimate_room_light` fits to.
+_ROOM_LIGHT_MIN_PIXELS = 500
+
+
+def _with_geometry(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Pixels of ``mask`` with a finite positive depth and a (unit) normal."""
+    return np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (np.linalg.norm(normals, axis=2) > 0.5)
+
+
 def _point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """``max(0, n.(l - p)) / |l - p|^3`` times the visibility of ``l`` through the depth mesh.
 
@@ -748,10 +757,11 @@ def estimate_room_light(
         depth, mask, normals = np.asarray(depth)[sl], np.asarray(mask)[sl], np.asarray(normals)[sl]
         intrinsics = intrinsics.scaled(w, h)
     h, w = rgb.shape[:2]
-    nlen = np.linalg.norm(normals, axis=2)
-    geo = np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
-    if geo.sum() < 50 * 10:
-        raise ValueError(f"estimate_room_light needs >= 500 pixels with depth and normal, got {int(geo.sum())}")
+    geo = _with_geometry(mask, depth, normals)
+    if geo.sum() < _ROOM_LIGHT_MIN_PIXELS:
+        raise ValueError(
+            f"estimate_room_light needs >= {_ROOM_LIGHT_MIN_PIXELS} pixels with depth and normal, got {int(geo.sum())}"
+        )
     dfill, nfill = fill_nearest(geo, np.asarray(depth, np.float32), np.asarray(normals, np.float32))
     scene, _ = depth_raycaster(np.where(geo, depth, 0).astype(np.float32), geo, intrinsics, max_jump=max_jump)
     pts = backproject(dfill, intrinsics).reshape(-1, 3).astype(np.float64)
@@ -1280,11 +1290,10 @@ def decompose(
         glog_r = np.log(gi + cfg.eps * max(float(np.percentile(gi, 99)), 1e-12))
 
     # --- geometry validity, confidence C_B ------------------------------------
-    nlen = np.linalg.norm(normals, axis=2)
-    geo = mask & np.isfinite(depth) & (depth > 0) & (nlen > 0.5)
+    geo = _with_geometry(mask, depth, normals)
     measured = geo.copy()  # before the fill: the SH prior only trusts measured normals
     guide_job = None
-    if shading_guide is None and cfg.room_light and measured.sum() >= 500:
+    if shading_guide is None and cfg.room_light and measured.sum() >= _ROOM_LIGHT_MIN_PIXELS:
         # the room-light fit (ray casting, small dense fits) runs beside the weights, LLE and assembly
         guide_job = _pool().submit(
             estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters)
