@@ -75,14 +75,18 @@ def _rooms(out_dir: Path):
                          sc)
         e_gauss = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="gaussian"), **kw).normals, sc)
         e_nopre = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="none"), **kw).normals, sc)
-        ablation.append([label, e_nopre, e_gauss, e_pre, e_uniform, e_noshade, e_ref])
+        e_bil = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="bilateral"), **kw).normals, sc)
+        e_pca = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(output_normals="pca"), **kw).normals, sc)
+        e_old = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="bilateral", output_normals="pca"),
+                                    **kw).normals, sc)
+        ablation.append([label, e_nopre, e_gauss, e_bil, e_pca, e_old, e_pre, e_uniform, e_noshade, e_ref])
         if seed == EVAL_SEEDS[0]:
             _normals_png(out_dir / f"refine_room{seed}_normals.png", [sc.normals, res.normals_raw, n_gf, res.normals])
         log.info("room %d: raw %.2f gf %.2f jb %.2f refined %.2f", seed, e_raw, e_gf, e_jb, e_ref)
     ev = [r for r in rows if not str(r[0]).endswith("(tuning)")]
     mean = ["mean of " + ",".join(map(str, EVAL_SEEDS))] + [float(np.mean([r[i] for r in ev])) for i in range(1, 6)]
     ab_ev = [r for r in ablation if not str(r[0]).endswith("(tuning)")]
-    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 7)]
+    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 10)]
     return rows + [mean], ablation + [ab_mean], timings
 
 
@@ -173,9 +177,11 @@ def run(out_dir: Path) -> str:
         "## Depth refinement (issue 3, §3.1)",
         "",
         f"Synthetic noisy rooms {SIZE[0]}x{SIZE[1]} (`make_room_scene`), mean angular error of the normals in"
-        " degrees over the valid depth pixels; every column uses the same Open3D estimator (radius 0.05 m,"
-        f" 30 neighbours). Guided filter {GUIDED}, joint bilateral {BILATERAL} (both color-guided, tuned on"
-        f" seed {TUNE_SEED}); refinement with the default `RefineConfig` (tuned on seed {TUNE_SEED}).",
+        " degrees over the valid depth pixels. Raw, guided and joint bilateral use the Open3D PCA estimator"
+        " (radius 0.05 m, 30 neighbours), refined its default side-window planes (the PCA estimator on the"
+        f" refined depth is in the ablation). Guided filter {GUIDED}, joint bilateral {BILATERAL} (both"
+        f" color-guided, tuned on seed {TUNE_SEED}); refinement with the default `RefineConfig` (tuned on seed"
+        f" {TUNE_SEED}).",
         "",
         table(["seed", "raw", "guided", "joint bilateral", "refined", "refined / raw"], rows),
         "",
@@ -183,12 +189,14 @@ def run(out_dir: Path) -> str:
         f"{'met' if ok_ratio else 'NOT met'} ({mean[5]:.3f}); refined below both baselines: "
         f"{'met' if ok_base else 'NOT met'}.",
         "",
-        "Ablation (same structure image; degrees): no prefilter; Gaussian prefilter instead of the disparity"
-        " bilateral; prefilter only (no depth update, `n_outer=0`); uniform fidelity (`noise_adaptive=False`);"
-        " depth update without the shading term (`data_scale=0`); full method.",
+        "Ablation (same structure image; degrees): no prefilter; Gaussian or disparity-bilateral prefilter"
+        " instead of the side-window planes; Open3D PCA output normals instead of side-window ones; both"
+        " (bilateral + PCA, the defaults before 2026-12-13); prefilter only (no depth update, `n_outer=0`);"
+        " uniform fidelity (`noise_adaptive=False`); depth update without the shading term (`data_scale=0`);"
+        " full method.",
         "",
-        table(["seed", "no prefilter", "gaussian prefilter", "prefilter only", "uniform fidelity", "no shading",
-               "full"], ablation),
+        table(["seed", "no prefilter", "gaussian prefilter", "bilateral prefilter", "PCA normals",
+               "bilateral + PCA", "prefilter only", "uniform fidelity", "no shading", "full"], ablation),
         "",
         "Texture copy on a checkerboard plane (320x240, 3 cm cells, dim, noisy depth; 12 px border excluded):"
         " normal errors (degrees) and the correlation of the depth error with the albedo, for the RTV"

@@ -25,6 +25,8 @@ __all__ = [
     "backproject",
     "depth_to_cloud",
     "estimate_normals",
+    "side_window_planes",
+    "side_window_normals",
     "depth_to_mesh",
     "depth_raycaster",
     "ambient_obscurance",
@@ -176,6 +178,155 @@ def estimate_normals(
     flip = np.sum(n * p, axis=1) > 0
     n[flip] *= -1.0
     out[m] = n
+    return out
+
+
+
+# The 8 side windows of Yin et al. 2019 as (x0, x1, y0, y1) offsets from the pixel, in units of r:
+# left, right, up, down halves and the four quadrants. Each contains the pixel on its border.
+_SIDE_WINDOWS = ((-1, 0, -1, 1), (0, 1, -1, 1), (-1, 1, -1, 0), (-1, 1, 0, 1),
+                 (-1, 0, -1, 0), (0, 1, -1, 0), (-1, 0, 0, 1), (0, 1, 0, 1))
+
+
+def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min_count: int = 6):
+    """Per pixel, the best of 8 one-sided least-squares planes in disparity.
+
+    A plane in the camera frame is linear in ``(u, v, 1/z)``, so a
+    least-squares plane of the disparity ``1/z`` over a window is unbiased on
+    any planar surface, including one that slopes away from the camera. Each
+    pixel is fitted over the 8 side windows of Yin et al. (2019), the halves
+    and quadrants of the ``(2 r + 1)^2`` square that all have the pixel on
+    their border, using only ``valid`` pixels; the window with the smallest
+    mean squared residual wins. At a crease or a depth edge one side window
+    lies on one surface only, so the fit neither rounds creases nor drags
+    silhouettes (what a centred filter, bilateral or Gaussian, does).
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres; only ``valid`` pixels are read.
+    valid : (H, W) bool
+    radius : int
+        Window half-size ``r`` in pixels, >= 1.
+    min_count : int
+        A window needs this many valid pixels to count.
+
+    Returns
+    -------
+    disparity : (H, W) float64
+        ``1/z`` of the winning plane at each pixel (1/m); the input's where no
+        window qualified (NaN where that pixel is invalid too).
+    grad : (H, W, 2) float64
+        The winning plane's ``d(1/z)/du``, ``d(1/z)/dv`` (1/m per pixel).
+    residual : (H, W) float64
+        Its mean squared disparity residual; ``inf`` where no window qualified.
+
+    Notes
+    -----
+    Written by hand because no library fits side-window planes: each window's
+    moments (sums of 1, d, u, v, u^2, uv, v^2, ud, vd, d^2 over valid pixels)
+    are box sums (``cv2.boxFilter``, O(1) per pixel for any ``r``), so the
+    cost is 80 box filters and a closed-form 3x3 solve per window.
+
+    References
+    ----------
+    Yin, H., Gong, Y., Qiu, G., 2019. Side window filtering. CVPR.
+    """
+    import cv2
+
+    z = np.asarray(depth, dtype=np.float64)
+    m = np.asarray(valid, dtype=bool) & np.isfinite(z) & (z > 0)
+    r = int(radius)
+    if r < 1:
+        raise ValueError(f"radius must be an integer >= 1, got {radius!r}")
+    h, w = z.shape
+    disp = np.where(m, 1.0 / np.where(m, z, 1.0), 0.0)
+    wgt = m.astype(np.float64)
+    u = np.broadcast_to(np.arange(w, dtype=np.float64), (h, w))
+    v = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))
+    chans = [wgt, disp, u * wgt, v * wgt, u * u * wgt, u * v * wgt, v * v * wgt, u * disp, v * disp, disp * disp]
+    best = np.full((h, w), np.inf)
+    out = np.where(m, disp, np.nan)
+    gu_best = np.zeros((h, w))
+    gv_best = np.zeros((h, w))
+    for x0, x1, y0, y1 in _SIDE_WINDOWS:
+        ksize, anchor = ((x1 - x0) * r + 1, (y1 - y0) * r + 1), (-x0 * r, -y0 * r)
+        s0, sd, su, sv, suu, suv, svv, sud, svd, sdd = (
+            cv2.boxFilter(c, cv2.CV_64F, ksize, anchor=anchor, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            for c in chans
+        )
+        n = np.maximum(s0, 1.0)
+        mu, mv, md = su / n, sv / n, sd / n
+        cuu = suu / n - mu * mu
+        cvv = svv / n - mv * mv
+        cuv = suv / n - mu * mv
+        cud = sud / n - mu * md
+        cvd = svd / n - mv * md
+        det = cuu * cvv - cuv * cuv
+        ok = (s0 >= min_count) & (det > 1e-9 * np.maximum(cuu + cvv, 1e-12) ** 2)
+        det = np.where(ok, det, 1.0)
+        gu = (cvv * cud - cuv * cvd) / det
+        gv = (cuu * cvd - cuv * cud) / det
+        res = sdd / n - md * md - gu * cud - gv * cvd
+        val = md + gu * (u - mu) + gv * (v - mv)
+        take = ok & (val > 0) & (res < best)
+        best = np.where(take, res, best)
+        out = np.where(take, val, out)
+        gu_best = np.where(take, gu, gu_best)
+        gv_best = np.where(take, gv, gv_best)
+    return out, np.stack([gu_best, gv_best], -1), best
+
+
+def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: Intrinsics, *,
+                        radius: int = 4, min_count: int = 6) -> np.ndarray:
+    """Camera-facing unit normals from side-window planes (:func:`side_window_planes`).
+
+    For smooth (refined) depth: the plane of the best side window gives the
+    normal, so creases stay sharp and silhouettes keep their slope, where
+    Open3D's PCA over a centred neighbourhood rounds both. On raw sensor
+    depth prefer :func:`estimate_normals` (PCA over more points averages
+    the noise better).
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres; 0 or NaN where missing.
+    mask : (H, W) bool or None
+    intrinsics : Intrinsics
+    radius, min_count : int
+        Side-window half-size in pixels and the valid pixels a window needs.
+
+    Returns
+    -------
+    normals : (H, W, 3) float32
+        Zero where the depth is invalid; where no side window qualified
+        (isolated pixels) the PCA normal of :func:`estimate_normals`.
+
+    Notes
+    -----
+    With the plane ``1/z = a u + b v + c`` (disparity gradient ``a``, ``b``
+    per pixel) the 3D plane ``n . X = const`` has
+    ``n ~ (a f_x, b f_y, 1/z - a (u - c_x) - b (v - c_y))``.
+    """
+    _, m = _valid(depth, mask)
+    out = np.zeros(m.shape + (3,), dtype=np.float32)
+    if m.sum() < 3:
+        return out
+    disp, grad, res = side_window_planes(np.where(m, depth, 0.0), m, radius, min_count=min_count)
+    h, w = m.shape
+    u = np.arange(w, dtype=np.float64)[None, :]
+    v = np.arange(h, dtype=np.float64)[:, None]
+    a, b = grad[..., 0], grad[..., 1]
+    n = np.stack([a * intrinsics.fx, b * intrinsics.fy,
+                  np.nan_to_num(disp) - a * (u - intrinsics.cx) - b * (v - intrinsics.cy)], -1)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+    ray = np.stack(np.broadcast_arrays((u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
+                                       np.ones((h, w))), -1)
+    n[np.sum(n * ray, -1) > 0] *= -1.0  # face the camera: n . p < 0
+    fitted = m & np.isfinite(res)
+    out[fitted] = n[fitted]
+    if (m & ~fitted).any():
+        out[m & ~fitted] = estimate_normals(depth, m, intrinsics)[m & ~fitted]
     return out
 
 

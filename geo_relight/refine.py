@@ -170,18 +170,38 @@ class RefineConfig:
         Open3D hybrid search used for the coarse normals of the SH fit and
         for the output normals (metres, count), the same for raw and refined
         depth; ``None`` takes :class:`geo_relight.geometry.NormalConfig`.
-    prefilter : {"bilateral", "gaussian", "none"}
-        Denoising of the filled input depth before the refinement (RGBD-Fusion
-        and Wu et al. 2014 start from a bilateral-filtered depth too):
-        ``bilateral`` filters the *disparity* ``1 / z`` (Kinect noise is
-        nearly constant in disparity) with ``cv2.bilateralFilter``, so it
-        needs no guide image and copies no texture.
+    prefilter : {"side_window", "bilateral", "gaussian", "none"}
+        Denoising of the input depth before the refinement (RGBD-Fusion and
+        Wu et al. 2014 start from a bilateral-filtered depth too). All work on
+        the *disparity* ``1 / z`` (Kinect noise is nearly constant in
+        disparity), need no guide image and copy no texture.
+        ``side_window`` (default) replaces each pixel by the best of 8
+        one-sided least-squares planes of the valid disparity
+        (:func:`geo_relight.geometry.side_window_planes`, half-size
+        ``prefilter_window``): unbiased on planes, creases and silhouettes,
+        where a centred filter flattens the slope of a surface next to a
+        depth edge and rounds creases. ``bilateral`` is
+        ``cv2.bilateralFilter`` of the hole-filled disparity (the default
+        before 2026-12-13).
+    prefilter_window : float
+        Side-window half-size in pixels of a 640-wide image (scaled by
+        ``W / 640``, at least 1).
     prefilter_sigma : float
-        Spatial standard deviation of the prefilter in pixels *of a 640-wide
-        image* (scaled by ``W / 640``: sensor noise is correlated over a fixed
-        fraction of the sensor); 0 disables.
+        Spatial standard deviation of the ``bilateral`` / ``gaussian``
+        prefilter in pixels *of a 640-wide image* (scaled by ``W / 640``:
+        sensor noise is correlated over a fixed fraction of the sensor);
+        0 disables.
     prefilter_sigma_disp : float
         Range standard deviation of the bilateral prefilter, 1/m of disparity.
+    output_normals : {"side_window", "pca"}
+        Estimator of the output normals on the refined depth: side-window
+        planes (:func:`geo_relight.geometry.side_window_normals`, half-size
+        ``normal_window``; keeps creases sharp) or Open3D's PCA with the
+        ``normal_radius`` / ``normal_max_nn`` search (the estimator of the raw
+        normals, which the refined depth inherited before 2026-12-13).
+    normal_window : float
+        Side-window half-size of the output normals in pixels of a 640-wide
+        image (scaled by ``W / 640``, at least 1).
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -218,9 +238,12 @@ class RefineConfig:
     data_scale: float = 1.0
     normal_radius: float | None = None
     normal_max_nn: int | None = None
-    prefilter: str = "bilateral"
+    prefilter: str = "side_window"
+    prefilter_window: float = 24.0
     prefilter_sigma: float = 7.0
     prefilter_sigma_disp: float = 0.02
+    output_normals: str = "side_window"
+    normal_window: float = 4.0
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
@@ -242,9 +265,15 @@ class RefineConfig:
                 raise ValueError(f"RefineConfig.{name} must be finite and >= 0, got {v!r}")
         if self.lambda_d1 == 0 and self.lambda_d2 == 0:
             raise ValueError("RefineConfig.lambda_d1 and lambda_d2 cannot both be 0 (the depth system is singular)")
-        if self.prefilter not in ("bilateral", "gaussian", "none"):
-            raise ValueError(f"RefineConfig.prefilter must be 'bilateral', 'gaussian' or 'none', "
+        if self.prefilter not in ("side_window", "bilateral", "gaussian", "none"):
+            raise ValueError(f"RefineConfig.prefilter must be 'side_window', 'bilateral', 'gaussian' or 'none', "
                              f"got {self.prefilter!r}")
+        if self.output_normals not in ("side_window", "pca"):
+            raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
+        for name in ("prefilter_window", "normal_window"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"RefineConfig.{name} must be finite and > 0 pixels, got {v!r}")
         if int(self.n_outer) != self.n_outer or self.n_outer < 0:
             raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
         if not 0 < self.noise_floor <= 1:
@@ -737,8 +766,19 @@ def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
     return ex, ey
 
 
-def _prefilter(z_mm: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+def _window(size_at_640: float, width: int) -> int:
+    """A window half-size given for a 640-wide image, scaled to ``width`` (at least 1 pixel)."""
+    return max(1, int(round(size_at_640 * width / 640.0)))
+
+
+def _prefilter(z_mm: np.ndarray, valid: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """Edge-preserving denoising of the filled depth (mm) before refinement (see ``RefineConfig.prefilter``)."""
+    if cfg.prefilter == "side_window":
+        from .geometry import side_window_planes
+
+        disp, _, _ = side_window_planes(z_mm, valid, _window(cfg.prefilter_window, z_mm.shape[1]))
+        fitted = np.isfinite(disp) & (disp > 0)  # else (no window with enough valid pixels) keep the filled value
+        return np.where(fitted, 1.0 / np.where(fitted, disp, 1.0), z_mm)
     sigma = cfg.prefilter_sigma * z_mm.shape[1] / 640.0
     if cfg.prefilter == "none" or sigma == 0:
         return z_mm
@@ -894,7 +934,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     ----------
     Bao et al. 2022 §3.1; Or-El et al. 2015; Xu et al. 2012; Wu et al. 2014.
     """
-    from .geometry import estimate_normals, fill_depth_holes, kinect_sigma
+    from .geometry import estimate_normals, fill_depth_holes, kinect_sigma, side_window_normals
 
     if not isinstance(config, RefineConfig):
         raise TypeError(f"config must be a RefineConfig, got {type(config).__name__}")
@@ -931,7 +971,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     ncfg = _normal_config(config)
     normals_raw = estimate_normals(d_in, valid, intrinsics, ncfg)
     z_fill = fill_depth_holes(np.where(valid, d_in, 0), valid).astype(np.float64) * 1000.0
-    z_fill = _prefilter(z_fill, config)
+    z_fill = _prefilter(z_fill, valid, config)
     timings["fill"] = time.perf_counter() - t
 
     # 3. SH-1 lighting with rho = 1, beta = 0 (eq. 6)
@@ -981,7 +1021,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     t = time.perf_counter()
     z_m = np.where(m_out, z / 1000.0, 0.0).astype(np.float32)
     z_m[m_out & ~(z_m > 0)] = 0.0
-    normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
+    if config.output_normals == "side_window":
+        normals = side_window_normals(z_m, m_out & (z_m > 0), intrinsics, radius=_window(config.normal_window, w))
+    else:
+        normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
     timings["normals"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all
     log.debug("refine_depth %dx%d timings %s", w, h, {k: round(v, 3) for k, v in timings.items()})

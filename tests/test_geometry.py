@@ -145,3 +145,65 @@ def test_ambient_obscurance_under_a_ceiling():
         assert ao[0] == pytest.approx(0.75, abs=0.02)
     # facing away from the ceiling: nothing is hit
     assert g.ambient_obscurance(rc, p, -n, max_dist=0.6)[0] == pytest.approx(1.0)
+
+
+def _ray_plane_depth(normal, offset, intr=INTR):
+    """Exact z of the plane ``n . X = offset`` through each pixel."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
+    return offset / (rays @ np.asarray(normal, float))
+
+
+def _angles(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+
+
+def test_side_window_planes_exact_on_a_tilted_plane():
+    n_true = np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
+    z = _ray_plane_depth(n_true, -2.0)  # n . X = -2: the camera is on the side n points to
+    mask = np.ones(z.shape, bool)
+    mask[40:50, 60:70] = False  # a hole: fitted from its valid neighbours
+    disp, grad, res = g.side_window_planes(np.where(mask, z, 0), mask, 8)
+    np.testing.assert_allclose(disp, 1 / z, rtol=1e-9)  # the hole too
+    assert np.all(res < 1e-12)
+    disp3, _, res3 = g.side_window_planes(np.where(mask, z, 0), mask, 3)
+    assert np.isnan(disp3[45, 65]) and np.isinf(res3[45, 65])  # no valid pixel in reach: reported, not invented
+    n = g.side_window_normals(z, None, INTR, radius=3)
+    assert n.dtype == np.float32
+    assert _angles(n, n_true).max() < 0.01  # float32 output
+
+
+def test_side_window_normals_keep_a_crease_sharp():
+    # a convex roof: two planes meeting at x = 0, 1.5 m away, faces tilted 35 deg left and right
+    a = np.radians(35)
+    n_left, n_right = np.array([-np.sin(a), 0, -np.cos(a)]), np.array([np.sin(a), 0, -np.cos(a)])
+    z = np.maximum(_ray_plane_depth(n_left, -1.5 * np.cos(a)), _ray_plane_depth(n_right, -1.5 * np.cos(a)))
+    z = z.astype(np.float32)
+    truth = np.where((np.arange(INTR.width) < INTR.cx)[None, :, None], n_left, n_right)
+    near = np.abs(np.arange(INTR.width) - INTR.cx) < 4  # within 3.5 px of the crease
+    sw = _angles(g.side_window_normals(z, None, INTR, radius=3), truth)[5:-5]
+    pca = _angles(g.estimate_normals(z, None, INTR), truth)[5:-5]
+    assert sw[:, near].max() < 0.1  # exact up to the crease
+    assert pca[:, near].mean() > 5  # PCA over a centred neighbourhood rounds it
+    assert sw[:, 5:-5].max() < 0.1
+
+
+def test_side_window_normals_at_a_silhouette_and_errors():
+    # a sphere in front of a wall: the wall next to it stays flat, the rim keeps its grazing normals up to the
+    # known bias of a one-sided window on a curved surface (the plane's normal is the one at the window's
+    # centroid, r / 2 px inwards), where PCA over a centred neighbourhood is exact on clean depth
+    c, r = np.array([0.0, 0.0, 1.2]), 0.35
+    zs = _sphere_depth(c, r)
+    z = np.where(zs > 0, zs, 2.5).astype(np.float32)
+    n = g.side_window_normals(z, None, INTR, radius=2)
+    p = g.backproject(z, INTR)
+    truth = np.where((zs > 0)[..., None], (p - c) / r, [0, 0, -1])
+    ring = (zs > 0) & (np.linalg.norm(p[..., :2] - c[:2], axis=-1) > 0.8 * r)  # outer rim of the sphere
+    err = _angles(n, truth)
+    assert np.median(err[ring]) < 8.0
+    assert np.median(err[(zs > 0) & ~ring]) < 4.0  # (PCA: below 1 degree here)
+    assert np.median(err[zs == 0]) < 0.01  # the wall next to it stays flat
+    assert np.all(np.sum(n[z > 0] * p[z > 0], -1) < 0)
+    with pytest.raises(ValueError, match="radius"):
+        g.side_window_planes(z, z > 0, 0)
+    assert np.all(g.side_window_normals(np.zeros_like(z), None, INTR) == 0)
