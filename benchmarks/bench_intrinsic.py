@@ -4,7 +4,7 @@ Accuracy: synthetic rooms (``geo_relight.synthetic.make_room_scene``) at
 640x480 on the evaluation seeds (parameters were tuned on seed 0 only), with
 the noisy depth and its Open3D normals (refinement not applied), and with
 what ``scene.run_pipeline`` feeds the stage (``refine.refine_depth`` depth,
-Open3D normals of it, the RTV structure image). Reflectance
+its normals, the RTV structure image). Reflectance
 is compared with the true albedo by scale-invariant MSE against two
 references: the input image used as albedo and the Retinex baseline. The
 shading estimate is ``S * H`` (both gray) against the true shading (si-MSE and
@@ -87,7 +87,7 @@ def run(out_dir: Path) -> str:
         # what the pipeline feeds it (scene.run_pipeline): refined depth, its normals, the RTV structure
         ref = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
         d_ref = np.where(sc.mask, ref.depth, 0.0).astype(np.float32)
-        n_ref = estimate_normals(d_ref, sc.mask, sc.intrinsics)
+        n_ref = np.where(sc.mask[..., None], ref.normals, 0.0).astype(np.float32)
         res_ref, wall_ref, cpu_ref = _timed(decompose, sc.rgb, d_ref, sc.mask, n_ref, sc.intrinsics, cfg,
                                             structure=np.asarray(ref.structure, np.float32))
         times_ref.append((seed, wall_ref, cpu_ref, res_ref.timings))
@@ -139,8 +139,8 @@ def run(out_dir: Path) -> str:
         " (defaults tuned on seed 0 only, at 320x240 and 640x480);"
         " input: the dim noisy 8-bit rgb, the noisy Kinect-like depth and Open3D normals of that depth"
         " (`geometry.estimate_normals`; the §3.1 refinement not applied) = input `raw`; input `refined`: what"
-        " `scene.run_pipeline` feeds the stage, i.e. `refine.refine_depth` (default config) depth, Open3D normals"
-        " of that depth and its RTV structure image. Retinex: `baselines.retinex` (sigma 15 px).",
+        " `scene.run_pipeline` feeds the stage, i.e. `refine.refine_depth` (default config) depth, its normals"
+        " (side-window planes) and its RTV structure image. Retinex: `baselines.retinex` (sigma 15 px).",
         "",
         "Reflectance scale-invariant MSE against the true albedo (targets: ours <= 0.5 x input, ours < Retinex):",
         "",

@@ -182,24 +182,32 @@ def estimate_normals(
 
 
 
-# The 8 side windows of Yin et al. 2019 as (x0, x1, y0, y1) offsets from the pixel, in units of r:
-# left, right, up, down halves and the four quadrants. Each contains the pixel on its border.
-_SIDE_WINDOWS = ((-1, 0, -1, 1), (0, 1, -1, 1), (-1, 1, -1, 0), (-1, 1, 0, 1),
+# The centred window, then the 8 side windows of Yin et al. 2019 as (x0, x1, y0, y1) offsets from the
+# pixel in units of r: left, right, up, down halves and the four quadrants (the pixel on their border).
+#: Default ``centre_preference`` of :func:`side_window_planes`.
+CENTRE_PREFERENCE = 2.0
+_SIDE_WINDOWS = ((-1, 1, -1, 1),
+                 (-1, 0, -1, 1), (0, 1, -1, 1), (-1, 1, -1, 0), (-1, 1, 0, 1),
                  (-1, 0, -1, 0), (0, 1, -1, 0), (-1, 0, 0, 1), (0, 1, 0, 1))
 
 
-def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min_count: int = 6):
-    """Per pixel, the best of 8 one-sided least-squares planes in disparity.
+def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min_count: int = 6,
+                       centre_preference: float = CENTRE_PREFERENCE):
+    """Per pixel, the best of a centred and 8 one-sided least-squares planes in disparity.
 
     A plane in the camera frame is linear in ``(u, v, 1/z)``, so a
     least-squares plane of the disparity ``1/z`` over a window is unbiased on
     any planar surface, including one that slopes away from the camera. Each
-    pixel is fitted over the 8 side windows of Yin et al. (2019), the halves
-    and quadrants of the ``(2 r + 1)^2`` square that all have the pixel on
-    their border, using only ``valid`` pixels; the window with the smallest
-    mean squared residual wins. At a crease or a depth edge one side window
+    pixel is fitted over the centred ``(2 r + 1)^2`` square and over the 8
+    side windows of Yin et al. (2019), its halves and quadrants that have the
+    pixel on their border, using only ``valid`` pixels; the window with the
+    smallest mean squared residual wins, the centred one's residual divided
+    by ``centre_preference``. At a crease or a depth edge one side window
     lies on one surface only, so the fit neither rounds creases nor drags
-    silhouettes (what a centred filter, bilateral or Gaussian, does).
+    silhouettes (what a centred filter, bilateral or Gaussian, does); where
+    the centred window fits nearly as well (planes, gently curved surfaces)
+    it wins, with twice the points and no offset: a side window's plane has
+    the normal of its centroid, ``r / 2`` pixels away from the pixel.
 
     Parameters
     ----------
@@ -210,6 +218,11 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
         Window half-size ``r`` in pixels, >= 1.
     min_count : int
         A window needs this many valid pixels to count.
+    centre_preference : float
+        The centred window wins unless a side window's residual is this many
+        times smaller; 0 leaves it out (side windows only). Default 2, tuned
+        on ``make_room_scene`` seed 0 (320x240, mean normal error of the
+        refinement 6.69 -> 4.73 degrees; 4: 4.77).
 
     Returns
     -------
@@ -226,7 +239,7 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
     Written by hand because no library fits side-window planes: each window's
     moments (sums of 1, d, u, v, u^2, uv, v^2, ud, vd, d^2 over valid pixels)
     are box sums (``cv2.boxFilter``, O(1) per pixel for any ``r``), so the
-    cost is 80 box filters and a closed-form 3x3 solve per window.
+    cost is 90 box filters and a closed-form 3x3 solve per window.
 
     References
     ----------
@@ -249,7 +262,9 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
     out = np.where(m, disp, np.nan)
     gu_best = np.zeros((h, w))
     gv_best = np.zeros((h, w))
-    for x0, x1, y0, y1 in _SIDE_WINDOWS:
+    for i, (x0, x1, y0, y1) in enumerate(_SIDE_WINDOWS):
+        if i == 0 and not centre_preference > 0:
+            continue
         ksize, anchor = ((x1 - x0) * r + 1, (y1 - y0) * r + 1), (-x0 * r, -y0 * r)
         s0, sd, su, sv, suu, suv, svv, sud, svd, sdd = (
             cv2.boxFilter(c, cv2.CV_64F, ksize, anchor=anchor, normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -268,6 +283,8 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
         gu = (cvv * cud - cuv * cvd) / det
         gv = (cuu * cvd - cuv * cud) / det
         res = sdd / n - md * md - gu * cud - gv * cvd
+        if i == 0:
+            res = res / centre_preference
         val = md + gu * (u - mu) + gv * (v - mv)
         take = ok & (val > 0) & (res < best)
         best = np.where(take, res, best)

@@ -881,17 +881,21 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     -------
     RefineResult
         ``depth`` in metres, 0 where ``mask`` is False; structure, rho,
-        beta, SH-1 lighting, refined and raw Open3D normals, timings.
+        beta, SH-1 lighting, refined normals (``output_normals``) and raw
+        Open3D normals, timings.
 
     Notes
     -----
     1. ``I`` = linear luma / its 99th percentile; ``S = rtv_smooth(I)`` (eq. 4).
     2. Holes (``mask & depth > 0`` False) are filled by
        :func:`geo_relight.geometry.fill_depth_holes`; depth goes to mm; the
-       filled depth is denoised by a bilateral filter on disparity
-       (``RefineConfig.prefilter``), giving ``z0``. Choice not in the paper
-       (RGBD-Fusion and Wu et al. 2014 also start from a bilateral-filtered
-       depth); it is the step that removes most of the Kinect noise.
+       depth is denoised by side-window planes of the valid disparity
+       (``RefineConfig.prefilter``, :func:`geo_relight.geometry.side_window_planes`),
+       giving ``z0``. Choice not in the paper (RGBD-Fusion and Wu et al.
+       2014 start from a bilateral-filtered depth, our default before
+       2026-12-13); it is the step that removes most of the Kinect noise, and
+       unlike a centred filter it keeps creases and the slope of surfaces
+       next to silhouettes.
     3. ``H = h1 . N + h0`` (eq. 6) fitted to ``S`` with ``rho = 1``,
        ``beta = 0`` on the Open3D normals of the input depth (Huber-robust).
     4. ``rho`` by eq. (10) (:func:`estimate_albedo`), ``beta`` by the
@@ -913,8 +917,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        ``f^2`` is the noise-adaptive fidelity weight (``noise_adaptive``).
        The shading term (weight ``w_s = data_scale``) is dropped on filled
        holes, across depth edges and at grazing normals.
-    6. Output normals by :func:`geo_relight.geometry.estimate_normals`, the
-       estimator used for the raw normals.
+    6. Output normals by side-window planes of the refined depth
+       (:func:`geo_relight.geometry.side_window_normals`, ``output_normals``),
+       or by :func:`geo_relight.geometry.estimate_normals`, the Open3D
+       estimator of the raw normals.
 
     What does the work (mean over seeds 1-3 of ``make_room_scene``,
     640x480, tuned on seed 0; ``benchmarks/bench_refine.py``): raw depth
