@@ -295,14 +295,14 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
 
 
 def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: Intrinsics, *,
-                        radius: int = 4, min_count: int = 6) -> np.ndarray:
+                        radius: int = 8, min_count: int = 6) -> np.ndarray:
     """Camera-facing unit normals from side-window planes (:func:`side_window_planes`).
 
-    For smooth (refined) depth: the plane of the best side window gives the
+    The plane of the best window (:func:`side_window_planes`) gives the
     normal, so creases stay sharp and silhouettes keep their slope, where
-    Open3D's PCA over a centred neighbourhood rounds both. On raw sensor
-    depth prefer :func:`estimate_normals` (PCA over more points averages
-    the noise better).
+    Open3D's PCA over a centred neighbourhood rounds both. The refinement
+    uses it for its output normals; the raw normals of the pipeline stay
+    Open3D's (:func:`estimate_normals`).
 
     Parameters
     ----------
@@ -311,7 +311,9 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
     mask : (H, W) bool or None
     intrinsics : Intrinsics
     radius, min_count : int
-        Side-window half-size in pixels and the valid pixels a window needs.
+        Side-window half-size in pixels and the valid pixels a window needs
+        (the refinement uses ``RefineConfig.normal_window``, 16 px at 640
+        wide).
 
     Returns
     -------

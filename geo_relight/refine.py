@@ -185,7 +185,8 @@ class RefineConfig:
         before 2026-12-13).
     prefilter_window : float
         Side-window half-size in pixels of a 640-wide image (scaled by
-        ``W / 640``, at least 1).
+        ``W / 640``, at least 1). 24, tuned on seed 0 at 320x240 (16, 24, 32:
+        5.11, 4.73, 4.98 degrees with ``normal_window`` 4).
     prefilter_sigma : float
         Spatial standard deviation of the ``bilateral`` / ``gaussian``
         prefilter in pixels *of a 640-wide image* (scaled by ``W / 640``:
@@ -201,7 +202,9 @@ class RefineConfig:
         normals, which the refined depth inherited before 2026-12-13).
     normal_window : float
         Side-window half-size of the output normals in pixels of a 640-wide
-        image (scaled by ``W / 640``, at least 1).
+        image (scaled by ``W / 640``, at least 1). 16, tuned on
+        ``make_room_scene`` seed 0 at 320x240 (mean normal error 4, 8, 16, 24,
+        32: 4.73, 4.53, 4.19, 4.45, 5.08 degrees).
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -243,7 +246,7 @@ class RefineConfig:
     prefilter_sigma: float = 7.0
     prefilter_sigma_disp: float = 0.02
     output_normals: str = "side_window"
-    normal_window: float = 4.0
+    normal_window: float = 16.0
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
