@@ -175,8 +175,8 @@ class RefineConfig:
         Wu et al. 2014 start from a bilateral-filtered depth too). All work on
         the *disparity* ``1 / z`` (Kinect noise is nearly constant in
         disparity), need no guide image and copy no texture.
-        ``side_window`` (default) replaces each pixel by the best of 8
-        one-sided least-squares planes of the valid disparity
+        ``side_window`` (default) replaces each pixel by the best of a
+        centred and 8 one-sided least-squares planes of the valid disparity
         (:func:`geo_relight.geometry.side_window_planes`, half-size
         ``prefilter_window``): unbiased on planes, creases and silhouettes,
         where a centred filter flattens the slope of a surface next to a
@@ -185,8 +185,9 @@ class RefineConfig:
         before 2026-12-13).
     prefilter_window : float
         Side-window half-size in pixels of a 640-wide image (scaled by
-        ``W / 640``, at least 1). 24, tuned on seed 0 at 320x240 (16, 24, 32:
-        5.11, 4.73, 4.98 degrees with ``normal_window`` 4).
+        ``W / 640``, at least 1), halved where the best plane misfits beyond
+        the Kinect noise. 32, tuned on seed 0 at 320x240 (mean normal error
+        16, 24, 32, 40: 4.20, 3.68, 3.60, 3.82 degrees).
     prefilter_sigma : float
         Spatial standard deviation of the ``bilateral`` / ``gaussian``
         prefilter in pixels *of a 640-wide image* (scaled by ``W / 640``:
@@ -204,7 +205,9 @@ class RefineConfig:
         Side-window half-size of the output normals in pixels of a 640-wide
         image (scaled by ``W / 640``, at least 1). 16, tuned on
         ``make_room_scene`` seed 0 at 320x240 (mean normal error 4, 8, 16, 24,
-        32: 4.73, 4.53, 4.19, 4.45, 5.08 degrees).
+        32: 4.73, 4.53, 4.19, 4.45, 5.08 degrees before the prefilter's
+        halving; with it and the 32 px prefilter, 12, 16, 24: 3.78, 3.60,
+        3.94).
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -242,7 +245,7 @@ class RefineConfig:
     normal_radius: float | None = None
     normal_max_nn: int | None = None
     prefilter: str = "side_window"
-    prefilter_window: float = 24.0
+    prefilter_window: float = 32.0
     prefilter_sigma: float = 7.0
     prefilter_sigma_disp: float = 0.02
     output_normals: str = "side_window"
@@ -777,9 +780,18 @@ def _window(size_at_640: float, width: int) -> int:
 def _prefilter(z_mm: np.ndarray, valid: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """Edge-preserving denoising of the filled depth (mm) before refinement (see ``RefineConfig.prefilter``)."""
     if cfg.prefilter == "side_window":
-        from .geometry import side_window_planes
+        from .geometry import kinect_sigma, side_window_planes
 
-        disp, _, _ = side_window_planes(z_mm, valid, _window(cfg.prefilter_window, z_mm.shape[1]))
+        r = _window(cfg.prefilter_window, z_mm.shape[1])
+        disp, _, res = side_window_planes(z_mm, valid, r)
+        if r > 1:
+            # Where even the best window misfits beyond the sensor noise (a strip narrower than the window,
+            # a curved rim) take the half-size window: residual vs the Kinect axial noise in disparity,
+            # sigma_z / z^2 (1/mm here). Measured on seed 0 at 320x240, 24 px: mean normal error 4.19 -> 3.68 deg.
+            z_m = np.maximum(z_mm / 1000.0, 0.3)
+            noise = (kinect_sigma(z_m) / (z_m * z_m) / 1000.0) ** 2
+            small, _, _ = side_window_planes(z_mm, valid, r // 2)
+            disp = np.where(~(res <= noise) & np.isfinite(small), small, disp)
         fitted = np.isfinite(disp) & (disp > 0)  # else (no window with enough valid pixels) keep the filled value
         return np.where(fitted, 1.0 / np.where(fitted, disp, 1.0), z_mm)
     sigma = cfg.prefilter_sigma * z_mm.shape[1] / 640.0

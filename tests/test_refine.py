@@ -178,6 +178,21 @@ def test_refine_depth_lowers_normal_error_on_noisy_sphere(sphere_scene, sphere_r
     assert np.abs(res.depth - sc.depth_clean)[m].mean() < np.abs(sc.depth - sc.depth_clean)[m].mean()
 
 
+def test_side_window_defaults_beat_the_bilateral_pca_path():
+    # the defaults before 2026-12-13 (bilateral prefilter, Open3D PCA output normals) stay available and
+    # are far worse in a room (creases, silhouettes; seed 4 is neither the tuning nor an evaluation seed)
+    from geo_relight.synthetic import make_room_scene
+
+    sc = make_room_scene(4, 160, 120)
+    new = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+    old = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics,
+                         R.RefineConfig(prefilter="bilateral", output_normals="pca"), structure=new.structure)
+    e_new = angular_error_deg(new.normals, sc.normals, sc.mask)
+    e_old = angular_error_deg(old.normals, sc.normals, sc.mask)
+    assert e_new < 0.5 * e_old, (e_new, e_old)
+    assert e_new < 0.5 * angular_error_deg(new.normals_raw, sc.normals, sc.mask)
+
+
 def test_refine_depth_fills_holes_inside_mask(sphere_scene):
     sc = sphere_scene
     depth = sc.depth.copy()
@@ -270,6 +285,9 @@ def test_refine_depth_rejects_bad_inputs(which, value, exc, match):
         ({"lambda_d1": -1}, ValueError, "lambda_d1"),
         ({"lambda_d1": 0, "lambda_d2": 0}, ValueError, "singular"),
         ({"prefilter": "median"}, ValueError, "prefilter"),
+        ({"output_normals": "jet"}, ValueError, "output_normals"),
+        ({"prefilter_window": 0}, ValueError, "prefilter_window"),
+        ({"normal_window": float("nan")}, ValueError, "normal_window"),
         ({"n_outer": -1}, ValueError, "n_outer"),
         ({"rtv": {"lam": 1}}, TypeError, "RTVConfig"),
     ],
