@@ -2,9 +2,11 @@
 
 Synthetic noisy rooms (640x480, ``geo_relight.synthetic.make_room_scene``):
 the parameters of the refinement and of both baselines were tuned on seed 0
-only; the table's mean is over :data:`benchmarks.common.EVAL_SEEDS`. Every
-normal field comes from the same Open3D estimator
-(:func:`geo_relight.geometry.estimate_normals`, default NormalConfig).
+only; the table's mean is over :data:`benchmarks.common.EVAL_SEEDS`. The raw
+and baseline normals come from the Open3D estimator
+(:func:`geo_relight.geometry.estimate_normals`, default NormalConfig), the
+refined ones from the refinement's own (side-window planes by default; the
+ablation also shows the Open3D estimator on the refined depth).
 
 Run alone with ``python -m benchmarks.bench_refine`` (writes benchmarks/out/).
 """
@@ -210,7 +212,7 @@ def run(out_dir: Path) -> str:
         "",
         "Step times of the last full run (s): " + ", ".join(f"{k} {v:.2f}" for k, v in tim.items()) + ".",
         "",
-        "Real frames (`shared_frames()`), default config. Pictures: raw | refined Open3D normals as RGB ="
+        "Real frames (`shared_frames()`), default config. Pictures: raw | refined normals as RGB ="
         " (n + 1) / 2; `median |dz|` is the median depth change in mm.",
         "",
         table(["frame", "size", "status", "seconds", "median |dz| mm", "picture"], real),

@@ -12,8 +12,9 @@ The stage has three parts, each a public function:
    RGBD-Fusion (Or-El et al. 2015).
 3. :func:`refine_depth` runs the whole stage and updates the depth by
    RGBD-Fusion's linearised shape-from-shading energy, then re-estimates
-   normals with the same Open3D estimator as the raw normals
-   (:func:`geo_relight.geometry.estimate_normals`).
+   normals by side-window planes of the refined depth
+   (:func:`geo_relight.geometry.side_window_normals`; the Open3D estimator
+   of the raw normals with ``output_normals="pca"``).
 
 Units: depth is metres at the interface, but the refinement works in
 **millimetres** internally, the unit that the paper's ``sigma_d = 7.071`` and
@@ -308,9 +309,10 @@ class RefineResult(NamedTuple):
         times ``1 / Y00`` and ``sh1[1:]`` is ``h1`` (in y, z, x order)
         divided by ``Y1 = sqrt(3 / 4 pi)``.
     normals : (H, W, 3) float32
-        Open3D normals of the refined depth (camera facing, zero where invalid).
+        Normals of the refined depth by ``RefineConfig.output_normals``
+        (camera facing, zero where invalid).
     normals_raw : (H, W, 3) float32
-        Open3D normals of the input depth, same estimator.
+        Open3D normals of the input depth.
     intensity_scale : float
         The luma was divided by this (its 99th percentile) before RTV.
     timings : dict
@@ -938,11 +940,14 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        estimator of the raw normals.
 
     What does the work (mean over seeds 1-3 of ``make_room_scene``,
-    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``): raw depth
-    31.4 degrees; full method 8.8; without any prefilter 13.3; Gaussian
-    instead of the disparity bilateral prefilter 12.0; prefilter alone (no
-    depth update) 9.0; uniform instead of noise-adaptive fidelity 8.96.
-    Without the shading term (``data_scale = 0``) 8.82: at the paper's
+    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, run of
+    2026-12-13 22:48): raw depth 31.4 degrees; full method 4.27; without any
+    prefilter 8.23; Gaussian / disparity-bilateral instead of the
+    side-window prefilter 8.35 / 6.84; Open3D PCA instead of side-window
+    output normals 5.02; both (the defaults before 2026-12-13) 8.82;
+    prefilter alone (no depth update) 4.59; uniform instead of
+    noise-adaptive fidelity 4.60. Without the shading term
+    (``data_scale = 0``) 4.28: at the paper's
     weights the shading term is neutral on these scenes, which have no
     geometric detail finer than the noise, and weighting it 100-1000x more
     made seed 0 slightly *worse* (rho and the first-order SH cannot explain

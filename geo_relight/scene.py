@@ -428,8 +428,8 @@ def run_pipeline(
 
         from .refine import refine_depth
 
-        # the refinement estimates the refined normals itself, with the pipeline's estimator settings,
-        # so normals_raw.npy and normals.npy stay a fair comparison and nothing is computed twice
+        # the refinement estimates the refined normals itself (side-window planes by default); with
+        # output_normals="pca" it uses the pipeline's Open3D settings, the same as normals_raw.npy
         config = replace(
             config,
             refine=replace(config.refine, normal_radius=config.normals.radius, normal_max_nn=config.normals.max_nn),
