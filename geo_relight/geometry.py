@@ -181,11 +181,10 @@ def estimate_normals(
     return out
 
 
-
-# The centred window, then the 8 side windows of Yin et al. 2019 as (x0, x1, y0, y1) offsets from the
-# pixel in units of r: left, right, up, down halves and the four quadrants (the pixel on their border).
 #: Default ``centre_preference`` of :func:`side_window_planes`.
 CENTRE_PREFERENCE = 2.0
+# The centred window, then the 8 side windows of Yin et al. 2019 as (x0, x1, y0, y1) offsets from the
+# pixel in units of r: left, right, up, down halves and the four quadrants (the pixel on their border).
 _SIDE_WINDOWS = ((-1, 1, -1, 1),
                  (-1, 0, -1, 1), (0, 1, -1, 1), (-1, 1, -1, 0), (-1, 1, 0, 1),
                  (-1, 0, -1, 0), (0, 1, -1, 0), (-1, 0, 0, 1), (0, 1, 0, 1))
