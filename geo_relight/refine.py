@@ -160,7 +160,12 @@ class RefineConfig:
         Or-El et al. 2015).
     lambda_d1, lambda_d2 : float
         Fidelity ``||z - z0||^2`` and smoothness ``||Laplacian z||^2``
-        weights of the depth energy, depth in millimetres (0.004, 0.0075).
+        weights of the depth energy, depth in millimetres (0.004, 0.0075),
+        for a 640-wide image. The pixel Laplacian of a given surface grows
+        with the squared pixel pitch, so ``lambda_d2`` is applied times
+        ``(W / 640)^4``: the same curvature costs the same at any
+        resolution (measured on seed 0 at 320x240: mean normal error 3.60
+        unscaled, 3.25 scaled; add_light 29.83 -> 30.04 dB).
     n_outer : int
         Gauss-Newton iterations of the depth update (each one sparse solve).
     data_scale : float
@@ -836,7 +841,8 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid
     a = sp.diags(k.ravel()) @ a
     rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
     f = np.ones(n) if fid_w is None else fid_w.ravel()
-    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + cfg.lambda_d2 * (lap.T @ lap)
+    lam2 = cfg.lambda_d2 * (w / 640.0) ** 4  # the paper's weight is for 640-wide frames (see RefineConfig)
+    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + lam2 * (lap.T @ lap)
     rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
     x = _cg(lhs.tocsr(), rhs, z.ravel(), cfg.rtol, maxiter=int(cfg.depth_maxiter), dtype=np.float32)
     return x.reshape(h, w)
