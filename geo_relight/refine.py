@@ -946,8 +946,8 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        estimator of the raw normals.
 
     What does the work (mean over seeds 1-3 of ``make_room_scene``,
-    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, run of
-    2026-12-13 22:48): raw depth 31.4 degrees; full method 4.27; without any
+    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, runs of
+    2026-12-13 22:48 and 23:13): raw depth 31.4 degrees; full method 4.27; without any
     prefilter 8.23; Gaussian / disparity-bilateral instead of the
     side-window prefilter 8.35 / 6.84; Open3D PCA instead of side-window
     output normals 5.02; both (the defaults before 2026-12-13) 8.82;
