@@ -106,6 +106,10 @@ def _relighter(d) -> relight.Relighter:
                              shadow=d.shadow, depth=d.depth, intrinsics=d.intrinsics)
 
 
+#: Columns of the accuracy table; the last two (LIME) only on gamma edits.
+COLUMNS = ["additive", "paper", "additive+shadows", "paper+shadows", "no-denoise", "no-refine", "input",
+           "input denoised", "LIME", "LIME+denoise"]
+
 #: Column of the accuracy table that the library's defaults produce.
 DEFAULT_COLUMN = relight.DEFAULT_MODEL + ("+shadows" if relight.DEFAULT_CAST_SHADOWS else "")
 
@@ -222,12 +226,13 @@ def _si_psnr(pred, true):
 def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 240), out_dir: Path | None = None):
     """si-PSNR (dB) of relit images against ground truth, per edit, averaged over seeds."""
     from geo_relight import baselines, synthetic
+    from geo_relight.denoise import DEFAULT_STRENGTH, denoise
 
     decompose = DECOMPOSITIONS[decomposition]
     w, h = size
     names = list(ADD_LIGHTS) + list(OTHER_EDITS)
-    cols = ["additive", "paper", "additive+shadows", "paper+shadows", "no-refine", "input", "LIME"]
-    n_main = 6  # columns averaged over add_light edits (all but LIME)
+    cols = COLUMNS
+    n_main = len(COLUMNS) - 2  # columns averaged over add_light edits (all but the two LIMEs)
     scores = {(n, c): [] for n in names for c in cols}
     t_decomp = []
     for seed in seeds:
@@ -236,6 +241,7 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
         rel = _relighter(decompose(scene, refine=True))
         rel_raw = _relighter(decompose(scene, refine=False))
         t_decomp.append(time.perf_counter() - t0)
+        rgb_dn = denoise(scene.rgb)
         for name in names:
             edit = {**ADD_LIGHTS, **OTHER_EDITS}[name]
             gt = synthetic.render_relit(scene, [edit])
@@ -243,16 +249,20 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
                 for shadows in (False, True):
                     col = model + ("+shadows" if shadows else "")
                     scores[(name, col)].append(_si_psnr(rel.render([edit], model=model, cast_shadows=shadows), gt))
+            scores[(name, "no-denoise")].append(_si_psnr(rel.render([edit], denoise=False), gt))
             scores[(name, "no-refine")].append(_si_psnr(rel_raw.render([edit]), gt))
             scores[(name, "input")].append(_si_psnr(scene.rgb, gt))
+            scores[(name, "input denoised")].append(_si_psnr(rgb_dn, gt))
             if edit["type"] == "gamma":
                 scores[(name, "LIME")].append(_si_psnr(baselines.lime(scene.rgb, gamma=edit["gamma"]), gt))
+                scores[(name, "LIME+denoise")].append(
+                    _si_psnr(baselines.lime(scene.rgb, gamma=edit["gamma"], denoise=DEFAULT_STRENGTH), gt))
             if out_dir is not None and seed == seeds[0] and name == "left":
                 from geo_relight.io import write_png8
 
                 g = 1.0 / max(float(np.percentile(gt, 99)), 1e-6)
-                pics = [scene.rgb, rel.render([edit], model="paper", cast_shadows=False),
-                        rel.render([edit], model="paper", cast_shadows=True), gt]
+                pics = [scene.rgb, rel.render([edit], model="paper", cast_shadows=False, denoise=False),
+                        rel.render([edit], denoise=False), rel.render([edit]), gt]
                 write_png8(out_dir / f"relight_{decomposition}_left.png", np.concatenate(pics, axis=1) * g)
     mean = {k: (float(np.mean(v)) if v else float("nan")) for k, v in scores.items()}
     rows = [[n] + [mean[(n, c)] if scores[(n, c)] else "-" for c in cols] for n in names]
@@ -261,8 +271,8 @@ def bench_accuracy(decomposition: str = "oracle", seeds=EVAL_SEEDS, size=(320, 2
               f"x{STRONG:g}": [n for n in ADD_LIGHTS if " x" in n]}
     for g, members in groups.items():
         add[g] = {c: float(np.mean([mean[(n, c)] for n in members])) for c in cols[:n_main]}
-        rows.append([f"**mean add_light {g}**"] + [add[g][c] for c in cols[:n_main]] + ["-"])
-    rows.append(["**mean add_light all**"] + [add[c] for c in cols[:n_main]] + ["-"])
+        rows.append([f"**mean add_light {g}**"] + [add[g][c] for c in cols[:n_main]] + ["-", "-"])
+    rows.append(["**mean add_light all**"] + [add[c] for c in cols[:n_main]] + ["-", "-"])
     return rows, mean, add, float(np.mean(t_decomp))
 
 
@@ -277,14 +287,18 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
     best = max(("additive", "paper", "additive+shadows", "paper+shadows"), key=lambda m: add[m])
     gains = {g: add[g][DEFAULT_COLUMN] - add[g]["input"] for g in ("moderate", f"x{STRONG:g}")}
     gain = add[DEFAULT_COLUMN] - add["input"]
+    gain_dn = add[DEFAULT_COLUMN] - add["input denoised"]
+    gain_nodn = add["no-denoise"] - add["input"]
     gamma_rows = [n for n in OTHER_EDITS if OTHER_EDITS[n]["type"] == "gamma"]
-    beat_lime = all(mean[(n, DEFAULT_COLUMN)] > mean[(n, "LIME")] for n in gamma_rows)
+    beat_lime = all(mean[(n, DEFAULT_COLUMN)] > max(mean[(n, "LIME")], mean[(n, "LIME+denoise")]) for n in gamma_rows)
     worst_ms = max(v for (name, model), v in speed.items() if name.startswith("add_light") and model in relight.MODELS)
     shadow_ms = max(v for (name, kind), v in speed.items() if name.endswith("shadowed") and kind == "first")
     summary = {
         "decomposition": decomposition,
         "add_light_gain_db": gain,
         "add_light_gain_db_by_strength": gains,
+        "add_light_gain_db_over_denoised_input": gain_dn,
+        "add_light_gain_db_without_denoising": gain_nodn,
         "beats_lime_on_gamma": beat_lime,
         "best_model": best,
         "worst_add_light_ms": worst_ms,
@@ -305,12 +319,15 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
         f"si-PSNR in dB, mean over seeds {list(seeds)} at {w}x{h} (decomposition {t_dec:.1f} s per scene)."
         " `additive`/`paper`: the method with each model (true normals), unoccluded added light;"
         " `+shadows`: the same with cast shadows from the depth mesh (`Relighter(cast_shadows=True)`);"
+        " all four with the denoised reflectance (the default); `no-denoise`: the defaults with"
+        " `denoise=False` (the photo's own noise);"
         " `no-refine`: the defaults with normals and depth of the raw capture;"
-        " `input`: the input with its best global gain;"
-        " `LIME`: Guo et al. 2016 with gamma = the edit's (sRGB domain).",
+        " `input`: the input with its best global gain; `input denoised`: the same after"
+        " `geo_relight.denoise.denoise`;"
+        " `LIME`: Guo et al. 2016 with gamma = the edit's (sRGB domain); `LIME+denoise`: with its"
+        " denoising step (NL-means for BM3D, recomposed by the illumination).",
         "",
-        table(["edit"] + ["additive", "paper", "additive+shadows", "paper+shadows", "no-refine", "input", "LIME"],
-              rows),
+        table(["edit"] + COLUMNS, rows),
         "",
         f"Defaults `{DEFAULT_COLUMN}`; closest to ground truth on add_light here: `{best}` ("
         + ", ".join(f"{c} {add[c]:.2f}" for c in ("additive", "paper", "additive+shadows", "paper+shadows"))
@@ -318,11 +335,11 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
         f" Gain over the input on add_light, all {len(ADD_LIGHTS)}: {gain:+.2f} dB (target >= {TARGET_GAIN_DB:.0f}:"
         f" {'met' if gain >= TARGET_GAIN_DB else 'NOT met'}; "
         + ", ".join(f"{g} {v:+.2f} dB" for g, v in gains.items())
-        + ")."
+        + f"); over the denoised input {gain_dn:+.2f} dB; without denoising {gain_nodn:+.2f} dB over the input."
         + (" With the oracle R = I / S the `exposure 2` row equals the input's: the input's noise caps"
            " every method (moderate edits cannot gain more than that row minus the input's score)."
            if decomposition == "oracle" else "")
-        + " Beats LIME on gamma edits: "
+        + " Beats LIME (with and without its denoising) on gamma edits: "
         f"{'yes' if beat_lime else 'NO'}; slowest unshadowed add_light edit {worst_ms:.1f} ms (target <"
         f" {TARGET_MS:.0f}); first shadowed add_light at 640x480 {shadow_ms:.0f} ms (then cached).",
         "",

@@ -225,6 +225,7 @@ def lime(
     eps: float = 1e-3,
     t_min: float = 1e-3,
     space: str = "srgb",
+    denoise: float = 0.0,
 ) -> np.ndarray:
     """LIME low-light enhancement (Guo et al. 2016): ``I * T^(gamma - 1)``.
 
@@ -245,6 +246,13 @@ def lime(
         LIME is used on photographs (its ``alpha`` and ``eps`` assume
         display-referred values; on a dim linear image they flatten ``T``),
         the result decoded back to linear. ``'linear'``: on ``rgb`` as given.
+    denoise : float
+        LIME's denoising step with NL-means in place of BM3D
+        (:func:`geo_relight.denoise.denoise` at this strength; 0, the
+        default, skips it): the enhanced image ``E`` and its denoised version
+        ``E_d`` are recomposed as ``E T + E_d (1 - T)`` (Guo et al. 2016,
+        §III-D), ``T`` the refined illumination scaled to [0, 1], so the dark
+        regions, whose noise the enhancement amplified most, are denoised most.
 
     Returns
     -------
@@ -256,14 +264,15 @@ def lime(
     -----
     With ``I = R * T`` (Retinex), ``R * T^gamma = I * T^(gamma - 1)``. The
     LIME paper's displayed result ``I / T^gamma`` is this function with
-    ``gamma -> 1 - gamma``. Denoising (the paper's optional BM3D step) is
-    left out.
+    ``gamma -> 1 - gamma``.
 
     References
     ----------
     Guo, X., Li, Y., Ling, H., 2016. LIME: Low-light image enhancement via
     illumination map estimation. IEEE TIP 26(2).
     """
+    if not (np.isfinite(denoise) and denoise >= 0):
+        raise ValueError(f"denoise must be a strength >= 0, got {denoise!r}")
     if not (np.isfinite(gamma) and gamma > 0):
         raise ValueError(f"gamma must be a positive number, got {gamma!r}")
     if not (np.isfinite(t_min) and t_min > 0):
@@ -282,6 +291,11 @@ def lime(
         from geo_relight.io import srgb_to_linear
 
         out = srgb_to_linear(out)
+    if denoise > 0:
+        from geo_relight.denoise import denoise as _denoise
+
+        tn = np.clip(t / max(float(np.max(t)), 1e-12), 0.0, 1.0)[..., None]
+        out = out * tn + _denoise(out, strength=denoise) * (1.0 - tn)
     return out.astype(np.float32)
 
 

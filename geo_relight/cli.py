@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)"
     )
+    r.add_argument(
+        "--no-denoise", action="store_true",
+        help="keep the photo's sensor noise (default: render with an NL-means-denoised reflectance)",
+    )
     r.add_argument("--out", required=True, help="output .png (8-bit sRGB) or .npy/.exr (linear float32)")
 
     n = sub.add_parser("enhance", help="LIME / gamma low-light enhancement baselines")
@@ -222,7 +226,7 @@ def _cmd_relight(args) -> None:
         edits, base = args.edits, Path(args.edits).resolve().parent
     else:
         edits, base = edits_from_args(args), Path.cwd()
-    img = scene.relight(edits, model=args.model, base_dir=base)
+    img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None)
     _atomic_write(Path(args.out), lambda t: write_image(t, img))
 
 

@@ -43,6 +43,13 @@ a rubber sheet across silhouettes (objects reach back to the wall: -1.0 to
 -1.2 dB against the cut mesh on the oracle) and keeping the shell (worse than
 no shadows: floor next to a wall, ceiling above everything).
 
+Denoising (``Relighter(denoise=...)``, on by default; an extension): a dim
+photo's sensor noise sits in ``R``, and relighting multiplies it by the new
+shading. The relighter renders with ``R * D(I) / I``, ``D`` the NL-means of
+:func:`geo_relight.denoise.denoise` (computed once, on the first render),
+so the unedited render is the denoised photo; ``render(..., denoise=False)``
+keeps the photo's own noise (and gives the input back exactly without edits).
+
 References
 ----------
 Bao, Z., Fu, G., Duan, L., Xiao, C., 2022. Interactive lighting editing system
@@ -62,6 +69,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from geo_relight import denoise as _dn
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
 from geo_relight.geometry import fill_nearest
@@ -487,6 +495,11 @@ class Relighter:
         Occluders farther than this along a shadow ray (metres) are ignored.
         The room shell is removed from the caster already; this also keeps
         undetected walls from shadowing their neighbourhood.
+    denoise : float
+        NL-means strength (:func:`geo_relight.denoise.denoise`, ``h`` in units
+        of the image's estimated noise) of the reflectance that
+        :meth:`render` uses by default; 0 renders with ``R`` as given.
+        Default :data:`geo_relight.denoise.DEFAULT_STRENGTH`.
 
     Notes
     -----
@@ -509,7 +522,8 @@ class Relighter:
       export clipped from the unedited environment (``reference=``), so an
       unedited export changes nothing.
 
-    The output is ``R * max(S, 0) * shadow``. For the paper model
+    The output is ``R * max(S, 0) * shadow``, ``R`` denoised by default
+    (:meth:`reflectance`). For the paper model
     ``S' = S + L dSH = L SH'`` wherever ``SH >= eps`` (eq. 30).
 
     Cast shadows (an extension of the paper, which shadows added light only
@@ -543,6 +557,7 @@ class Relighter:
         cast_shadows: bool | None = None,
         shadow_samples: int = 32,
         shadow_max_distance: float = 2.0,
+        denoise: float = _dn.DEFAULT_STRENGTH,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -571,6 +586,10 @@ class Relighter:
         self.default_model = model
         self.envmap_method = envmap_method
         self._rh = r * h[..., None]
+        if not (math.isfinite(denoise) and denoise >= 0):
+            raise ValueError(f"denoise must be a strength >= 0 (0: off), got {denoise!r}")
+        self.denoise = float(denoise)
+        self._rh_dn = None  # denoised R * shadow, built on the first render that uses it
         self._s0 = np.where(np.isfinite(s), s, 0.0).astype(np.float32)
         self._s0_flat = self._s0.reshape(-1)
         self._detail = d
@@ -680,7 +699,30 @@ class Relighter:
             return new - env
         return None
 
-    def _run(self, edits, base_dir, model: str | None, image: bool, shadows: bool | None = None):
+    def reflectance(self, denoise: bool | None = None) -> np.ndarray:
+        """The ``R * shadow`` that :meth:`render` multiplies the shading with (read-only).
+
+        ``denoise`` (default: ``self.denoise > 0``) gives ``R H D(I) / I``
+        with ``I = R H S`` the input and ``D`` :func:`geo_relight.denoise.denoise`
+        at strength ``self.denoise``; the ratio is clipped to [0.1, 10] and
+        its denominator and numerator get ``1e-4`` of the 99th percentile of
+        ``I``, so black pixels stay finite. Computed once (about 0.3 s at
+        640 x 480).
+        """
+        use = self.denoise > 0 if denoise is None else bool(denoise)
+        if not use:
+            return self._rh
+        if self._rh_dn is None:
+            img = self._rh * np.maximum(self._s0, 0.0)[..., None]
+            eps = np.float32(1e-4 * max(float(np.percentile(img, 99)), 1e-12))
+            strength = self.denoise if self.denoise > 0 else _dn.DEFAULT_STRENGTH
+            ratio = (_dn.denoise(img, strength=strength) + eps) / (img + eps)
+            self._rh_dn = (self._rh * np.clip(ratio, 0.1, 10.0)).astype(np.float32)
+            self._rh_dn.setflags(write=False)
+        return self._rh_dn
+
+    def _run(self, edits, base_dir, model: str | None, image: bool, shadows: bool | None = None,
+             denoise: bool | None = None):
         model = self.default_model if model is None else model
         if model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, got {model!r}")
@@ -773,22 +815,23 @@ class Relighter:
         if not image:
             return env
         s = flush(s)
+        rh = self.reflectance(denoise)
         if s is None:
-            return (self._rh * np.maximum(self._s0, 0.0)[..., None]).astype(np.float32, copy=False)
+            return (rh * np.maximum(self._s0, 0.0)[..., None]).astype(np.float32, copy=False)
         np.maximum(s, 0.0, out=s)  # s is a fresh array here
-        return (self._rh * s).astype(np.float32, copy=False)
+        return (rh * s).astype(np.float32, copy=False)
 
     # ---- public API -------------------------------------------------------------------------------
 
-    def render(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None
-               ) -> np.ndarray:
+    def render(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None,
+               denoise: bool | None = None) -> np.ndarray:
         """Relight the image after ``edits`` (global mode, eq. 30).
 
         Parameters
         ----------
         edits : list of dict / Edit, or path of an edits JSON
             See :func:`geo_relight.envmap.parse_edits`; ``[]`` gives the input
-            back (``R * S * shadow``).
+            back (``R * S * shadow``; denoised unless ``denoise=False``).
         model : {'additive', 'paper'}, optional
             Default ``self.default_model``.
         base_dir : path-like, optional
@@ -798,13 +841,16 @@ class Relighter:
             Shadow ``add_light`` edits by the depth mesh (see
             :meth:`visibility`); default ``self.cast_shadows``. ``True``
             needs a Relighter built with ``depth`` and ``intrinsics``.
+        denoise : bool, optional
+            Render with the denoised reflectance (:meth:`reflectance`);
+            default ``self.denoise > 0``.
 
         Returns
         -------
         image : (H, W, 3) float32
             Linear RGB.
         """
-        return self._run(edits, base_dir, model, image=True, shadows=cast_shadows)
+        return self._run(edits, base_dir, model, image=True, shadows=cast_shadows, denoise=denoise)
 
     def environment(self, edits, base_dir=None) -> np.ndarray:
         """Radiance SH (9, 3) of the environment after ``edits`` (camera frame).

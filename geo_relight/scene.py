@@ -178,7 +178,7 @@ class Scene:
             self.__dict__["_relighter"] = cached
         return cached
 
-    def relight(self, edits, *, model: str | None = None, base_dir=None) -> np.ndarray:
+    def relight(self, edits, *, model: str | None = None, base_dir=None, denoise: bool | None = None) -> np.ndarray:
         """Render the scene under edited lighting.
 
         Parameters
@@ -192,6 +192,11 @@ class Scene:
         base_dir : path, optional
             Folder that relative ``envmap`` paths are resolved against (default:
             the edits file's folder, or the working directory).
+        denoise : bool, optional
+            Render with the NL-means-denoised reflectance so added light does
+            not brighten the photo's noise (default: on, see
+            :class:`geo_relight.relight.Relighter`); ``False`` keeps the noise
+            and gives the input back exactly for ``[]``.
 
         Returns
         -------
@@ -199,6 +204,8 @@ class Scene:
             Linear RGB in the units of the decoded input.
         """
         kwargs = {} if model is None else {"model": model}
+        if denoise is not None:
+            kwargs["denoise"] = bool(denoise)
         if base_dir is None and isinstance(edits, (str, os.PathLike)):
             base_dir = Path(edits).resolve().parent
         return self.relighter.render(edits, base_dir=base_dir, **kwargs)

@@ -40,6 +40,7 @@ def setup():
 
 
 def make_relighter(setup, **kw):
+    kw.setdefault("denoise", 0.0)  # the relighting math on a random (noise-like) reflectance
     li = relight.estimate_lighting(setup["s"], setup["n"], setup["mask"])
     return relight.Relighter(setup["r"], setup["s"], li.detail, setup["n"], setup["mask"], li.irradiance, **kw), li
 
@@ -369,6 +370,7 @@ def box_on_floor():
 def shadow_relighter(**kw):
     b = box_on_floor()
     kw.setdefault("shadow_max_distance", 2.0)  # the box is ~1 m from the floor along the light
+    kw.setdefault("denoise", 0.0)
     rel = relight.Relighter(b["r"], b["s"], b["detail"], b["n"], b["mask"], b["e"], depth=b["depth"],
                             intrinsics=b["intr"], **kw)
     return rel, b

@@ -110,6 +110,19 @@ def test_relight_outputs_and_exposure(bundle, tmp_path):
     np.testing.assert_allclose(png, np.clip(np.load(tmp_path / "o.npy"), 0, 1), atol=0.01)
 
 
+def test_relight_no_denoise_flag(bundle, tmp_path):
+    scene = Scene.load(bundle)
+    light = ["--add-light", "0,-1,0", "--radius", "30", "--intensity", "5"]
+    assert main(["relight", str(bundle), *light, "--out", str(tmp_path / "d.npy")]) == 0
+    assert main(["relight", str(bundle), *light, "--no-denoise", "--out", str(tmp_path / "n.npy")]) == 0
+    op = [{"type": "add_light", "direction": [0, -1, 0], "radius_deg": 30, "intensity": 5}]
+    np.testing.assert_allclose(np.load(tmp_path / "d.npy"), scene.relight(op), rtol=1e-6)
+    np.testing.assert_allclose(np.load(tmp_path / "n.npy"), scene.relight(op, denoise=False), rtol=1e-6)
+    base = scene.reflectance * (scene.shading * scene.shadow)[..., None]
+    np.testing.assert_allclose(scene.relight([], denoise=False), base, rtol=1e-6)
+    assert not np.allclose(scene.relight([]), base, rtol=1e-3)  # the default render is the denoised photo
+
+
 def test_envmap_export_and_reimport(bundle, tmp_path):
     out = tmp_path / "env.png"
     assert main(["envmap", str(bundle), "--out", str(out)]) == 0
