@@ -271,6 +271,9 @@ class IntrinsicConfig:
         without (and ``gamma_s`` 30), 0.555 | 0.531 with.
     room_light_clusters : int
         ``clusters`` of :func:`estimate_room_light`.
+    room_light_ridge : float
+        ``ridge`` of :func:`estimate_room_light` (its docstring has the
+        measurements).
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -320,6 +323,7 @@ class IntrinsicConfig:
     fill_geometry: bool = True
     room_light: bool = True
     room_light_clusters: int = 8
+    room_light_ridge: float = 0.01
     guide_blur: float = 0.005
 
     def __post_init__(self):
@@ -360,7 +364,7 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.tau_b must be in [0, 1], got {self.tau_b!r}")
         if int(self.maxiter) < 1:
             raise ValueError(f"IntrinsicConfig.maxiter must be >= 1, got {self.maxiter!r}")
-        for name in ("lambda_sh", "sh_ridge"):
+        for name in ("lambda_sh", "sh_ridge", "room_light_ridge"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"IntrinsicConfig.{name} must be >= 0, got {v!r}")
@@ -632,20 +636,25 @@ def _point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.nd
     return g
 
 
-def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int):
+def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,
+                 penalty: np.ndarray | None = None):
     """Alternating least squares of ``y = rho[seg] * (basis @ theta)``; returns theta, rho, weighted SSE.
 
     Written by hand: the bilinear model (one free albedo per segment times a
     shared linear lighting model) has no library solver; each half-step is a
     closed-form weighted least-squares solve (``q x q`` normal equations, then
-    a per-segment ratio).
+    a per-segment ratio). ``penalty`` (q,) adds the ridge
+    ``sum_j penalty_j tr(G) / q theta_j^2`` (``G`` the normal matrix), so its
+    strength is relative to the data's.
     """
     rho = np.ones(k)
     q = basis.shape[1]
+    pen = np.zeros(q) if penalty is None else np.asarray(penalty, dtype=np.float64)
     for _ in range(iters):
         a = rho[seg, None] * basis
         aw = a * w[:, None]
-        theta = np.linalg.solve(aw.T @ a + 1e-9 * np.eye(q), aw.T @ y)
+        gram = aw.T @ a
+        theta = np.linalg.solve(gram + np.diag(pen * np.trace(gram) / q) + 1e-9 * np.eye(q), aw.T @ y)
         sfit = basis @ theta
         rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
         pos = rho[rho > 0]
@@ -670,6 +679,7 @@ def estimate_room_light(
     max_width: int = 640,
     ao: bool = True,
     ao_t_min: float = 0.1,
+    ridge: float = 0.01,
 ) -> RoomLight:
     """Fit an SH ambient plus one point light with cast shadows to the image (inverse rendering).
 
@@ -717,6 +727,17 @@ def estimate_room_light(
         Occluders nearer than this along an AO ray are ignored (metres): on a
         raw Kinect-like depth the surface's own noise otherwise darkens it
         everywhere.
+    ridge : float
+        Ridge weight on the ambient's coefficients of bands 1-2 in the final
+        fit, relative to the trace of its normal matrix over the number of
+        unknowns (:func:`_segment_als`); the constant ambient and the point
+        light are free. Without it the fit explained albedo differences
+        inside a segment by band-2 terms as large as the constant one
+        (``|E_2m / E_00|`` up to 1.3; the synthetic rooms' are below 0.06).
+        Seed 0 (tuning, 640x480), reflectance si-MSE / input-as-albedo of
+        :func:`decompose`, raw | refined inputs: 0: 0.555 | 0.446;
+        0.01: 0.561 | 0.431; 0.03: 0.567 | 0.431; 0.1: 0.576 | 0.446;
+        1: 0.592 | 0.501.
 
     Returns
     -------
@@ -747,6 +768,8 @@ def estimate_room_light(
     from .geometry import ambient_obscurance, depth_raycaster
     from .sh import lambert_bands, sh_basis
 
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"estimate_room_light: ridge must be a number >= 0, got {ridge!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
@@ -835,13 +858,15 @@ def estimate_room_light(
         nb = (order + 1) ** 2
         basis = np.concatenate([b_env[:, :nb], g_s[:, None]], axis=1)
         wts = np.ones(idx.size)
-        theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30)
+        pen = np.zeros(nb + 1)
+        pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the point light stay free
+        theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30, pen)
         for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
             r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
             med = np.median(r)
             mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
             wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
-            theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30)
+            theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30, pen)
         if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
             theta = -theta
         # an ambient that is negative for many normals is an over-fit: drop to a lower order
@@ -1296,7 +1321,8 @@ def decompose(
     if shading_guide is None and cfg.room_light and measured.sum() >= _ROOM_LIGHT_MIN_PIXELS:
         # the room-light fit (ray casting, small dense fits) runs beside the weights, LLE and assembly
         guide_job = _pool().submit(
-            estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters)
+            estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
+            ridge=float(cfg.room_light_ridge),
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():

@@ -408,6 +408,25 @@ def test_estimate_room_light_finds_the_point_light():
     assert np.corrcoef(ls, lt)[0, 1] > 0.4
 
 
+def test_room_light_ridge_keeps_band_2_small():
+    # refined geometry of room seed 0 at 160x120: without the ridge the fit puts band-2 terms of
+    # 0.72 x the constant ambient (the true environment's are < 0.06); with it 0.10 (measured)
+    from geo_relight.refine import refine_depth
+
+    sc = make_room_scene(0, 160, 120)
+    r = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+    depth = np.where(sc.mask, r.depth, 0).astype(np.float32)
+    band2 = {}
+    for ridge in (0.0, 0.01):
+        e = estimate_room_light(sc.rgb, depth, sc.mask, r.normals, sc.intrinsics, ridge=ridge).irradiance
+        band2[ridge] = float(np.abs(e[4:9] / e[0]).max())
+    assert band2[0.01] < 0.25 < band2[0.0]
+    with pytest.raises(ValueError, match="ridge"):
+        estimate_room_light(sc.rgb, depth, sc.mask, r.normals, sc.intrinsics, ridge=-1.0)
+    with pytest.raises(ValueError, match="room_light_ridge"):
+        IntrinsicConfig(room_light_ridge=float("nan"))
+
+
 def test_shading_guide_and_room_light_validation():
     rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
     with pytest.raises(ValueError, match="shading_guide"):
