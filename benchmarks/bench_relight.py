@@ -127,6 +127,10 @@ def bench_speed(size=(640, 480), repeat: int = 20) -> tuple[str, dict]:
     t0 = time.perf_counter()
     rel = _relighter(d)
     t_init = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rel.reflectance()  # the denoised reflectance, built once on the first render
+    t_denoise = time.perf_counter() - t0
+    res = {("denoise", "first"): 1e3 * t_denoise}
     cases = {
         "add_light (white)": [ADD_LIGHTS["ceiling"]],
         "add_light (colored)": [ADD_LIGHTS["right warm"]],
@@ -134,7 +138,7 @@ def bench_speed(size=(640, 480), repeat: int = 20) -> tuple[str, dict]:
         "exposure": [OTHER_EDITS["exposure 2"]],
         "gamma": [OTHER_EDITS["gamma 0.7"]],
     }
-    rows, res = [], {}
+    rows = []
     for name, edits in cases.items():
         for model in relight.MODELS:
             rel.render(edits, model=model, cast_shadows=False)  # warm-up
@@ -168,7 +172,8 @@ def bench_speed(size=(640, 480), repeat: int = 20) -> tuple[str, dict]:
     text = "\n".join([
         f"### Speed: one global edit at {w}x{h}",
         "",
-        f"Relighter construction (SH basis at every pixel, nearest-valid normal fill): {t_init * 1e3:.0f} ms."
+        f"Relighter construction (SH basis at every pixel, nearest-valid normal fill): {t_init * 1e3:.0f} ms;"
+        f" the denoised reflectance, built on the first render: {t_denoise * 1e3:.0f} ms."
         f" {repeat} renders after a warm-up, including parsing the edit (the minimum is the cost on an"
         " idle machine; the median includes whatever else runs):",
         "",
@@ -303,6 +308,7 @@ def run(out_dir: Path, *, decomposition: str = "oracle", size=(320, 240), seeds=
         "best_model": best,
         "worst_add_light_ms": worst_ms,
         "first_shadowed_add_light_ms": shadow_ms,
+        "denoise_first_ms": speed[("denoise", "first")],
         "default_column": DEFAULT_COLUMN,
     }
     (out_dir / f"bench_relight_{decomposition}.json").write_text(
