@@ -18,13 +18,15 @@ pixel. Two models of how an edit changes the shading:
                 is added to the shading (what physically happens for a
                 distant light that the scene does not occlude).
 
-Both reproduce the input exactly without edits. The default is the model the
-benchmark (``benchmarks/bench_relight.py``, 10 add_light edits, seeds 1-3,
-320x240, si-PSNR) finds closer to ground truth once cast shadows are on (the
-default): ``'additive'``, 30.5 vs 29.4 dB with an oracle decomposition (true
-shading) and 24.5 vs 24.4 dB with the real pipeline. Without shadows the real
-pipeline slightly preferred ``'paper'`` (23.9 vs 23.9 dB, ties on average;
-earlier runs 0.7 dB): the paper model's increment ``R L dSH H = I dSH / SH``
+Both reproduce the input exactly without edits (with ``denoise=False``). The
+default is the model the benchmark (``benchmarks/bench_relight.py``, 10
+add_light edits, seeds 1-3, 320x240, si-PSNR) finds closer to ground truth
+once cast shadows are on (the default): ``'additive'``; in the ``make bench``
+run of 2026-12-14, 33.8 vs 32.1 dB with an oracle decomposition (true
+shading) and 30.0 vs 29.2 dB with the real pipeline (both denoised). Without
+shadows the real pipeline once slightly preferred ``'paper'`` (23.9 vs 23.9
+dB in an early version; 29.0 vs 28.7 dB for additive now): the paper
+model's increment ``R L dSH H = I dSH / SH``
 depends only on the input, the normals and the smooth SH fit, while the
 additive increment ``R dE H = I dE / S`` inherits every error of ``S``; with
 visibility applied to ``dE`` the additive form is the physically right one.
