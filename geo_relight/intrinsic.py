@@ -390,8 +390,9 @@ class RoomLight(NamedTuple):
     Attributes
     ----------
     irradiance : (9,) float64
-        SH irradiance ``E_lm`` (order 2, index ``l*l+l+m``) of the ambient;
-        bands above the fitted order are 0.
+        SH irradiance ``E_lm`` (order 2, index ``l*l+l+m``) of the ambient,
+        so that ``E(n) = sum E_lm Y_lm(n)``; bands above the fitted order are
+        0. (Before 2026-12-14 this held the radiance ``L_lm = E_lm / A_l``.)
     light_position : (3,) float64
         Point light, metres, camera frame.
     light_intensity : float
@@ -606,6 +607,9 @@ def boundary_confidence(
 # ----------------------------------------------------------------------------
 
 
+#: Most rounds of the alternating least squares of :func:`estimate_room_light` (it stops on convergence).
+_ALS_ROUNDS = 2000
+
 #: Fewest pixels with depth and normal that :func:`estimate_room_light` fits to.
 _ROOM_LIGHT_MIN_PIXELS = 500
 
@@ -637,7 +641,7 @@ def _point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.nd
 
 
 def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,
-                 penalty: np.ndarray | None = None):
+                 penalty: np.ndarray | None = None, tol: float = 1e-9):
     """Alternating least squares of ``y = rho[seg] * (basis @ theta)``; returns theta, rho, weighted SSE.
 
     Written by hand: the bilinear model (one free albedo per segment times a
@@ -645,11 +649,17 @@ def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: n
     closed-form weighted least-squares solve (``q x q`` normal equations, then
     a per-segment ratio). ``penalty`` (q,) adds the ridge
     ``sum_j penalty_j tr(G) / q theta_j^2`` (``G`` the normal matrix), so its
-    strength is relative to the data's.
+    strength is relative to the data's. Runs until the weighted SSE changes by
+    less than ``tol`` relative (at most ``iters`` rounds): ALS creeps along
+    the valley of the bilinear gauge, and on a noise-free synthetic room with
+    the true geometry 30 rounds still had the ambient's band 1 wrong
+    (y, z: -0.31, 0.36 of the constant term against the true -0.47, 0.08),
+    300 rounds had it right (-0.51, 0.05).
     """
     rho = np.ones(k)
     q = basis.shape[1]
     pen = np.zeros(q) if penalty is None else np.asarray(penalty, dtype=np.float64)
+    prev = np.inf
     for _ in range(iters):
         a = rho[seg, None] * basis
         aw = a * w[:, None]
@@ -657,8 +667,14 @@ def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: n
         theta = np.linalg.solve(gram + np.diag(pen * np.trace(gram) / q) + 1e-9 * np.eye(q), aw.T @ y)
         sfit = basis @ theta
         rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
+        r = y - rho[seg] * sfit
+        sse = float(np.sum(w * r * r))
         pos = rho[rho > 0]
-        rho = rho / (np.median(pos) if pos.size else 1.0)
+        scale = float(np.median(pos)) if pos.size else 1.0
+        rho, theta = rho / scale, theta * scale  # the product is unchanged: only the gauge is fixed
+        if prev - sse <= tol * max(sse, 1e-300):
+            break
+        prev = sse
     r = y - rho[seg] * (basis @ theta)
     return theta, rho, float(np.sum(w * r * r))
 
@@ -728,16 +744,16 @@ def estimate_room_light(
         raw Kinect-like depth the surface's own noise otherwise darkens it
         everywhere.
     ridge : float
-        Ridge weight on the ambient's coefficients of bands 1-2 in the final
-        fit, relative to the trace of its normal matrix over the number of
-        unknowns (:func:`_segment_als`); the constant ambient and the point
-        light are free. Without it the fit explained albedo differences
-        inside a segment by band-2 terms as large as the constant one
-        (``|E_2m / E_00|`` up to 1.3; the synthetic rooms' are below 0.06).
-        Seed 0 (tuning, 640x480), reflectance si-MSE / input-as-albedo of
-        :func:`decompose`, raw | refined inputs: 0: 0.555 | 0.446;
-        0.01: 0.561 | 0.431; 0.03: 0.567 | 0.431; 0.1: 0.576 | 0.446;
-        1: 0.592 | 0.501.
+        Ridge weight on the ambient's radiance coefficients of bands 1-2 in
+        the final fit, relative to the trace of its normal matrix over the
+        number of unknowns (:func:`_segment_als`); the constant ambient and
+        the point light are free. It guards against explaining albedo
+        differences inside a chromaticity segment by band-2 terms: on seed 0
+        with refined inputs the fit without it has ``|L_2m / L_00|`` up to
+        0.9 and band 1 pointing the wrong way (the synthetic rooms' band 2 is
+        at most 0.15-0.23). Seed 0 (tuning, 640x480), reflectance si-MSE /
+        input-as-albedo of :func:`decompose`, raw | refined inputs: 0:
+        0.555 | 0.408; 0.01: 0.561 | 0.404; 0.1: 0.576 | 0.442.
 
     Returns
     -------
@@ -860,20 +876,20 @@ def estimate_room_light(
         wts = np.ones(idx.size)
         pen = np.zeros(nb + 1)
         pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the point light stay free
-        theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30, pen)
+        theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
         for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
             r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
             med = np.median(r)
             mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
             wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
-            theta, rho, _ = _segment_als(y, basis, seg, k, wts, 30, pen)
+            theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
         if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
             theta = -theta
         # an ambient that is negative for many normals is an over-fit: drop to a lower order
         if theta[0] > 0 and np.mean(b_env[:, :nb] @ theta[:nb] <= 0) <= 0.02:
             break
     irr = np.zeros(9)
-    irr[:nb] = theta[:nb]
+    irr[:nb] = bands[:nb] * theta[:nb]  # the fit's unknowns are radiance (basis Y_lm A_l): E_lm = A_l L_lm
     p_int = max(float(theta[-1]), 0.0)
     g_all = _point_light_terms(scene, pts, nrm, pos[None])[0]
     ao_all = np.ones(h * w)
@@ -883,7 +899,7 @@ def estimate_room_light(
         hq, wq = (h + 3) // 4, (w + 3) // 4
         ao_q = ambient_obscurance(scene, pts[q.ravel()], nrm[q.ravel()], t_min=ao_t_min).reshape(hq, wq)
         ao_all = cv2.resize(ao_q, (wq * 4, hq * 4), interpolation=cv2.INTER_LINEAR)[:h, :w].ravel()
-    s_all = (sh_basis(nrm, 2) * bands[None, :]) @ irr * ao_all + p_int * g_all
+    s_all = sh_basis(nrm, 2) @ irr * ao_all + p_int * g_all
     top = float(np.percentile(s_all, 99))
     if not np.isfinite(top) or top <= 0:
         raise ValueError("estimate_room_light: the fitted shading is not positive")

@@ -409,9 +409,10 @@ def test_estimate_room_light_finds_the_point_light():
 
 
 def test_room_light_ridge_keeps_band_2_small():
-    # refined geometry of room seed 0 at 160x120: without the ridge the fit puts band-2 terms of
-    # 0.72 x the constant ambient (the true environment's are < 0.06); with it 0.10 (measured)
+    # refined geometry of room seed 0 at 160x120: without the ridge the fitted radiance has band-2
+    # terms of 0.70 x the constant (the true environment's: 0.15); with it 0.12 (measured)
     from geo_relight.refine import refine_depth
+    from geo_relight.sh import irradiance_to_radiance
 
     sc = make_room_scene(0, 160, 120)
     r = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
@@ -419,12 +420,39 @@ def test_room_light_ridge_keeps_band_2_small():
     band2 = {}
     for ridge in (0.0, 0.01):
         e = estimate_room_light(sc.rgb, depth, sc.mask, r.normals, sc.intrinsics, ridge=ridge).irradiance
-        band2[ridge] = float(np.abs(e[4:9] / e[0]).max())
-    assert band2[0.01] < 0.25 < band2[0.0]
+        rad = irradiance_to_radiance(e)
+        band2[ridge] = float(np.abs(rad[4:9] / rad[0]).max())
+    assert band2[0.01] < 0.3 < band2[0.0]
     with pytest.raises(ValueError, match="ridge"):
         estimate_room_light(sc.rgb, depth, sc.mask, r.normals, sc.intrinsics, ridge=-1.0)
     with pytest.raises(ValueError, match="room_light_ridge"):
         IntrinsicConfig(room_light_ridge=float("nan"))
+
+
+def test_segment_als_recovers_the_true_room_lighting():
+    # noise-free, untextured room with its true geometry and AO, one segment per primitive: the
+    # model is exact, so the fit must return the true radiance and light power up to scale. Mostly
+    # planar segments make a slow ALS valley: 30 rounds (the old fixed count) had band 1 at
+    # (-0.31, 0.36, -0.01) against the true (-0.47, 0.08, 0.07); converged it is right.
+    from geo_relight.geometry import backproject, depth_raycaster
+    from geo_relight.intrinsic import _point_light_terms, _segment_als
+    from geo_relight.sh import lambert_bands, sh_basis
+
+    sc = make_room_scene(1, 320, 240, textured=False, noise=False)
+    depth = np.where(sc.mask, sc.depth_clean, 0).astype(np.float32)
+    rc, _ = depth_raycaster(depth, sc.mask, sc.intrinsics)
+    idx = np.flatnonzero(sc.mask.ravel())[::7]
+    pts = backproject(depth, sc.intrinsics).reshape(-1, 3)[idx].astype(np.float64)
+    nrm = sc.normals.reshape(-1, 3)[idx].astype(np.float64)
+    env = sh_basis(nrm, 2) * lambert_bands(2)[None] * sc.ao.ravel()[idx, None]
+    g = _point_light_terms(rc, pts, nrm, np.asarray(sc.light_position)[None])[0]
+    basis = np.concatenate([env, g[:, None]], axis=1)
+    y = (sc.rgb_clean.reshape(-1, 3) @ np.array([0.299, 0.587, 0.114]))[idx]
+    seg = np.unique(sc.geometry_ids.ravel()[idx], return_inverse=True)[1]
+    theta, _, _ = _segment_als(y, basis, seg, int(seg.max()) + 1, np.ones(idx.size), 2000)
+    truth = np.concatenate([sc.sh_radiance, [sc.light_intensity]])
+    np.testing.assert_allclose(theta[1:4] / theta[0], truth[1:4] / truth[0], atol=0.05)
+    assert theta[-1] / theta[0] == pytest.approx(truth[-1] / truth[0], rel=0.1)
 
 
 def test_shading_guide_and_room_light_validation():
