@@ -34,9 +34,9 @@ from .io import linear_to_srgb, srgb_to_linear
 __all__ = ["noise_sigma", "denoise", "DEFAULT_STRENGTH"]
 
 #: NL-means ``h`` in units of the estimated noise sigma. Chosen on synthetic
-#: room seed 0 (the tuning scene; real pipeline, 320x240, mean si-PSNR of the
-#: benchmark's 10 add_light edits with cast shadows; 30.04 dB without
-#: denoising): 0.3: 30.63, 0.5: 31.44, 0.6: 31.52, 0.7: 31.55, 0.8: 31.54,
+#: room seed 0 (the tuning scene; real pipeline of 2026-12-13, 320x240, mean
+#: si-PSNR of the benchmark's 10 add_light edits with cast shadows; 30.04 dB
+#: without denoising): 0.3: 30.63, 0.5: 31.44, 0.6: 31.52, 0.7: 31.55, 0.8: 31.54,
 #: 1.0: 31.21, 1.4: 29.62, 2.0: 28.09 dB. Stronger filtering flattens
 #: texture, and the relit image shows it.
 DEFAULT_STRENGTH = 0.7

@@ -22,10 +22,10 @@ Both reproduce the input exactly without edits (with ``denoise=False``). The
 default is the model the benchmark (``benchmarks/bench_relight.py``, 10
 add_light edits, seeds 1-3, 320x240, si-PSNR) finds closer to ground truth
 once cast shadows are on (the default): ``'additive'``; in the ``make bench``
-run of 2026-12-14, 33.8 vs 32.1 dB with an oracle decomposition (true
-shading) and 30.0 vs 29.2 dB with the real pipeline (both denoised). Without
+run of 2026-12-14 00:38, 33.8 vs 32.1 dB with an oracle decomposition (true
+shading) and 30.5 vs 29.6 dB with the real pipeline (both denoised). Without
 shadows the real pipeline once slightly preferred ``'paper'`` (23.9 vs 23.9
-dB in an early version; 29.0 vs 28.7 dB for additive now): the paper
+dB in an early version; 29.6 vs 29.1 dB for additive now): the paper
 model's increment ``R L dSH H = I dSH / SH``
 depends only on the input, the normals and the smooth SH fit, while the
 additive increment ``R dE H = I dE / S`` inherits every error of ``S``; with
