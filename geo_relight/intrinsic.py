@@ -274,6 +274,9 @@ class IntrinsicConfig:
     room_light_ridge : float
         ``ridge`` of :func:`estimate_room_light` (its docstring has the
         measurements).
+    room_light_normal_window : float or None
+        ``normal_window`` of :func:`estimate_room_light` (px at 640 wide;
+        None: the fit uses the ``normals`` given to :func:`decompose`).
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -324,6 +327,7 @@ class IntrinsicConfig:
     room_light: bool = True
     room_light_clusters: int = 8
     room_light_ridge: float = 0.01
+    room_light_normal_window: float | None = 16.0
     guide_blur: float = 0.005
 
     def __post_init__(self):
@@ -378,6 +382,9 @@ class IntrinsicConfig:
             raise ValueError(
                 f"IntrinsicConfig.room_light_clusters must be an integer >= 1, got {self.room_light_clusters!r}"
             )
+        w_ = self.room_light_normal_window
+        if w_ is not None and not (isinstance(w_, (int, float)) and np.isfinite(w_) and w_ > 0):
+            raise ValueError(f"IntrinsicConfig.room_light_normal_window must be > 0 or None, got {w_!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
             raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
         if self.sh_init not in ("luma", "solve"):
@@ -696,6 +703,7 @@ def estimate_room_light(
     ao: bool = True,
     ao_t_min: float = 0.1,
     ridge: float = 0.01,
+    normal_window: float | None = 16.0,
 ) -> RoomLight:
     """Fit an SH ambient plus one point light with cast shadows to the image (inverse rendering).
 
@@ -715,7 +723,8 @@ def estimate_room_light(
     rgb : (H, W, 3) float
         Linear RGB.
     depth, mask, normals, intrinsics
-        As for :func:`decompose` (raw or refined geometry).
+        As for :func:`decompose` (raw or refined geometry); ``normals`` only
+        select the valid pixels unless ``normal_window`` is None.
     clusters : int
         Number of chromaticity segments.
     samples : int
@@ -743,6 +752,18 @@ def estimate_room_light(
         Occluders nearer than this along an AO ray are ignored (metres): on a
         raw Kinect-like depth the surface's own noise otherwise darkens it
         everywhere.
+    normal_window : float or None
+        The fit's own normals: side-window planes of ``depth``
+        (:func:`geo_relight.geometry.side_window_normals`) with this radius
+        in pixels at 640 wide (scaled with the width), the refinement's
+        normal estimator and window. ``None`` fits on ``normals`` as given.
+        On refined inputs the two are the same; on raw Kinect-like depth
+        the per-pixel PCA normals scatter ``n . (l - p)`` and the fitted
+        light came out 3-5x too weak. Reflectance si-MSE / input-as-albedo
+        of :func:`decompose` with raw inputs, seed 0 (tuning, 640x480):
+        given normals 0.561, radius 8: 0.495, 16: 0.426, 24: 0.463,
+        32: 0.476; refined inputs: given normals 0.404, radius 16: 0.404,
+        24: 0.438, 32: 0.520.
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -786,6 +807,8 @@ def estimate_room_light(
 
     if not (np.isfinite(ridge) and ridge >= 0):
         raise ValueError(f"estimate_room_light: ridge must be a number >= 0, got {ridge!r}")
+    if normal_window is not None and not (np.isfinite(normal_window) and normal_window > 0):
+        raise ValueError(f"estimate_room_light: normal_window must be > 0 pixels or None, got {normal_window!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
@@ -801,6 +824,12 @@ def estimate_room_light(
         raise ValueError(
             f"estimate_room_light needs >= {_ROOM_LIGHT_MIN_PIXELS} pixels with depth and normal, got {int(geo.sum())}"
         )
+    if normal_window is not None:
+        from .geometry import side_window_normals
+
+        radius = max(1, int(round(float(normal_window) * w / 640.0)))
+        sw = side_window_normals(np.where(geo, depth, 0.0).astype(np.float32), geo, intrinsics, radius=radius)
+        normals = np.where(geo[..., None], sw, 0.0).astype(np.float32)
     dfill, nfill = fill_nearest(geo, np.asarray(depth, np.float32), np.asarray(normals, np.float32))
     scene, _ = depth_raycaster(np.where(geo, depth, 0).astype(np.float32), geo, intrinsics, max_jump=max_jump)
     pts = backproject(dfill, intrinsics).reshape(-1, 3).astype(np.float64)
@@ -1338,7 +1367,7 @@ def decompose(
         # the room-light fit (ray casting, small dense fits) runs beside the weights, LLE and assembly
         guide_job = _pool().submit(
             estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
-            ridge=float(cfg.room_light_ridge),
+            ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():

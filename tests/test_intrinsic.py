@@ -455,6 +455,27 @@ def test_segment_als_recovers_the_true_room_lighting():
     assert theta[-1] / theta[0] == pytest.approx(truth[-1] / truth[0], rel=0.1)
 
 
+def test_room_light_fits_on_its_own_side_window_normals():
+    # raw Kinect-like depth of room seed 0 at 320x240 with its Open3D normals: on those normals the
+    # fitted light is too weak (P / E_00 0.34 against the true 0.77) and the shading's log
+    # correlation with the truth 0.68; on side-window normals of the same depth 0.61 and 0.80
+    from geo_relight.sh import radiance_to_irradiance
+
+    sc = make_room_scene(0, 320, 240)
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    true_ratio = sc.light_intensity / radiance_to_irradiance(sc.sh_radiance)[0]
+    fits = {nw: estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, normal_window=nw)
+            for nw in (None, 16.0)}
+    ratio = {nw: f.light_intensity / f.irradiance[0] for nw, f in fits.items()}
+    corr = {nw: np.corrcoef(np.log(f.shading[sc.mask]), np.log(sc.shading[sc.mask]))[0, 1] for nw, f in fits.items()}
+    assert abs(ratio[16.0] - true_ratio) < 0.5 * abs(ratio[None] - true_ratio)
+    assert corr[16.0] > corr[None] + 0.05
+    with pytest.raises(ValueError, match="normal_window"):
+        estimate_room_light(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, normal_window=0.0)
+    with pytest.raises(ValueError, match="room_light_normal_window"):
+        IntrinsicConfig(room_light_normal_window=-3.0)
+
+
 def test_shading_guide_and_room_light_validation():
     rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
     with pytest.raises(ValueError, match="shading_guide"):
