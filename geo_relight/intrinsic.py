@@ -383,7 +383,8 @@ class IntrinsicConfig:
                 f"IntrinsicConfig.room_light_clusters must be an integer >= 1, got {self.room_light_clusters!r}"
             )
         w_ = self.room_light_normal_window
-        if w_ is not None and not (isinstance(w_, (int, float)) and np.isfinite(w_) and w_ > 0):
+        number = isinstance(w_, (int, float, np.integer, np.floating))
+        if w_ is not None and not (number and np.isfinite(w_) and w_ > 0):
             raise ValueError(f"IntrinsicConfig.room_light_normal_window must be > 0 or None, got {w_!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
             raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
@@ -791,9 +792,10 @@ def estimate_room_light(
     has a negative mean or is negative on more than 2 % of the samples,
     orders 1 and then 0 are fitted instead (never on the synthetic rooms;
     on 2 of the 9 real frames with their raw depth and normals). Measured at
-    640x480 on the synthetic rooms, distance of the found light to the true
-    one, raw | refined depth and normals: seed 0 (tuning) 0.50 | 0.37 m,
-    seeds 1-3 0.28-1.26 | 0.02-0.27 m, 1.5-2.0 s each (2 cores). With
+    640x480 on the synthetic rooms (2026-12-14, converged fit on side-window
+    normals), distance of the found light to the true one, raw | refined
+    depth: seed 0 (tuning) 0.30 | 0.25 m, seeds 1-3 0.18-0.49 | 0.14-0.37 m.
+    With
     ``ao`` (``ao_t_min`` 0.1 m) seed 0's reflectance si-MSE / input-as-albedo
     in :func:`decompose` went from 0.639 | 0.575 to 0.555 | 0.531
     (``ao_t_min`` 0.2: 0.580 | 0.555; 0.05 at 320x240: worse than none on raw
@@ -1291,8 +1293,10 @@ def decompose(
       matrix). The fit runs on a worker thread beside the weights, the LLE
       and the assembly. Measured at 640x480, reflectance si-MSE /
       input-as-albedo, raw | refined inputs: seed 0 (tuning) 0.832 | 1.081
-      without, 0.555 | 0.531 with (``gamma_s`` 300); the true lighting
-      and AO evaluated on our geometry would give 0.378 | 0.481 (320x240).
+      without, 0.555 | 0.531 with (``gamma_s`` 300), 0.426 | 0.404 since
+      the fit converges and uses side-window normals (see
+      :func:`estimate_room_light`); the true lighting and AO evaluated on
+      our geometry would give 0.378 | 0.481 (320x240).
     * Output scale: ``H`` is left as solved (1 on ``N_b``); ``R`` and ``S``
       are rescaled so that the 99th percentile of ``pi max_c R_c`` equals
       ``albedo_white``.

@@ -706,10 +706,11 @@ class Relighter:
 
         ``denoise`` (default: ``self.denoise > 0``) gives ``R H D(I) / I``
         with ``I = R H S`` the input and ``D`` :func:`geo_relight.denoise.denoise`
-        at strength ``self.denoise``; the ratio is clipped to [0.1, 10] and
-        its denominator and numerator get ``1e-4`` of the 99th percentile of
-        ``I``, so black pixels stay finite. Computed once (about 0.3 s at
-        640 x 480).
+        at strength ``self.denoise`` (:data:`geo_relight.denoise.DEFAULT_STRENGTH`
+        when that is 0 and ``denoise=True`` is asked for); the ratio is
+        clipped to [0.1, 10] and its denominator and numerator get ``1e-4``
+        of the 99th percentile of ``I``, so black pixels stay finite.
+        Computed once (0.3-0.6 s at 640 x 480 on 2 cores).
         """
         use = self.denoise > 0 if denoise is None else bool(denoise)
         if not use:
