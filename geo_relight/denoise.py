@@ -47,16 +47,17 @@ _EDGE_PERCENTILE = 90.0
 _LUMA = np.array([0.299, 0.587, 0.114])
 
 
-def _encode(rgb: np.ndarray) -> tuple[np.ndarray, float]:
-    """8-bit sRGB of ``rgb / white`` (clipped) and ``white``, the 99.9th percentile (at least tiny)."""
-    img = np.nan_to_num(np.asarray(rgb, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+def _encode(rgb: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """8-bit sRGB of ``rgb / white`` (clipped), ``white`` (the 99.9th percentile, at least tiny), ``rgb`` NaN-free."""
+    raw = np.asarray(rgb, dtype=np.float32)
+    img = np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"rgb must have shape (H, W, 3), got {img.shape}")
     if min(img.shape[:2]) < 3:
         raise ValueError(f"rgb must be at least 3x3 pixels, got {img.shape[1]}x{img.shape[0]}")
     white = max(float(np.percentile(img, 99.9)), 1e-12)
     q = np.round(linear_to_srgb(np.clip(img / white, 0.0, 1.0)) * 255.0).astype(np.uint8)
-    return q, white
+    return q, white, np.nan_to_num(raw, nan=0.0)
 
 
 def _sigma_of_encoded(q: np.ndarray) -> float:
@@ -91,8 +92,7 @@ def noise_sigma(rgb: np.ndarray) -> float:
         against a true 5.2-5.7; at 320x240 (seed 4) 8.1 against 7.2, since
         fine texture passes for noise.
     """
-    q, _ = _encode(rgb)
-    return _sigma_of_encoded(q)
+    return _sigma_of_encoded(_encode(rgb)[0])
 
 
 def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float | None = None) -> np.ndarray:
@@ -125,11 +125,10 @@ def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float
         raise ValueError(f"strength must be a number >= 0, got {strength!r}")
     if sigma is not None and not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be a number >= 0 (8-bit levels), got {sigma!r}")
-    q, white = _encode(rgb)
-    img = np.asarray(rgb, dtype=np.float32)
+    q, white, img = _encode(rgb)
     h = float(strength) * (_sigma_of_encoded(q) if sigma is None else float(sigma))
     if h <= 0:
-        return np.maximum(np.nan_to_num(img, nan=0.0), 0.0).astype(np.float32)
+        return np.maximum(img, 0.0)
     d = cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(q), None, h, h, 7, 21)
     change = srgb_to_linear(d.astype(np.float32) / 255.0) - srgb_to_linear(q.astype(np.float32) / 255.0)
-    return np.maximum(np.nan_to_num(img, nan=0.0) + white * change, 0.0).astype(np.float32)
+    return np.maximum(img + white * change, 0.0).astype(np.float32)

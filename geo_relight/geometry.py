@@ -27,6 +27,7 @@ __all__ = [
     "estimate_normals",
     "side_window_planes",
     "side_window_normals",
+    "scale_window",
     "depth_to_mesh",
     "depth_raycaster",
     "ambient_obscurance",
@@ -179,6 +180,17 @@ def estimate_normals(
     n[flip] *= -1.0
     out[m] = n
     return out
+
+
+def scale_window(size_at_640: float, width: int) -> int:
+    """A window half-size given for a 640-wide image, scaled to ``width`` pixels (at least 1).
+
+    The stages' window parameters (refinement prefilter and normals, the
+    room-light fit's normals) are stated for 640-wide frames, the width the
+    defaults were tuned at, so one setting means the same scene extent at
+    any resolution.
+    """
+    return max(1, int(round(float(size_at_640) * width / 640.0)))
 
 
 #: Default ``centre_preference`` of :func:`side_window_planes`.

@@ -827,9 +827,9 @@ def estimate_room_light(
             f"estimate_room_light needs >= {_ROOM_LIGHT_MIN_PIXELS} pixels with depth and normal, got {int(geo.sum())}"
         )
     if normal_window is not None:
-        from .geometry import side_window_normals
+        from .geometry import scale_window, side_window_normals
 
-        radius = max(1, int(round(float(normal_window) * w / 640.0)))
+        radius = scale_window(normal_window, w)
         sw = side_window_normals(np.where(geo, depth, 0.0).astype(np.float32), geo, intrinsics, radius=radius)
         normals = np.where(geo[..., None], sw, 0.0).astype(np.float32)
     dfill, nfill = fill_nearest(geo, np.asarray(depth, np.float32), np.asarray(normals, np.float32))

@@ -779,17 +779,12 @@ def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
     return ex, ey
 
 
-def _window(size_at_640: float, width: int) -> int:
-    """A window half-size given for a 640-wide image, scaled to ``width`` (at least 1 pixel)."""
-    return max(1, int(round(size_at_640 * width / 640.0)))
-
-
 def _prefilter(z_mm: np.ndarray, valid: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """Edge-preserving denoising of the filled depth (mm) before refinement (see ``RefineConfig.prefilter``)."""
     if cfg.prefilter == "side_window":
-        from .geometry import kinect_sigma, side_window_planes
+        from .geometry import kinect_sigma, scale_window, side_window_planes
 
-        r = _window(cfg.prefilter_window, z_mm.shape[1])
+        r = scale_window(cfg.prefilter_window, z_mm.shape[1])
         disp, _, res = side_window_planes(z_mm, valid, r)
         if r > 1:
             # Where even the best window misfits beyond the sensor noise (a strip narrower than the window,
@@ -966,7 +961,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     ----------
     Bao et al. 2022 §3.1; Or-El et al. 2015; Xu et al. 2012; Wu et al. 2014.
     """
-    from .geometry import estimate_normals, fill_depth_holes, kinect_sigma, side_window_normals
+    from .geometry import estimate_normals, fill_depth_holes, kinect_sigma, scale_window, side_window_normals
 
     if not isinstance(config, RefineConfig):
         raise TypeError(f"config must be a RefineConfig, got {type(config).__name__}")
@@ -1054,7 +1049,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     z_m = np.where(m_out, z / 1000.0, 0.0).astype(np.float32)
     z_m[m_out & ~(z_m > 0)] = 0.0
     if config.output_normals == "side_window":
-        normals = side_window_normals(z_m, m_out & (z_m > 0), intrinsics, radius=_window(config.normal_window, w))
+        normals = side_window_normals(z_m, m_out & (z_m > 0), intrinsics, radius=scale_window(config.normal_window, w))
     else:
         normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
     timings["normals"] = time.perf_counter() - t
