@@ -74,6 +74,7 @@ from scipy import ndimage
 from scipy.sparse.linalg import cg
 
 from .geometry import backproject, fill_nearest
+from .visibility import point_light_terms as _point_light_terms
 
 __all__ = [
     "LUMA_WEIGHTS",
@@ -625,27 +626,6 @@ _ROOM_LIGHT_MIN_PIXELS = 500
 def _with_geometry(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Pixels of ``mask`` with a finite positive depth and a (unit) normal."""
     return np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (np.linalg.norm(normals, axis=2) > 0.5)
-
-
-def _point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """``max(0, n.(l - p)) / |l - p|^3`` times the visibility of ``l`` through the depth mesh.
-
-    ``positions`` (C, 3) light candidates; returns (C, P). All shadow rays go
-    to Open3D in one call (its per-call overhead dominates small batches).
-    """
-    import open3d as o3d
-
-    to = positions[:, None, :] - pts[None, :, :]  # (C, P, 3)
-    d2 = np.maximum(np.sum(to * to, axis=2), 1e-6)
-    g = np.maximum(0.0, np.sum(nrm[None] * to, axis=2)) / (d2 * np.sqrt(d2))
-    ci, pi = np.nonzero(g > 0)
-    if ci.size:
-        # origin lifted off the surface by 1 % of the depth (Kinect noise grows with z)
-        o = pts[pi] + 0.01 * np.abs(pts[pi, 2:3]) * nrm[pi]
-        rays = np.concatenate([o, positions[ci] - o], axis=1).astype(np.float32)
-        hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 - 1e-3).numpy()
-        g[ci[hit], pi[hit]] = 0.0
-    return g
 
 
 def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,

@@ -75,6 +75,8 @@ from geo_relight import denoise as _dn
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
 from geo_relight.geometry import fill_nearest
+from geo_relight.visibility import ShadowCache, cap_samples
+from geo_relight.visibility import cap_visibility as light_visibility
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -109,173 +111,6 @@ def _lookup_table(table: np.ndarray, mu: np.ndarray) -> np.ndarray:
 #: Default of ``Relighter(cast_shadows=...)`` when depth and intrinsics are given: on, because it
 #: raised si-PSNR for both models and both decompositions on the benchmark (module docstring).
 DEFAULT_CAST_SHADOWS = True
-#: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
-_SHADOW_OFFSET = 0.004
-#: Mesh of the shadow caster: triangles with a relative depth jump above this are cut (inf = rubber sheet).
-#: Shadow-caster mesh: triangles whose relative depth jump exceeds this are cut (``math.inf`` = a rubber
-#: sheet across silhouettes; it cost 1.1 dB on the oracle benchmark by making objects reach back to the wall).
-_SHADOW_MAX_JUMP = 0.05
-#: Drop the room shell (bounding planes, :func:`_shell_mask`) from the shadow caster.
-_SHADOW_DROP_SHELL = True
-_SHADOW_CHUNK = 8  # light directions per test_occlusions call
-
-
-def cap_samples(direction, radius_deg: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Fibonacci directions inside a soft cap and their quadrature weights.
-
-    Parameters
-    ----------
-    direction : (3,) float
-        Cap axis (normalised here), camera frame, toward the light.
-    radius_deg : float
-        Cap radius in degrees; samples cover ``radius + SOFT_EDGE_DEG / 2``.
-    n : int
-        Number of directions, >= 1.
-
-    Returns
-    -------
-    directions : (n, 3) float32
-        Unit vectors, uniform in solid angle (a Fibonacci spiral in
-        ``cos theta`` about the axis).
-    weights : (n,) float64
-        ``w(theta_i) * Omega / n`` with ``w`` the soft cap weight
-        (:func:`geo_relight.envmap.cap_weight`) and ``Omega`` the solid angle
-        covered, so ``sum_i weights_i f(omega_i) ~ int w f d omega``.
-    """
-    d = _env._unit(direction)
-    t_max = math.radians(min(float(radius_deg) + _env.SOFT_EDGE_DEG / 2, 180.0))
-    c_min = math.cos(t_max)
-    i = np.arange(int(n)) + 0.5
-    ct = 1.0 - (1.0 - c_min) * i / n
-    st = np.sqrt(np.maximum(0.0, 1.0 - ct * ct))
-    phi = i * math.pi * (3.0 - math.sqrt(5.0))
-    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(d, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    dirs = (st * np.cos(phi))[:, None] * e1 + (st * np.sin(phi))[:, None] * e2 + ct[:, None] * d
-    weights = _env.cap_weight(ct, float(radius_deg)) * (2.0 * math.pi * (1.0 - c_min) / n)
-    return dirs.astype(np.float32), weights
-
-
-def _shell_mask(points: np.ndarray, valid: np.ndarray, *, max_planes: int = 8, min_share: float = 0.03,
-                threshold: float = 0.03, behind_tol: float = 0.1, max_behind: float = 0.01) -> np.ndarray:
-    """Pixels on the room shell: large planes that bound the scene (nothing seen behind them).
-
-    RANSAC planes (``open3d`` ``segment_plane``, ``threshold`` metres) with at
-    least ``min_share`` of the valid points are peeled off one by one; a plane
-    is a shell plane (floor, wall, ceiling) when at most ``max_behind`` of all
-    valid points lie more than ``behind_tol`` metres behind it (on the side
-    away from the camera). Furniture faces have the floor or a wall behind
-    them and are kept.
-    """
-    import open3d as o3d
-
-    pts = points[valid].astype(np.float64)
-    shell = np.zeros(valid.shape, bool)
-    if len(pts) < 100:
-        return shell
-    rng = np.random.default_rng(0)
-    o3d.utility.random.seed(0)  # RANSAC: the same planes on every run
-    sub = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
-    remaining = sub
-    for _ in range(max_planes):
-        if len(remaining) < min_share * len(sub):
-            break
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        # probability=1.0 runs all 200 iterations: with the default early stop the
-        # parallel RANSAC's result depended on thread timing, despite the seed
-        # (measured: 3 of 12 runs under CPU contention gave another shell).
-        coef, inl = cloud.segment_plane(threshold, 3, 200, probability=1.0)
-        a, b, c, d = np.asarray(coef, dtype=np.float64).reshape(4)
-        if len(inl) < min_share * len(sub):
-            break
-        nrm = np.array([a, b, c])
-        if d < 0:  # orient the plane so that the camera (origin) is on its positive side
-            nrm, d = -nrm, -d
-        behind = np.mean(sub @ nrm + d < -behind_tol)
-        if behind <= max_behind:
-            dist = points @ nrm + d
-            shell |= np.abs(dist) < threshold  # hole pixels too (their filled depth)
-        keep = np.ones(len(remaining), bool)
-        keep[inl] = False
-        remaining = remaining[keep]
-    return shell
-
-
-def _shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, max_jump: float, drop_shell: bool = True):
-    """Ray-casting scene of the depth mesh (holes filled, room shell dropped) and the (H, W, 3) surface points."""
-    from geo_relight.geometry import depth_raycaster
-
-    def off_shell(pts, tris):
-        shell = _shell_mask(pts, valid).reshape(-1)
-        return ~np.all(shell[tris], axis=1)
-
-    return depth_raycaster(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=off_shell if drop_shell else None)
-
-
-def light_visibility(
-    scene, points: np.ndarray, normals: np.ndarray, direction, radius_deg: float, *,
-    n_samples: int = 32, max_distance: float = 2.0, offset: float = _SHADOW_OFFSET,
-) -> np.ndarray:
-    """Cosine-weighted fraction of a distant soft cap light that each point sees.
-
-    Parameters
-    ----------
-    scene : open3d.t.geometry.RaycastingScene
-        The occluders (e.g. the mesh of the depth image).
-    points : (P, 3) float
-        Surface points, metres, camera frame.
-    normals : (P, 3) float
-        Their unit normals.
-    direction : (3,) float
-        Cap axis toward the light.
-    radius_deg : float
-    n_samples : int
-        Directions of :func:`cap_samples`.
-    max_distance : float
-        Occluders farther than this along a ray (metres) are ignored: the light
-        is distant and outside the room, only nearby geometry casts shadows.
-    offset : float
-        Ray origins are ``p + offset z n`` (``z`` the point's depth) so the
-        surface does not shadow itself.
-
-    Returns
-    -------
-    visibility : (P,) float32
-        ``v = sum_i q_i max(0, n . w_i) V(p, w_i) / sum_i q_i max(0, n . w_i)``
-        in [0, 1]; 0 where no sample is above the horizon (the light is
-        behind the surface, which also removes the band-2 ringing there). The
-        shadowed irradiance is ``v E_cap(n . d)``.
-    """
-    if int(n_samples) != n_samples or n_samples < 1:
-        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
-    if not max_distance > 0:
-        raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
-    dirs, q = cap_samples(direction, radius_deg, int(n_samples))
-    keep = q > 0
-    dirs, q = dirs[keep], q[keep].astype(np.float32)
-    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
-    origins = p + (np.float32(offset) * np.abs(p[:, 2:3])) * n
-    num = np.zeros(p.shape[0], np.float32)
-    den = np.zeros(p.shape[0], np.float32)
-    for j in range(0, len(dirs), _SHADOW_CHUNK):
-        om = dirs[j : j + _SHADOW_CHUNK]
-        wc = np.maximum(n @ om.T, 0.0) * q[j : j + _SHADOW_CHUNK]  # (P, k)
-        lit = np.nonzero(wc.max(axis=1) > 0)[0]
-        den += wc.sum(axis=1)
-        if lit.size == 0:
-            continue
-        rays = np.empty((lit.size, len(om), 6), np.float32)
-        rays[..., :3] = origins[lit, None]
-        rays[..., 3:] = om[None]
-        occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
-        num[lit] += np.where(occ, 0.0, wc[lit]).sum(axis=1)
-    vis = np.zeros(p.shape[0], np.float32)
-    pos = den > 0
-    vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
-    return vis
 
 
 @dataclass(frozen=True)
@@ -641,8 +476,10 @@ class Relighter:
             raise ValueError(f"shadow_max_distance must be a positive number of metres, got {shadow_max_distance!r}")
         self.shadow_samples = int(shadow_samples)
         self.shadow_max_distance = float(shadow_max_distance)
-        self._caster = None  # (RaycastingScene, (H W, 3) points), built on the first shadowed render
-        self._visibility: dict = {}  # (direction, radius) -> (H W,) float32
+        # the depth mesh as occluder, one cached visibility per light (built on the first shadowed render)
+        self.shadows = None if self._depth is None else ShadowCache(
+            self._depth, self._depth_valid, intrinsics, self._normals_t.T, cap_samples_n=self.shadow_samples,
+            max_distance=self.shadow_max_distance)
 
     def visibility(self, direction, radius_deg: float) -> np.ndarray:
         """Cast-shadow visibility of a distant soft cap light at every pixel (cached).
@@ -656,31 +493,18 @@ class Relighter:
         Returns
         -------
         visibility : (H, W) float32
-            :func:`light_visibility` of the depth mesh (holes filled, cut at
-            depth jumps, room shell removed; see the class Notes),
-            ``shadow_samples`` directions, occluders within
+            :func:`geo_relight.visibility.cap_visibility` of the depth mesh
+            (holes filled, cut at depth jumps, room shell removed; see the
+            class Notes), ``shadow_samples`` directions, occluders within
             ``shadow_max_distance`` metres. Read-only; cached by
-            ``(direction, radius_deg)``. The first call also builds the mesh
-            (about 1 s at 640 x 480); each new light traces
-            ``shadow_samples`` rays per lit pixel (3-4 s at 640 x 480 with 32 on
-            a loaded 2-core machine).
+            ``(direction, radius_deg)`` in :attr:`shadows`. The first call
+            also builds the mesh (about 1 s at 640 x 480); each new light
+            traces ``shadow_samples`` rays per lit pixel (3-4 s at 640 x 480
+            with 32 on a loaded 2-core machine).
         """
-        if self._depth is None:
+        if self.shadows is None:
             raise ValueError("this Relighter has no depth: pass depth= and intrinsics= to cast shadows")
-        d = _env._unit(direction)
-        key = (tuple(np.round(d, 12)), float(radius_deg))
-        vis = self._visibility.get(key)
-        if vis is None:
-            if self._caster is None:
-                rc, pts = _shadow_caster(self._depth, self._depth_valid, self._intrinsics, _SHADOW_MAX_JUMP,
-                                         _SHADOW_DROP_SHELL)
-                self._caster = (rc, pts.reshape(-1, 3))
-            rc, pts = self._caster
-            vis = light_visibility(rc, pts, self._normals_t.T, d, float(radius_deg), n_samples=self.shadow_samples,
-                                   max_distance=self.shadow_max_distance)
-            vis.setflags(write=False)
-            self._visibility[key] = vis
-        return vis.reshape(self.shape)
+        return self.shadows.cap(direction, float(radius_deg)).reshape(self.shape)
 
     # ---- the edit machine -----------------------------------------------------------------------
 

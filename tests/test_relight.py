@@ -419,11 +419,11 @@ def test_small_cap_umbra_is_black_and_cached():
     umbra = (slice(36, 60), slice(30, 48))
     assert np.all(add[umbra] < 0.01 * add_free[umbra])
     assert add[36:60, 20:56].mean() < 0.5 * add_free[36:60, 20:56].mean()
-    assert len(rel._visibility) == 1
+    assert len(rel.shadows) == 1
     v = rel.visibility(small["direction"], 1)
     assert v.shape == (SH_H, SH_W) and v.dtype == np.float32 and 0 <= v.min() and v.max() <= 1
     np.testing.assert_array_equal(rel.visibility(np.multiply(small["direction"], 3.0), 1), v)
-    assert len(rel._visibility) == 1  # same (direction, radius): no new rays
+    assert len(rel.shadows) == 1  # same (direction, radius): no new rays
 
 
 @pytest.mark.parametrize("exact", [False, True])
@@ -478,11 +478,10 @@ def room_corner():
 
 
 @pytest.mark.parametrize("drop_shell", [True, False])
-def test_room_shell_does_not_cast_shadows(monkeypatch, drop_shell):
+def test_room_shell_does_not_cast_shadows(drop_shell):
     # the distant light is outside the room: walls must not shadow each other (they do not in
     # geo_relight.synthetic.render_relit either); only with the shell kept would the side wall shadow
     # the back wall next to the corner
-    monkeypatch.setattr(relight, "_SHADOW_DROP_SHELL", drop_shell)
     depth, normals, intr = room_corner()
     s = np.full(depth.shape, 0.5, np.float32)
     r = np.full(depth.shape + (3,), 0.4, np.float32)
@@ -490,6 +489,7 @@ def test_room_shell_does_not_cast_shadows(monkeypatch, drop_shell):
     e[0] = 1.0
     rel = relight.Relighter(r, s, np.ones_like(s), normals, np.ones(depth.shape, bool), e, depth=depth,
                             intrinsics=intr)
+    rel.shadows.drop_shell = drop_shell
     light = [{"type": "add_light", "direction": [-1.0, 0.0, -0.5], "radius_deg": 5, "intensity": 10}]
     back = (slice(20, 76), slice(40, 60))  # back wall within 0.5 m of the corner
     base = rel.render([])[back]

@@ -1,0 +1,494 @@
+"""Shadow casting on the depth mesh: distant cap lights, point lights, caching.
+
+One module for every stage that asks "does this surface point see that
+light?": the relighter's cap lights (``add_light``) and point lights
+(``add_point_light``), the intrinsic stage's light fit, and local mode. The
+occluder is the grid mesh of the depth image (:func:`geo_relight.geometry.depth_raycaster`):
+sensor holes filled, cut at relative depth jumps, and, for *distant* lights,
+without the room shell (:func:`shell_mask`): a distant light is outside the
+room, so floor, walls and ceiling must not occlude it. A point light is inside
+the room, so the whole mesh occludes it.
+
+Visibility model
+----------------
+Distant soft cap of axis ``d`` and radius ``r`` (:func:`cap_visibility`)::
+
+    v(p) = sum_i q_i max(0, n.w_i) V(p, w_i) / sum_i q_i max(0, n.w_i)
+
+with ``w_i, q_i`` the Fibonacci directions and soft-edge weights of
+:func:`cap_samples`; the shadowed irradiance is ``v E_cap(n.d)``.
+
+Spherical point light of centre ``c`` and radius ``r_m`` (:func:`point_visibility`)::
+
+    v(p) = (1 / K) sum_k V(p, c + r_m (a_k e1 + b_k e2))
+
+over ``K`` points of a Fibonacci disk facing ``p`` (``e1, e2`` orthogonal to
+``c - p``): the fraction of the light's disk seen from ``p``, which gives soft
+penumbrae whose width grows with ``r_m`` and with the occluder's distance.
+The unshadowed irradiance (inverse square and cosine) is :func:`point_irradiance`.
+
+Why by hand: Open3D ray casts rays (``RaycastingScene.test_occlusions``) but
+has no notion of area lights or soft cap quadrature; the sampling and the
+weights are ours, every ray goes to Open3D.
+
+References
+----------
+Bao, Z. et al., 2022. Interactive lighting editing system for single indoor
+low-light scene images with corresponding depth maps. Visual Informatics.
+Pharr, M., Jakob, W., Humphreys, G., 2016. Physically Based Rendering, 3rd ed.,
+§12.5 (area lights), §14.2 (direct lighting).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "SHADOW_OFFSET",
+    "MAX_JUMP",
+    "cap_samples",
+    "disk_samples",
+    "shell_mask",
+    "shadow_caster",
+    "cap_visibility",
+    "point_visibility",
+    "point_irradiance",
+    "point_light_terms",
+    "ShadowCache",
+]
+
+#: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
+SHADOW_OFFSET = 0.004
+#: Shadow-caster mesh: triangles whose relative depth jump exceeds this are cut (``math.inf`` = a rubber
+#: sheet across silhouettes; it cost 1.1 dB on the oracle benchmark by making objects reach back to the wall).
+MAX_JUMP = 0.05
+_CHUNK = 8  # light directions (or light samples) per test_occlusions call
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    n = float(np.linalg.norm(v)) if v.shape == (3,) else 0.0
+    if not (v.shape == (3,) and np.all(np.isfinite(v)) and n > 1e-12):
+        raise ValueError(f"direction must be 3 finite numbers, not all zero, got {np.asarray(v).tolist()!r}")
+    return v / n
+
+
+def cap_samples(direction, radius_deg: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fibonacci directions inside a soft cap and their quadrature weights.
+
+    Parameters
+    ----------
+    direction : (3,) float
+        Cap axis (normalised here), camera frame, toward the light.
+    radius_deg : float
+        Cap radius in degrees; samples cover ``radius + SOFT_EDGE_DEG / 2``.
+    n : int
+        Number of directions, >= 1.
+
+    Returns
+    -------
+    directions : (n, 3) float32
+        Unit vectors, uniform in solid angle (a Fibonacci spiral in
+        ``cos theta`` about the axis).
+    weights : (n,) float64
+        ``w(theta_i) * Omega / n`` with ``w`` the soft cap weight
+        (:func:`geo_relight.envmap.cap_weight`) and ``Omega`` the solid angle
+        covered, so ``sum_i weights_i f(omega_i) ~ int w f d omega``.
+    """
+    from . import envmap as _env
+
+    d = _unit(direction)
+    t_max = math.radians(min(float(radius_deg) + _env.SOFT_EDGE_DEG / 2, 180.0))
+    c_min = math.cos(t_max)
+    i = np.arange(int(n)) + 0.5
+    ct = 1.0 - (1.0 - c_min) * i / n
+    st = np.sqrt(np.maximum(0.0, 1.0 - ct * ct))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(d, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    dirs = (st * np.cos(phi))[:, None] * e1 + (st * np.sin(phi))[:, None] * e2 + ct[:, None] * d
+    weights = _env.cap_weight(ct, float(radius_deg)) * (2.0 * math.pi * (1.0 - c_min) / n)
+    return dirs.astype(np.float32), weights
+
+
+def disk_samples(n: int) -> np.ndarray:
+    """(n, 2) points of the unit disk, uniform in area (a Fibonacci sunflower; deterministic)."""
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    i = np.arange(int(n)) + 0.5
+    r = np.sqrt(i / n)
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
+
+
+def shell_mask(points: np.ndarray, valid: np.ndarray, *, max_planes: int = 8, min_share: float = 0.03,
+               threshold: float = 0.03, behind_tol: float = 0.1, max_behind: float = 0.01) -> np.ndarray:
+    """Pixels on the room shell: large planes that bound the scene (nothing seen behind them).
+
+    RANSAC planes (``open3d`` ``segment_plane``, ``threshold`` metres) with at
+    least ``min_share`` of the valid points are peeled off one by one; a plane
+    is a shell plane (floor, wall, ceiling) when at most ``max_behind`` of all
+    valid points lie more than ``behind_tol`` metres behind it (on the side
+    away from the camera). Furniture faces have the floor or a wall behind
+    them and are kept.
+
+    Parameters
+    ----------
+    points : (H, W, 3) float
+        Camera-frame points (holes filled).
+    valid : (H, W) bool
+        Measured pixels (the planes are fitted to these).
+
+    Returns
+    -------
+    shell : (H, W) bool
+        Pixels within ``threshold`` of a shell plane (hole pixels too).
+    """
+    import open3d as o3d
+
+    pts = points[valid].astype(np.float64)
+    shell = np.zeros(valid.shape, bool)
+    if len(pts) < 100:
+        return shell
+    rng = np.random.default_rng(0)
+    o3d.utility.random.seed(0)  # RANSAC: the same planes on every run
+    sub = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
+    remaining = sub
+    for _ in range(max_planes):
+        if len(remaining) < min_share * len(sub):
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+        # probability=1.0 runs all 200 iterations: with the default early stop the
+        # parallel RANSAC's result depended on thread timing, despite the seed
+        # (measured: 3 of 12 runs under CPU contention gave another shell).
+        coef, inl = cloud.segment_plane(threshold, 3, 200, probability=1.0)
+        a, b, c, d = np.asarray(coef, dtype=np.float64).reshape(4)
+        if len(inl) < min_share * len(sub):
+            break
+        nrm = np.array([a, b, c])
+        if d < 0:  # orient the plane so that the camera (origin) is on its positive side
+            nrm, d = -nrm, -d
+        behind = np.mean(sub @ nrm + d < -behind_tol)
+        if behind <= max_behind:
+            dist = points @ nrm + d
+            shell |= np.abs(dist) < threshold  # hole pixels too (their filled depth)
+        keep = np.ones(len(remaining), bool)
+        keep[inl] = False
+        remaining = remaining[keep]
+    return shell
+
+
+def shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump: float = MAX_JUMP,
+                  drop_shell: bool = True):
+    """Ray-casting scene of the depth mesh (holes filled, optionally without the room shell).
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres, 0 where missing.
+    valid : (H, W) bool
+    intrinsics : geo_relight.camera.Intrinsics
+    max_jump : float
+        Relative depth step at which the mesh is cut.
+    drop_shell : bool
+        Remove triangles whose three vertices lie on the room shell
+        (:func:`shell_mask`): the caster of distant lights.
+
+    Returns
+    -------
+    scene : open3d.t.geometry.RaycastingScene
+    points : (H, W, 3) float32
+        Camera-frame points of the filled depth.
+    """
+    from .geometry import depth_raycaster
+
+    def off_shell(pts, tris):
+        shell = shell_mask(pts, valid).reshape(-1)
+        return ~np.all(shell[tris], axis=1)
+
+    return depth_raycaster(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=off_shell if drop_shell else None)
+
+
+def _origins(points, normals, offset):
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+    return p, n, p + (np.float32(offset) * np.abs(p[:, 2:3])) * n
+
+
+def cap_visibility(
+    scene, points: np.ndarray, normals: np.ndarray, direction, radius_deg: float, *,
+    n_samples: int = 32, max_distance: float = 2.0, offset: float = SHADOW_OFFSET,
+) -> np.ndarray:
+    """Cosine-weighted fraction of a distant soft cap light that each point sees.
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+        The occluders (e.g. :func:`shadow_caster` with ``drop_shell=True``).
+    points : (P, 3) float
+        Surface points, metres, camera frame.
+    normals : (P, 3) float
+        Their unit normals.
+    direction : (3,) float
+        Cap axis toward the light.
+    radius_deg : float
+    n_samples : int
+        Directions of :func:`cap_samples`.
+    max_distance : float
+        Occluders farther than this along a ray (metres) are ignored: the light
+        is distant and outside the room, only nearby geometry casts shadows.
+    offset : float
+        Ray origins are ``p + offset z n`` (``z`` the point's depth) so the
+        surface does not shadow itself.
+
+    Returns
+    -------
+    visibility : (P,) float32
+        ``v = sum_i q_i max(0, n . w_i) V(p, w_i) / sum_i q_i max(0, n . w_i)``
+        in [0, 1]; 0 where no sample is above the horizon (the light is
+        behind the surface, which also removes the band-2 ringing there). The
+        shadowed irradiance is ``v E_cap(n . d)``.
+    """
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if not max_distance > 0:
+        raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
+    dirs, q = cap_samples(direction, radius_deg, int(n_samples))
+    keep = q > 0
+    dirs, q = dirs[keep], q[keep].astype(np.float32)
+    p, n, origins = _origins(points, normals, offset)
+    num = np.zeros(p.shape[0], np.float32)
+    den = np.zeros(p.shape[0], np.float32)
+    for j in range(0, len(dirs), _CHUNK):
+        om = dirs[j : j + _CHUNK]
+        wc = np.maximum(n @ om.T, 0.0) * q[j : j + _CHUNK]  # (P, k)
+        lit = np.nonzero(wc.max(axis=1) > 0)[0]
+        den += wc.sum(axis=1)
+        if lit.size == 0:
+            continue
+        rays = np.empty((lit.size, len(om), 6), np.float32)
+        rays[..., :3] = origins[lit, None]
+        rays[..., 3:] = om[None]
+        occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
+        num[lit] += np.where(occ, 0.0, wc[lit]).sum(axis=1)
+    vis = np.zeros(p.shape[0], np.float32)
+    pos = den > 0
+    vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
+    return vis
+
+
+def point_irradiance(points: np.ndarray, normals: np.ndarray, position) -> np.ndarray:
+    """Unshadowed irradiance of a unit point light: ``max(0, n . (c - p)) / |c - p|^3``.
+
+    That is ``cos(theta) / d^2`` (inverse square with the cosine term), so a
+    surface 1 m away facing the light receives 1.
+
+    Parameters
+    ----------
+    points, normals : (P, 3) float
+        Metres, camera frame; unit normals.
+    position : (3,) float
+        The light's centre, metres, camera frame.
+
+    Returns
+    -------
+    irradiance : (P,) float32
+    """
+    c = np.asarray(position, dtype=np.float64).reshape(3)
+    to = c[None] - np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d2 = np.maximum(np.sum(to * to, axis=1), 1e-12)
+    cos_d = np.maximum(np.sum(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * to, axis=1), 0.0)
+    return (cos_d / (d2 * np.sqrt(d2))).astype(np.float32)
+
+
+def point_visibility(
+    scene, points: np.ndarray, normals: np.ndarray, position, radius_m: float = 0.0, *,
+    n_samples: int = 16, offset: float = SHADOW_OFFSET, only=None,
+) -> np.ndarray:
+    """Fraction of a spherical light's disk that each point sees (soft shadows through ``radius_m``).
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+        The occluders: for a light inside the room, the whole depth mesh
+        (:func:`shadow_caster` with ``drop_shell=False``).
+    points, normals : (P, 3) float
+        Surface points (metres, camera frame) and unit normals.
+    position : (3,) float
+        Centre of the light, metres, camera frame.
+    radius_m : float
+        Radius of the light in metres; 0 is a hard point light (one ray).
+    n_samples : int
+        Points of the light's disk (:func:`disk_samples`) when ``radius_m > 0``.
+    offset : float
+        Ray origins are lifted by ``offset z`` along the normal.
+    only : (P,) bool, optional
+        Trace only these points (the others get 0), e.g. those the light
+        faces; default: every point with ``n . (c - p) > 0``.
+
+    Returns
+    -------
+    visibility : (P,) float32 in [0, 1]
+        ``(1/K) sum_k V(p, s_k)``, ``s_k`` on the disk of radius ``radius_m``
+        around the centre, perpendicular to ``c - p``; a ray is blocked by a
+        hit before it reaches ``s_k``.
+    """
+    if not (math.isfinite(radius_m) and radius_m >= 0):
+        raise ValueError(f"radius_m must be >= 0 metres, got {radius_m!r}")
+    c = np.asarray(position, dtype=np.float64).reshape(3)
+    p, n, origins = _origins(points, normals, offset)
+    to = c[None].astype(np.float32) - p
+    if only is None:
+        only = np.sum(n * to, axis=1) > 0
+    idx = np.flatnonzero(only)
+    vis = np.zeros(p.shape[0], np.float32)
+    if idx.size == 0:
+        return vis
+    o = origins[idx]
+    if radius_m > 0:
+        disk = disk_samples(int(n_samples)).astype(np.float32) * np.float32(radius_m)
+        axis = c[None].astype(np.float32) - o
+        axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+        helper = np.where(np.abs(axis[:, :1]) < 0.9, np.float32([[1, 0, 0]]), np.float32([[0, 1, 0]]))
+        e1 = np.cross(axis, helper)
+        e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-12)
+        e2 = np.cross(axis, e1)
+    else:
+        disk = np.zeros((1, 2), np.float32)
+        e1 = e2 = np.zeros_like(o)
+    acc = np.zeros(idx.size, np.float32)
+    for j in range(0, len(disk), _CHUNK):
+        dk = disk[j : j + _CHUNK]
+        targets = c[None, None].astype(np.float32) + dk[None, :, :1] * e1[:, None] + dk[None, :, 1:] * e2[:, None]
+        rays = np.empty((idx.size, len(dk), 6), np.float32)
+        rays[..., :3] = o[:, None]
+        rays[..., 3:] = targets - o[:, None]  # t = 1 at the light sample
+        occ = scene.test_occlusions(rays, tnear=0.0, tfar=1.0 - 1e-3).numpy()
+        acc += (~occ).sum(axis=1)
+    vis[idx] = acc / np.float32(len(disk))
+    return vis
+
+
+def point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """``max(0, n.(l - p)) / |l - p|^3`` times the hard visibility of ``l``, for many candidate lights.
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+    pts, nrm : (P, 3) float
+    positions : (C, 3) float
+        Light candidates, metres, camera frame.
+
+    Returns
+    -------
+    terms : (C, P) float64
+        All shadow rays go to Open3D in one call (its per-call overhead
+        dominates small batches); origins are lifted by 1 % of the depth
+        (Kinect noise grows with z).
+    """
+    import open3d as o3d
+
+    to = positions[:, None, :] - pts[None, :, :]  # (C, P, 3)
+    d2 = np.maximum(np.sum(to * to, axis=2), 1e-6)
+    g = np.maximum(0.0, np.sum(nrm[None] * to, axis=2)) / (d2 * np.sqrt(d2))
+    ci, pi = np.nonzero(g > 0)
+    if ci.size:
+        o = pts[pi] + 0.01 * np.abs(pts[pi, 2:3]) * nrm[pi]
+        rays = np.concatenate([o, positions[ci] - o], axis=1).astype(np.float32)
+        hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 - 1e-3).numpy()
+        g[ci[hit], pi[hit]] = 0.0
+    return g
+
+
+class ShadowCache:
+    """The depth mesh of one frame as the occluder of every light, with one visibility per light.
+
+    Built lazily: nothing is ray cast until a light asks for its visibility.
+    The distant-light caster (room shell removed) and the point-light caster
+    (whole mesh) are built on first use, once each; every visibility is
+    cached by its light's geometry only (direction and radius, or position and
+    radius), so another intensity or colour of the same light costs no ray.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        Metres, 0 where missing.
+    valid : (H, W) bool
+        Measured pixels.
+    intrinsics : geo_relight.camera.Intrinsics
+    normals : (H, W, 3) float
+        Unit normals (holes filled) that the cosine weights use.
+    cap_samples_n : int
+        Directions per cap light (:func:`cap_visibility`).
+    max_distance : float
+        Occluder range of cap lights, metres.
+    point_samples_n : int
+        Disk samples per soft point light (:func:`point_visibility`).
+    drop_shell : bool
+        Remove the room shell from the distant-light caster.
+    """
+
+    def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
+                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP):
+        self.depth = np.asarray(depth, dtype=np.float32)
+        self.valid = np.asarray(valid, dtype=bool)
+        self.shape = self.depth.shape
+        self.intrinsics = intrinsics
+        self.normals = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+        self.cap_samples_n = int(cap_samples_n)
+        self.max_distance = float(max_distance)
+        self.point_samples_n = int(point_samples_n)
+        self.drop_shell = bool(drop_shell)
+        self.max_jump = float(max_jump)
+        self._casters: dict = {}
+        self._cache: dict = {}
+
+    def caster(self, distant: bool):
+        """(RaycastingScene, (H W, 3) points) of the distant-light or the point-light caster."""
+        key = bool(distant) and self.drop_shell
+        got = self._casters.get(key)
+        if got is None:
+            rc, pts = shadow_caster(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump, drop_shell=key)
+            got = self._casters[key] = (rc, pts.reshape(-1, 3))
+        return got
+
+    @property
+    def points(self) -> np.ndarray:
+        """(H W, 3) float32 camera-frame points of the filled depth."""
+        if self._casters:
+            return next(iter(self._casters.values()))[1]
+        from .geometry import backproject, fill_depth_holes
+
+        return backproject(fill_depth_holes(self.depth, self.valid), self.intrinsics).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def cap(self, direction, radius_deg: float) -> np.ndarray:
+        """(H W,) float32 :func:`cap_visibility` of a distant cap (read-only, cached)."""
+        d = _unit(direction)
+        key = ("cap", tuple(np.round(d, 12)), float(radius_deg))
+        vis = self._cache.get(key)
+        if vis is None:
+            rc, pts = self.caster(distant=True)
+            vis = cap_visibility(rc, pts, self.normals, d, float(radius_deg), n_samples=self.cap_samples_n,
+                                 max_distance=self.max_distance)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
+
+    def point(self, position, radius_m: float = 0.0) -> np.ndarray:
+        """(H W,) float32 :func:`point_visibility` of a spherical light (read-only, cached)."""
+        c = np.asarray(position, dtype=np.float64).reshape(3)
+        key = ("point", tuple(np.round(c, 9)), float(radius_m))
+        vis = self._cache.get(key)
+        if vis is None:
+            rc, pts = self.caster(distant=False)
+            vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
