@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="random seed of the scene (default 0)")
     ap.add_argument("--size", type=_size, default=(640, 480), help="image size WIDTHxHEIGHT in pixels")
     ap.add_argument("--out", type=Path, required=True, help="output folder (replaced if it exists)")
+    ap.add_argument("--family", default="point", help="lighting: point, sun, two_lights or lamp_wall (default point)")
     ap.add_argument("--bright", action="store_true", help="normal exposure instead of a dim capture")
     ap.add_argument("--untextured", action="store_true", help="piecewise-constant albedo only")
     ap.add_argument("--no-noise", action="store_true", help="no sensor noise, no depth noise or holes")
@@ -40,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     from geo_relight.synthetic import make_room_scene, save_scene
 
     try:
-        scene = make_room_scene(args.seed, *args.size, dim=not args.bright, textured=not args.untextured,
-                                noise=not args.no_noise)
+        scene = make_room_scene(args.seed, *args.size, family=args.family, dim=not args.bright,
+                                textured=not args.untextured, noise=not args.no_noise)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".tmp_synthetic_", dir=args.out.parent))
         try:

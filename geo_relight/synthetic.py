@@ -43,7 +43,9 @@ from geo_relight.io import linear_to_srgb, srgb_to_linear
 
 __all__ = [
     "Primitive",
+    "Light",
     "SyntheticScene",
+    "ROOM_FAMILIES",
     "EDIT_TYPES",
     "kinect_sigma",
     "make_room_scene",
@@ -85,6 +87,25 @@ class Primitive:
 
 
 @dataclass(frozen=True, eq=False)
+class Light:
+    """One light of a synthetic scene, in the camera frame.
+
+    ``kind`` is ``"point"`` (irradiance ``intensity max(0, n.(l - p)) /
+    |l - p|^3``, with ``position`` in metres) or ``"directional"`` (a sun:
+    ``intensity max(0, n.d)``, ``direction`` the unit vector from the scene
+    toward the light). ``color`` is linear RGB with Rec. 709 luma 1, so
+    ``intensity`` is the gray (luma) irradiance scale. Both cast hard shadows
+    against every mesh of the scene.
+    """
+
+    kind: str
+    intensity: float
+    color: np.ndarray  # (3,) linear RGB, luma 1
+    position: np.ndarray | None = None  # (3,) metres, camera frame (point)
+    direction: np.ndarray | None = None  # (3,) unit, camera frame, toward the light (directional)
+
+
+@dataclass(frozen=True, eq=False)
 class SyntheticScene:
     """A rendered scene: the capture a user loads and its ground truth.
 
@@ -106,7 +127,8 @@ class SyntheticScene:
     albedo : (H, W, 3) float32
         Linear reflectance ``rho``.
     shading : (H, W) float32
-        True irradiance ``E_env(n) AO + point light``.
+        True gray irradiance ``E_env(n) AO + lights`` (with coloured lights:
+        the Rec. 709 luma of ``shading_rgb``).
     sh_radiance : (9,) float64
         Environment radiance ``L_lm`` (order 2, camera frame).
     exposure : float
@@ -115,11 +137,13 @@ class SyntheticScene:
     ao : (H, W) float32
         Ambient obscurance in [0, 1] multiplying ``E_env``.
     light_visibility : (H, W) float32
-        1 where the point light is visible, 0 in its cast shadow.
+        1 where the key light (``lights[0]``) is visible, 0 in its cast
+        shadow (1 everywhere without lights).
     light_position : (3,) float64
-        Point light position, metres, camera frame.
+        Position of the first point light, metres, camera frame (zeros if
+        the scene has none, e.g. the ``"sun"`` family).
     light_intensity : float
-        Point light intensity ``P`` (shading units times m^2; 0 = none).
+        Its intensity ``P`` (shading units times m^2; 0 = none).
     geometry_ids : (H, W) int32
         Index into ``primitives`` of the surface seen at each pixel.
     primitives : tuple of Primitive
@@ -128,6 +152,20 @@ class SyntheticScene:
         Camera pose in the scene's world frame (y down, floor at y = 0).
     shot_noise, read_noise : float
         Sensor noise ``var = shot_noise * x + read_noise**2`` (linear units).
+    shading_rgb : (H, W, 3) float32
+        True irradiance per channel, ``E_env(n) AO + sum_i c_i T_i(p) V_i(p)``
+        (``c_i`` the light colours). ``rgb_clean = exposure * albedo *
+        shading_rgb``; equal to ``shading`` in every channel when all lights are
+        white. None is accepted at construction and means exactly that.
+    lights : tuple of Light
+        The scene's lights, the key light (the one that contributes most
+        irradiance over the image) first.
+    key_shadow : (H, W) bool
+        True cast shadow of the key light: pixels facing it (``n . l > 0``)
+        from which it is blocked. The lit pixels facing it are
+        ``key_lit``.
+    family : str
+        The ``make_room_scene`` family (``"point"`` for the other builders).
     """
 
     rgb: np.ndarray
@@ -151,11 +189,23 @@ class SyntheticScene:
     cam_to_world: np.ndarray
     shot_noise: float
     read_noise: float
+    shading_rgb: np.ndarray | None = None
+    lights: tuple = ()
+    key_shadow: np.ndarray | None = None
+    key_lit: np.ndarray | None = None
+    family: str = "point"
+
+    def __post_init__(self):
+        if self.shading_rgb is None:  # white light: the gray shading in every channel
+            object.__setattr__(self, "shading_rgb", _readonly(np.repeat(self.shading[..., None], 3, axis=2)))
+        for name in ("key_shadow", "key_lit"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, _readonly(np.zeros(self.shading.shape, bool)))
 
     @property
     def rgb_clean(self) -> np.ndarray:
-        """(H, W, 3) float32 ``exposure * albedo * shading``, before noise and quantisation."""
-        return (self.exposure * self.albedo * self.shading[..., None]).astype(np.float32)
+        """(H, W, 3) float32 ``exposure * albedo * shading_rgb``, before noise and quantisation."""
+        return (self.exposure * self.albedo * self.shading_rgb).astype(np.float32)
 
     @property
     def points(self) -> np.ndarray:
@@ -429,31 +479,81 @@ SHOT_NOISE = 1e-3  # variance per unit linear signal (~1000 photo-electrons at f
 READ_NOISE = 2e-3  # standard deviation, linear units
 
 
-def _render(prims, materials, intr, pose, rng, *, seed, dim, noise, holes, light_position, light_intensity):
-    """Shade, expose and capture a list of primitives (shared by all scene builders)."""
+def _directional_light(rc, p, n, direction, power):
+    """``P max(0, n.d)`` and the shadow-ray visibility of a distant light along ``direction``."""
+    d = np.asarray(direction, float)
+    cos = np.maximum(0.0, n @ d)
+    o = p + _EPS * n
+    rays = np.concatenate([o, np.broadcast_to(d, o.shape)], -1).astype(np.float32).reshape(-1, 6)
+    vis = ~rc.test_occlusions(rays, tnear=0.0, tfar=np.inf).numpy().reshape(cos.shape)
+    return (power * cos * vis).astype(np.float32), vis.astype(np.float32), cos > 0
+
+
+def _render(prims, materials, intr, pose, rng, *, seed, dim, noise, holes, light_position=None,
+            light_intensity=0.0, lights=None, family="point"):
+    """Shade, expose and capture a list of primitives (shared by all scene builders).
+
+    Without ``lights``: one white point light (``light_position``,
+    ``light_intensity``; none if the intensity is 0), the scenes as they were
+    before the families (bit-identical). With ``lights`` (a list of
+    :class:`Light`): every light adds ``color T V`` to the RGB shading; the key
+    light is put first.
+    """
     holes = noise if holes is None else bool(holes)
     rc, depth, gid, n, p = _surface(prims, intr)
     env = _environment_sh(rng, pose[:3, :3])
     e_env = np.maximum(sh.eval_sh(sh.radiance_to_irradiance(env), n), 0.0)
     ao = _ambient_occlusion(rc, p, n)
-    pos = np.asarray(light_position if light_position is not None else (0.0, 0.0, 0.0), float)
-    if light_intensity > 0:
-        point, vis = _point_light(rc, p, n, pos, float(light_intensity))
+    shading_rgb = None
+    if lights is None:
+        pos = np.asarray(light_position if light_position is not None else (0.0, 0.0, 0.0), float)
+        if light_intensity > 0:
+            point, vis = _point_light(rc, p, n, pos, float(light_intensity))
+            facing = np.sum(n * (pos - p), -1) > 0
+            lights = (Light("point", float(light_intensity), np.ones(3), position=pos),)
+        else:
+            point, vis = np.zeros(depth.shape, np.float32), np.ones(depth.shape, np.float32)
+            facing = np.zeros(depth.shape, bool)
+            lights = ()
+        shading = (e_env * ao + point).astype(np.float32)
+        intensity = float(light_intensity)
     else:
-        point, vis = np.zeros(depth.shape, np.float32), np.ones(depth.shape, np.float32)
-    shading = (e_env * ao + point).astype(np.float32)
+        terms = []
+        for lt in lights:
+            if lt.kind == "point":
+                t, v = _point_light(rc, p, n, np.asarray(lt.position, float), float(lt.intensity))
+                f = np.sum(n * (np.asarray(lt.position, float) - p), -1) > 0
+            elif lt.kind == "directional":
+                t, v, f = _directional_light(rc, p, n, lt.direction, float(lt.intensity))
+            else:
+                raise ValueError(f"unknown light kind {lt.kind!r}")
+            terms.append((t, v, f))
+        order = sorted(range(len(lights)), key=lambda i: -float(terms[i][0].mean()))  # key light first
+        lights, terms = tuple(lights[i] for i in order), [terms[i] for i in order]
+        rgb = np.repeat((e_env * ao)[..., None], 3, axis=2).astype(np.float64)
+        for lt, (t, _, _) in zip(lights, terms, strict=True):
+            rgb += t[..., None].astype(np.float64) * np.asarray(lt.color, float)
+        shading_rgb = rgb.astype(np.float32)
+        shading = (rgb @ LUMA).astype(np.float32)
+        _, vis, facing = terms[0] if terms else (None, np.ones(depth.shape, np.float32), np.zeros(depth.shape, bool))
+        first_point = next((lt for lt in lights if lt.kind == "point"), None)
+        pos = np.asarray(first_point.position if first_point is not None else (0.0, 0.0, 0.0), float)
+        intensity = float(first_point.intensity) if first_point is not None else 0.0
     albedo = _albedo(materials, gid, p, n, pose)
     target = rng.uniform(0.05, 0.1) if dim else rng.uniform(0.18, 0.25)  # mean linear luma
-    exposure = float(target / np.mean((albedo * shading[..., None]) @ LUMA))
-    rgb8, rgb = _capture(exposure * albedo * shading[..., None], rng, noise, SHOT_NOISE, READ_NOISE)
+    s3 = shading[..., None] if shading_rgb is None else shading_rgb
+    exposure = float(target / np.mean((albedo * s3) @ LUMA))
+    rgb8, rgb = _capture(exposure * albedo * s3, rng, noise, SHOT_NOISE, READ_NOISE)
     z = _kinect_depth(depth, n, _pixel_rays(intr), rng, noise=noise, holes=holes)
     ro = _readonly
     return SyntheticScene(
         rgb=ro(rgb), rgb8=ro(rgb8), depth=ro(z), mask=ro(z > 0), intrinsics=intr, depth_clean=ro(depth),
         normals=ro(n.astype(np.float32)), albedo=ro(albedo), shading=ro(shading), sh_radiance=ro(env),
         exposure=exposure, seed=int(seed), ao=ro(ao), light_visibility=ro(vis), light_position=ro(pos),
-        light_intensity=float(light_intensity), geometry_ids=ro(gid), primitives=tuple(prims),
+        light_intensity=intensity, geometry_ids=ro(gid), primitives=tuple(prims),
         cam_to_world=ro(pose), shot_noise=SHOT_NOISE, read_noise=READ_NOISE,
+        shading_rgb=None if shading_rgb is None else ro(shading_rgb), lights=tuple(lights),
+        key_shadow=ro(facing & (vis < 0.5)), key_lit=ro(facing & (vis >= 0.5)), family=family,
     )
 
 
@@ -472,9 +572,31 @@ def _material(rng, color, textured, kinds=("checker", "stripes", "noise", None, 
     return mat
 
 
+#: Lighting families of :func:`make_room_scene`.
+ROOM_FAMILIES = ("point", "sun", "two_lights", "lamp_wall")
+
+
+def _unit_luma(color) -> np.ndarray:
+    c = np.asarray(color, float)
+    return c / float(c @ LUMA)
+
+
+def _window_wall(x0, x1, hy, wa, wb, yb, yt):
+    """The near wall (z = 0) as four quads around a window ``x in [wa, wb]``, height ``[yb, yt]`` metres."""
+    parts = [
+        _quad((x0, -hy, 0), (wa - x0, 0, 0), (0, hy, 0)),  # left of the window
+        _quad((wb, -hy, 0), (x1 - wb, 0, 0), (0, hy, 0)),  # right of it
+        _quad((wa, -yb, 0), (wb - wa, 0, 0), (0, yb, 0)),  # below (sill to floor)
+        _quad((wa, -hy, 0), (wb - wa, 0, 0), (0, hy - yt, 0)),  # above (lintel to ceiling)
+    ]
+    verts = np.concatenate([v for v, _ in parts])
+    tris = np.concatenate([t + 4 * i for i, (_, t) in enumerate(parts)])
+    return verts, tris
+
+
 def make_room_scene(
-    seed: int = 0, width: int = 320, height: int = 240, *, dim: bool = True, textured: bool = True,
-    noise: bool = True, holes: bool | None = None,
+    seed: int = 0, width: int = 320, height: int = 240, *, family: str = "point", dim: bool = True,
+    textured: bool = True, noise: bool = True, holes: bool | None = None,
 ) -> SyntheticScene:
     """A random room with furniture, seen from inside, slightly tilted down.
 
@@ -482,9 +604,24 @@ def make_room_scene(
     ----------
     seed : int
         Everything (room size, pose, furniture, materials, lights, noise) is
-        drawn from ``np.random.default_rng(seed)``.
+        drawn from ``np.random.default_rng(seed)``; the family's own draws
+        (window, extra lights) from ``np.random.default_rng([seed, i])``
+        with ``i`` the family's index in :data:`ROOM_FAMILIES`, so every
+        family of a seed has the same room, furniture and camera.
     width, height : int
         Image size in pixels; intrinsics are primesense scaled to it.
+    family : {"point", "sun", "two_lights", "lamp_wall"}
+        How the room is lit, beside the SH sky ambient (times AO):
+
+        * ``"point"``: one white point light below the ceiling (the rooms
+          every benchmark was tuned on; bit-identical to before the families).
+        * ``"sun"``: no lamp; the near wall (behind the camera) has a window,
+          and a sun (directional light, warm white, hard shadows) shines
+          through it onto the floor, the furniture and the far wall.
+        * ``"two_lights"``: the point light, warm, plus a second point light
+          of a cool colour elsewhere below the ceiling (RGB shading).
+        * ``"lamp_wall"``: one warm point light 0.2-0.4 m in front of the
+          far wall, 0.8-1.6 m above the floor (strong falloff on that wall).
     dim : bool
         Expose for a mean linear luma in [0.05, 0.1] (else [0.18, 0.25]).
     textured : bool
@@ -502,11 +639,16 @@ def make_room_scene(
     frame y down, floor y = 0); 4-7 boxes, spheres and cylinders stand on the
     floor (a sphere may rest on a box) at 1.3-4.5 m, each placed on a floor
     point seen by the camera. A point light hangs below the ceiling.
+    Every light casts hard shadows; ``lights``, ``key_shadow`` and
+    ``shading_rgb`` of the scene record them.
     """
     import open3d as o3d
 
+    if family not in ROOM_FAMILIES:
+        raise ValueError(f"family must be one of {ROOM_FAMILIES}, got {family!r}")
     intr = _primesense(width, height)
     rng = np.random.default_rng(seed)
+    rng_f = np.random.default_rng([int(seed), ROOM_FAMILIES.index(family)])
     wx, dz, hy = rng.uniform(4.0, 6.0), rng.uniform(5.0, 7.0), rng.uniform(2.5, 3.0)
     cam = np.array([rng.uniform(-0.25, 0.25) * wx, -rng.uniform(1.2, 1.6), rng.uniform(0.3, 0.6)])
     rot = _rot_y(-np.sign(cam[0]) * rng.uniform(0, 12)) @ _rot_x(-rng.uniform(12, 25))
@@ -521,6 +663,11 @@ def make_room_scene(
         "wall_left": _quad((x0, -hy, 0), (0, 0, dz), (0, hy, 0)),
         "wall_right": _quad((x1, -hy, 0), (0, 0, dz), (0, hy, 0)),
     }
+    if family == "sun":  # a window in the near wall, behind the camera (the camera never sees through it)
+        wa = rng_f.uniform(x0 + 0.3, x0 + 0.35 * wx)
+        wb = rng_f.uniform(x1 - 0.35 * wx, x1 - 0.3)
+        yb, yt = rng_f.uniform(0.5, 0.8), hy - rng_f.uniform(0.2, 0.4)
+        shell["wall_near"] = _window_wall(x0, x1, hy, wa, wb, yb, yt)
     prims = [_primitive(k, "quad", v, pose, furniture=False) for k, v in shell.items()]
     wall = rng.uniform(0.55, 0.8) * rng.uniform(0.92, 1.08, 3)
     floor = _color(rng, (0.3, 0.6), (0.3, 0.6))
@@ -600,9 +747,30 @@ def make_room_scene(
     light_w = np.array([rng.uniform(x0 + 0.5, x1 - 0.5),
                         -min(hy - 0.25, max(top + 0.4, hy - rng.uniform(0.3, 0.8))),
                         rng.uniform(cam[2] + 1.0, dz - 0.5)])
-    log.debug("room %.1fx%.1fx%.1f m, %d objects", wx, dz, hy, len(prims) - 6)
-    return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes,
-                   light_position=(light_w - cam) @ rot, light_intensity=rng.uniform(1.0, 2.5))
+    log.debug("room %.1fx%.1fx%.1f m, %d objects, family %s", wx, dz, hy, len(prims) - 6, family)
+    light_c, power = (light_w - cam) @ rot, rng.uniform(1.0, 2.5)
+    if family == "point":
+        return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes,
+                       light_position=light_c, light_intensity=power)
+    if family == "sun":
+        # aim through the window at a floor point 1.6-3.2 m in front of the camera
+        target = np.array([cam[0] + rng_f.uniform(-0.6, 0.6), 0.0, cam[2] + rng_f.uniform(1.6, 3.2)])
+        through = np.array([rng_f.uniform(wa + 0.3, wb - 0.3), -rng_f.uniform(yb + 0.3, yt - 0.3), 0.0])
+        d_w = (through - target) / np.linalg.norm(through - target)
+        lights = [Light("directional", float(rng_f.uniform(2.0, 3.5)), _unit_luma((1.0, 0.93, 0.82)),
+                        direction=d_w @ rot)]
+    elif family == "two_lights":
+        side = -1.0 if light_w[0] > 0 else 1.0  # the second light on the other half of the room
+        second = np.array([side * rng_f.uniform(0.3, wx / 2 - 0.5), light_w[1], rng_f.uniform(cam[2] + 1.0, dz - 0.5)])
+        lights = [Light("point", float(power), _unit_luma((1.0, 0.78, 0.55)), position=light_c),
+                  Light("point", float(rng_f.uniform(0.8, 2.0)), _unit_luma((0.55, 0.75, 1.0)),
+                        position=(second - cam) @ rot)]
+    else:  # lamp_wall
+        lamp = np.array([rng_f.uniform(x0 + 0.6, x1 - 0.6), -rng_f.uniform(0.8, 1.6), dz - rng_f.uniform(0.2, 0.4)])
+        lights = [Light("point", float(rng_f.uniform(0.6, 1.2)), _unit_luma((1.0, 0.75, 0.5)),
+                        position=(lamp - cam) @ rot)]
+    return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes, lights=lights,
+                   family=family)
 
 
 def _tiny(prims, mats, width, height, seed, **kw) -> SyntheticScene:
@@ -785,7 +953,7 @@ def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 1
     ----------
     scene : SyntheticScene
     edits : list of dict
-        Applied in order to the current shading ``S`` (initially ``scene.shading``):
+        Applied in order to the current RGB shading ``S`` (initially ``scene.shading_rgb``):
 
         * ``{"type": "add_light", "direction": [x, y, z], "radius_deg": r, "intensity": k,
           "color": [r, g, b]}`` adds ``dE(p) = int_cap k m color w(w) max(0, n.w) V(p, w) dw``,
@@ -824,7 +992,7 @@ def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 1
         raise ValueError(f"edits must be a list of dicts, got {type(edits).__name__}")
     if int(n_samples) < 8:
         raise ValueError(f"n_samples must be >= 8, got {n_samples}")
-    s = np.repeat(scene.shading.astype(np.float64)[..., None], 3, axis=-1)
+    s = np.asarray(scene.shading_rgb, dtype=np.float64).copy()
     cache: dict = {}
     for i, op in enumerate(edits):
         kind = op.get("type") if isinstance(op, dict) else None
@@ -852,7 +1020,9 @@ def save_scene(scene: SyntheticScene, directory) -> dict[str, Path]:
 
     Files: ``color.png`` (8-bit sRGB capture), ``depth.png`` (16-bit millimetres,
     0 = hole), ``intrinsics.json`` (Open3D PinholeCameraIntrinsic), ``gt.npz``
-    (every ground-truth array). Returns ``{"color", "depth", "intrinsics", "gt"}`` paths.
+    (every ground-truth array; the lights as ``light_kinds``, ``light_intensities``, ``light_colors`` and
+    ``light_vectors``: positions of point lights, directions of directional ones). Returns
+    ``{"color", "depth", "intrinsics", "gt"}`` paths.
     """
     from geo_relight.io import write_png8, write_png16
 
@@ -871,5 +1041,11 @@ def save_scene(scene: SyntheticScene, directory) -> dict[str, Path]:
         light_intensity=scene.light_intensity, geometry_ids=scene.geometry_ids, K=scene.intrinsics.K,
         cam_to_world=scene.cam_to_world, furniture=np.array([p.furniture for p in scene.primitives]),
         primitive_names=np.array([p.name for p in scene.primitives]),
+        shading_rgb=scene.shading_rgb, key_shadow=scene.key_shadow, key_lit=scene.key_lit, family=scene.family,
+        light_kinds=np.array([lt.kind for lt in scene.lights]),
+        light_intensities=np.array([lt.intensity for lt in scene.lights], dtype=np.float64),
+        light_colors=np.array([lt.color for lt in scene.lights], dtype=np.float64).reshape(-1, 3),
+        light_vectors=np.array([lt.position if lt.kind == "point" else lt.direction for lt in scene.lights],
+                               dtype=np.float64).reshape(-1, 3),
     )
     return paths

@@ -154,6 +154,97 @@ def test_sphere_matches_analytic_intersection(sphere):
                                atol=1e-6)
 
 
+# --- lighting families ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def families():
+    return {f: syn.make_room_scene(5, 128, 96, family=f, noise=False) for f in syn.ROOM_FAMILIES}
+
+
+def _light_part(s):
+    """``shading_rgb - E_env(n) AO``: what the scene's lights add, per channel."""
+    e = np.maximum(syn.sh.eval_sh(syn.sh.radiance_to_irradiance(s.sh_radiance), s.normals.astype(np.float64)), 0)
+    return s.shading_rgb.astype(np.float64) - (e * s.ao)[..., None]
+
+
+def test_point_family_is_the_default_room():
+    a, b = syn.make_room_scene(3, 96, 72), syn.make_room_scene(3, 96, 72, family="point")
+    for name in ("rgb8", "depth", "shading", "shading_rgb", "albedo", "light_visibility", "key_shadow"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(a.shading_rgb, np.repeat(a.shading[..., None], 3, axis=2))  # white light
+    assert len(a.lights) == 1 and a.lights[0].kind == "point" and a.family == "point"
+    np.testing.assert_array_equal(a.lights[0].position, a.light_position)
+    assert np.array_equal(a.rgb_clean, (a.exposure * a.albedo * a.shading[..., None]).astype(np.float32))
+    assert np.array_equal(a.key_shadow, (a.light_visibility == 0) & (np.sum(a.normals * (a.light_position - a.points),
+                                                                             -1) > 0))
+
+
+def test_families_share_the_room(families):
+    ref = families["point"]
+    for f, s in families.items():
+        assert s.family == f
+        # the near wall (with the sun's window) is behind the camera: every family sees the same surfaces
+        assert np.array_equal(s.depth_clean, ref.depth_clean) and np.array_equal(s.albedo, ref.albedo), f
+        np.testing.assert_allclose(s.shading, s.shading_rgb @ syn.LUMA, rtol=1e-5, atol=1e-7)
+        assert np.array_equal(s.key_shadow & s.key_lit, np.zeros_like(s.key_shadow))
+        assert 0.01 < s.key_shadow.mean() and 0.02 < s.key_lit.mean()
+        assert 0.05 <= float((s.rgb_clean @ syn.LUMA).mean()) <= 0.1, "captured dim"
+        relit = syn.render_relit(s, [{"type": "exposure", "gain": 1.0}])
+        np.testing.assert_allclose(relit, s.rgb_clean, rtol=1e-6)  # the truth uses the colour shading
+
+
+def test_sun_family_known_answer(families):
+    s = families["sun"]
+    (sun,) = s.lights
+    assert sun.kind == "directional" and s.light_intensity == 0
+    d = np.asarray(sun.direction)
+    assert abs(np.linalg.norm(d) - 1) < 1e-9
+    up = np.array([0.0, -1.0, 0.0]) @ s.cam_to_world[:3, :3]
+    assert d @ up > 0.2, "the sun is above the horizon"
+    # lights part = I max(0, n.d) color where the sun is seen, 0 in its cast shadow
+    expect = sun.intensity * np.maximum(s.normals.astype(np.float64) @ d, 0)[..., None] * sun.color
+    part = _light_part(s)
+    np.testing.assert_allclose(part[s.key_lit], expect[s.key_lit], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(part[s.key_shadow], 0.0, atol=1e-5)
+    # the window frame and the furniture both shadow: the lit patch is a minority of the floor
+    assert 0.05 < s.key_lit.mean() < 0.6
+    assert np.array_equal(s.key_lit, (s.light_visibility > 0.5) & (s.normals @ d > 0))
+
+
+def test_two_lights_family_has_coloured_shading(families):
+    s = families["two_lights"]
+    a, b = s.lights
+    assert a.kind == b.kind == "point" and not np.allclose(a.color, b.color)
+    for lt in (a, b):
+        assert float(np.asarray(lt.color) @ syn.LUMA) == pytest.approx(1.0)
+    chroma = s.shading_rgb[..., 0] / s.shading_rgb[..., 2]
+    assert np.percentile(chroma, 95) / np.percentile(chroma, 5) > 1.1, "the shading changes colour in the image"
+    # both lights hang below the ceiling, on different sides
+    assert np.linalg.norm(np.asarray(a.position) - np.asarray(b.position)) > 0.5
+
+
+def test_lamp_wall_family(families):
+    s = families["lamp_wall"]
+    (lamp,) = s.lights
+    walls = [p for p in s.primitives if p.name == "wall_far"]
+    v = walls[0].vertices.astype(np.float64)
+    nrm = np.cross(v[1] - v[0], v[3] - v[0])
+    nrm /= np.linalg.norm(nrm)
+    dist = abs((np.asarray(lamp.position) - v[0]) @ nrm)
+    assert 0.15 < dist < 0.45
+    part = _light_part(s) @ syn.LUMA
+    far = s.geometry_ids == [p.name for p in s.primitives].index("wall_far")
+    # the lamp's irradiance on the far wall peaks where the wall is nearest to it
+    pk = np.unravel_index(np.argmax(np.where(far, part, 0)), part.shape)
+    assert np.linalg.norm(s.points[pk] - lamp.position) < dist + 0.3
+
+
+def test_bad_family_raises():
+    with pytest.raises(ValueError, match="family"):
+        syn.make_room_scene(0, 32, 24, family="candle")
+
+
 # --- capture and depth noise ------------------------------------------------------------------------
 
 
@@ -347,9 +438,17 @@ def test_save_scene_round_trip(tmp_path, step):
     intr = json.loads(paths["intrinsics"].read_text())
     np.testing.assert_allclose(np.reshape(intr["intrinsic_matrix"], (3, 3)).T, step.intrinsics.K)
     gt = np.load(paths["gt"])
-    for name in ("depth_clean", "normals", "albedo", "shading", "sh_radiance"):
+    for name in ("depth_clean", "normals", "albedo", "shading", "sh_radiance", "shading_rgb", "key_shadow"):
         assert np.array_equal(gt[name], getattr(step, name)), name
     assert float(gt["exposure"]) == step.exposure
+
+
+def test_save_scene_records_the_lights(tmp_path):
+    s = syn.make_room_scene(2, 64, 48, family="two_lights", noise=False)
+    gt = np.load(syn.save_scene(s, tmp_path / "two")["gt"])
+    assert list(gt["light_kinds"]) == ["point", "point"] and str(gt["family"]) == "two_lights"
+    np.testing.assert_allclose(gt["light_vectors"], [lt.position for lt in s.lights])
+    np.testing.assert_allclose(gt["light_colors"], [lt.color for lt in s.lights])
 
 
 def test_make_synthetic_cli(tmp_path):
