@@ -3,7 +3,9 @@
 :func:`load_rgbd` is the one entry point for "a color image and a depth map in
 any common format": it decodes both, resolves the intrinsics, and checks that
 the sizes agree. :func:`shared_frames` walks ``../shared/data/rgbd/manifest.json``
-(relative to the repository root, or ``$GEO_RELIGHT_SHARED_RGBD``).
+(relative to the repository root, or ``$GEO_RELIGHT_SHARED_RGBD``);
+:func:`sintel_frames` the MPI Sintel frames with ground-truth albedo and
+shading in ``../shared/data/intrinsic/sintel`` (or ``$GEO_RELIGHT_SINTEL``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import numpy as np
 from .camera import Intrinsics, parse_intrinsics
 from .io import read_color, read_depth
 
-__all__ = ["RGBD", "load_rgbd", "SharedFrame", "shared_root", "shared_frames"]
+__all__ = ["RGBD", "load_rgbd", "SharedFrame", "shared_root", "shared_frames", "SINTEL_INTRINSICS", "SintelFrame",
+           "sintel_root", "sintel_frames"]
 
 #: Intrinsics presets whose sensors store depth with another scale than millimetres.
 PRESET_DEPTH_SCALE = {"tum-fr1": 5000.0, "tum-fr2": 5000.0, "tum-fr3": 5000.0}
@@ -131,4 +134,62 @@ def shared_frames(root=None) -> list[SharedFrame]:
                 dim=str(e.get("dim", "")),
             )
         )
+    return frames
+
+
+#: ``fx, fy, cx, cy`` in pixels of the MPI Sintel frames (1024x436; the manifest's close approximation).
+SINTEL_INTRINSICS = (1120.0, 1120.0, 511.5, 217.5)
+
+
+def sintel_root() -> Path:
+    """Folder of the MPI Sintel frames: ``$GEO_RELIGHT_SINTEL`` or ``<repo>/../shared/data/intrinsic/sintel``."""
+    env = os.environ.get("GEO_RELIGHT_SINTEL")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1].parent / "shared" / "data" / "intrinsic" / "sintel"
+
+
+@dataclass(frozen=True)
+class SintelFrame:
+    """One MPI Sintel frame with ground truth (``imageXXXX.png``, ``gt_albedoXXXX.png``, ...)."""
+
+    name: str
+    image_path: Path
+    albedo_path: Path
+    shading_path: Path
+    depth_path: Path
+
+    def load(self) -> RGBD:
+        """The frame as the tool reads it: sRGB decoded to linear; depth 1e11 (sky) is missing."""
+        return load_rgbd(self.image_path, self.depth_path, intrinsics=SINTEL_INTRINSICS, depth_format="npy")
+
+    def truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(albedo (H, W, 3), shading (H, W, 3)) float64: the stored 8-bit values / 255 (what is scored)."""
+        import cv2
+
+        out = []
+        for p in (self.albedo_path, self.shading_path):
+            v = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if v is None:
+                raise ValueError(f"cannot decode {p}")
+            v = v[..., ::-1] if v.ndim == 3 else np.repeat(v[..., None], 3, axis=2)
+            out.append(v.astype(np.float64) / float(np.iinfo(v.dtype).max))
+        return out[0], out[1]
+
+    def image8(self) -> np.ndarray:
+        """(H, W, 3) float64: the stored 8-bit image / 255 (the "shading constant" estimate)."""
+        import cv2
+
+        return cv2.imread(str(self.image_path), cv2.IMREAD_COLOR)[..., ::-1].astype(np.float64) / 255.0
+
+
+def sintel_frames(root=None) -> list[SintelFrame]:
+    """The MPI Sintel frames with ground truth in ``root`` (default :func:`sintel_root`), sorted; [] if absent."""
+    root = Path(root) if root is not None else sintel_root()
+    frames = []
+    for img in sorted(root.glob("image*.png")):
+        name = img.stem[len("image"):]
+        paths = [root / f"{k}{name}{e}" for k, e in (("gt_albedo", ".png"), ("gt_shading", ".png"), ("depth", ".npy"))]
+        if all(p.is_file() for p in paths):
+            frames.append(SintelFrame(name, img, *paths))
     return frames

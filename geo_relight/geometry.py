@@ -81,8 +81,10 @@ def check_rgbd(rgb, depth, mask, intrinsics: Intrinsics | None = None) -> None:
 
 
 def _valid(depth, mask):
+    from .io import surface_mask
+
     d = np.asarray(depth, dtype=np.float32)
-    m = np.isfinite(d) & (d > 0)
+    m = surface_mask(d)  # 0, NaN, inf and "no surface" (>= 1e10 m, a renderer's sky) are missing
     if mask is not None:
         m &= np.asarray(mask, dtype=bool)
     return d, m

@@ -14,6 +14,10 @@ Depth encodings (``depth_format``)
 ``npy``, ``exr``, ``tiff``  float32 metres.
 ``auto``         from the extension; a PGM whose little-endian values all lie in
                  the Kinect disparity range [0, 2047] is read as ``nyu-raw``.
+
+Missing depth: 0, negative, NaN, inf, and values of at least
+:data:`NO_SURFACE_DEPTH` metres (renderers such as MPI Sintel's store 1e11
+for the sky: "no surface") all become 0 with ``mask`` False.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ import numpy as np
 
 __all__ = [
     "DEPTH_FORMATS",
+    "NO_SURFACE_DEPTH",
+    "surface_mask",
     "srgb_to_linear",
     "linear_to_srgb",
     "read_color",
@@ -47,6 +53,15 @@ DEPTH_FORMATS = ("auto", "png16", "pgm16", "nyu-raw", "sun-bitshift", "npy", "ex
 COLOR_EXTS = (".png", ".jpg", ".jpeg", ".ppm", ".pnm", ".bmp", ".tif", ".tiff")
 #: A room's median depth outside this range (metres) means the scale is likely wrong.
 PLAUSIBLE_MEDIAN_M = (0.1, 20.0)
+#: Depth values at or beyond this many metres mean "no surface" (the sky of a renderer, e.g. 1e11 in MPI Sintel).
+NO_SURFACE_DEPTH = 1e10
+
+
+def surface_mask(depth) -> np.ndarray:
+    """(H, W) bool: pixels with a surface, i.e. depth finite, > 0 and below :data:`NO_SURFACE_DEPTH`."""
+    z = np.asarray(depth)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(z) & (z > 0) & (z < NO_SURFACE_DEPTH)
 
 
 def _cv2():
@@ -184,7 +199,8 @@ def read_depth(
     depth : (H, W) float32
         Metres along z; 0 where missing.
     mask : (H, W) bool
-        True where the depth is valid (finite and > 0).
+        True where the depth is valid (:func:`surface_mask`: finite, > 0 and
+        below :data:`NO_SURFACE_DEPTH`).
     """
     cv2 = _cv2()
     p = _check_file(path, "depth")
@@ -233,7 +249,7 @@ def read_depth(
         z = z[..., 0]
     if z.ndim != 2:
         raise ValueError(f"{p}: depth must be a 2-D array, got shape {z.shape}")
-    mask = np.isfinite(z) & (z > 0)
+    mask = surface_mask(z)
     z = np.where(mask, z, 0.0).astype(np.float32)
     if mask.any():
         med = float(np.median(z[mask]))

@@ -4,6 +4,10 @@ References
 ----------
 Grosse, R., Johnson, M. K., Adelson, E. H., Freeman, W. T., 2009. Ground truth
 dataset and baseline evaluations for intrinsic image algorithms. ICCV.
+Chen, Q., Koltun, V., 2013. A simple model for intrinsic image decomposition
+with depth cues. ICCV (the MPI Sintel scoring of :func:`ck_mse`, :func:`ck_lmse`).
+Butler, D. J., Wulff, J., Stanley, G. B., Black, M. J., 2012. A naturalistic
+open source movie for optical flow evaluation. ECCV (MPI Sintel).
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import numpy as np
 
 from .io import linear_to_srgb
 
-__all__ = ["angular_error_deg", "si_mse", "lmse", "si_psnr", "best_gain"]
+__all__ = ["angular_error_deg", "si_mse", "lmse", "si_psnr", "best_gain", "ck_mse", "ck_lmse"]
 
 
 def _mask(shape, mask):
@@ -104,3 +108,75 @@ def si_psnr(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None) 
     ts = linear_to_srgb(t).astype(np.float64)
     mse = float(np.mean((ps[m] - ts[m]) ** 2))
     return float("inf") if mse == 0 else float(10.0 * np.log10(1.0 / mse))
+
+
+def _ck_pair(est, gt, name):
+    a = np.asarray(est, dtype=np.float64)
+    b = np.asarray(gt, dtype=np.float64)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if b.ndim == 2:
+        b = np.repeat(b[..., None], 3, axis=2)
+    if a.shape != b.shape or a.ndim != 3:
+        raise ValueError(f"{name}: estimate {np.shape(est)} and truth {np.shape(gt)} must be (H, W[, 3]) alike")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError(f"{name}: estimate and truth must be finite")
+    return a, b
+
+
+def _ck_error(a: np.ndarray, b: np.ndarray) -> float:
+    """``mean((min(k a, 1) - b)^2)`` with ``k = argmin ||k a - b||^2`` over all values."""
+    den = float(np.sum(a * a))
+    k = float(np.sum(a * b)) / den if den > 0 else 0.0
+    return float(np.mean((np.minimum(k * a, 1.0) - b) ** 2))
+
+
+def ck_mse(est: np.ndarray, gt: np.ndarray) -> float:
+    """Chen & Koltun's (2013) MPI Sintel MSE: one scale for all pixels and channels, clipped at 1.
+
+    Parameters
+    ----------
+    est, gt : (H, W, 3) or (H, W) float
+        Estimate and truth as the stored 8-bit values scaled to [0, 1] (a
+        gray image is replicated to 3 channels, as the evaluation does for
+        shading).
+
+    Returns
+    -------
+    error : float
+        ``mean((min(k a, 1) - b)^2)`` over all pixels and channels, with
+        ``k = argmin_k ||k a - b||^2 = <a, b> / <a, a>`` (the scale is fitted
+        without the clip).
+    """
+    a, b = _ck_pair(est, gt, "ck_mse")
+    return _ck_error(a, b)
+
+
+def ck_lmse(est: np.ndarray, gt: np.ndarray, *, window: int | None = None) -> float:
+    """Chen & Koltun's (2013) MPI Sintel local MSE: :func:`ck_mse` per window, averaged over windows.
+
+    Parameters
+    ----------
+    est, gt : (H, W, 3) or (H, W) float
+        As for :func:`ck_mse`.
+    window : int, optional
+        Window side in pixels; default ``round(0.1 max(H, W))``. Windows
+        start every ``window // 2`` pixels from the top-left corner and lie
+        inside the image; each gets its own scale ``k``.
+
+    Returns
+    -------
+    error : float
+        The mean over windows of ``mean((min(k a, 1) - b)^2)``. Unlike
+        :func:`lmse` (Grosse et al. 2009) it is not normalised by the truth's
+        energy.
+    """
+    a, b = _ck_pair(est, gt, "ck_lmse")
+    h, w = a.shape[:2]
+    win = int(round(0.1 * max(h, w))) if window is None else int(window)
+    if win < 2 or win > min(h, w):
+        raise ValueError(f"ck_lmse: window must be in [2, min(H, W) = {min(h, w)}] pixels, got {win}")
+    step = max(1, win // 2)
+    errs = [_ck_error(a[i : i + win, j : j + win], b[i : i + win, j : j + win])
+            for i in range(0, h - win + 1, step) for j in range(0, w - win + 1, step)]
+    return float(np.mean(errs))

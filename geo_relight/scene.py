@@ -41,6 +41,7 @@ import numpy as np
 from . import __version__
 from .camera import Intrinsics
 from .geometry import NormalConfig, check_rgbd
+from .io import surface_mask
 from .viz import display as _display
 from .viz import normals_to_rgb
 
@@ -411,7 +412,7 @@ def run_pipeline(
     config = PipelineConfig() if config is None else config
     rgb = np.asarray(rgb, dtype=np.float32)
     depth = np.asarray(depth, dtype=np.float32)
-    mask = np.asarray(mask, dtype=bool) & np.isfinite(depth) & (depth > 0)
+    mask = np.asarray(mask, dtype=bool) & surface_mask(depth)  # 0, NaN, inf and >= 1e10 m (sky): no surface
     check_rgbd(rgb, depth, mask, intrinsics)
     if not mask.any():
         raise ValueError("depth has no valid pixel: nothing to relight")

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
-from geo_relight.datasets import load_rgbd, shared_frames, shared_root
+from geo_relight.datasets import SINTEL_INTRINSICS, load_rgbd, shared_frames, shared_root, sintel_frames
 
 FRAMES = shared_frames()
 
@@ -54,3 +54,21 @@ def test_size_mismatch_is_an_error(tmp_path):
     cv2.imwrite(str(tmp_path / "d.png"), np.full((10, 13), 1000, np.uint16))
     with pytest.raises(ValueError, match="is 12x10 but depth d.png is 13x10"):
         load_rgbd(tmp_path / "c.png", tmp_path / "d.png", intrinsics="1,1,1,1")
+
+
+SINTEL = sintel_frames()
+
+
+def test_sintel_frames_load_without_warnings():
+    if not SINTEL:
+        pytest.skip("no MPI Sintel frames in ../shared")
+    fr = SINTEL[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rgbd = fr.load()
+    albedo, shading = fr.truth()
+    assert rgbd.rgb.shape == albedo.shape == shading.shape == (436, 1024, 3)
+    assert (rgbd.intrinsics.fx, rgbd.intrinsics.cx, rgbd.intrinsics.cy) == (SINTEL_INTRINSICS[0], 511.5, 217.5)
+    assert 0 <= albedo.min() and albedo.max() <= 1 and np.all(rgbd.depth[~rgbd.mask] == 0)
+    raw = np.load(fr.depth_path)
+    assert np.array_equal(rgbd.mask, raw < 1e10)  # the sky (1e11) is missing

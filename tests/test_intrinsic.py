@@ -350,16 +350,16 @@ def test_structure_image_does_not_hide_texture_from_reflectance_weights():
 
 def test_threaded_solver_matches_serial(monkeypatch):
     """The row-split products (threads) give exactly the single-thread result."""
-    from geo_relight import intrinsic
+    from geo_relight import solvers
 
     rng = np.random.default_rng(0)
     a = sp.random(1001, 1001, density=0.01, format="csr", random_state=1, dtype=np.float32)
     x = rng.random(1001).astype(np.float32)
     for parts in (1, 2, 3, 7):
-        np.testing.assert_array_equal(intrinsic._RowSplitMatrix(a, parts) @ x, a @ x)
+        np.testing.assert_array_equal(solvers.RowSplitMatrix(a, parts) @ x, a @ x)
     rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
     threaded = decompose(rgb, depth, mask, n, k)
-    monkeypatch.setattr(intrinsic, "_n_threads", lambda: 1)
+    monkeypatch.setattr(solvers, "n_threads", lambda: 1)
     serial = decompose(rgb, depth, mask, n, k)
     for name in ("reflectance", "shading", "shadow"):
         np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name))
@@ -435,8 +435,9 @@ def test_segment_als_recovers_the_true_room_lighting():
     # planar segments make a slow ALS valley: 30 rounds (the old fixed count) had band 1 at
     # (-0.31, 0.36, -0.01) against the true (-0.47, 0.08, 0.07); converged it is right.
     from geo_relight.geometry import backproject, depth_raycaster
-    from geo_relight.intrinsic import _point_light_terms, _segment_als
+    from geo_relight.lightfit import _segment_als
     from geo_relight.sh import lambert_bands, sh_basis
+    from geo_relight.visibility import point_light_terms as _point_light_terms
 
     sc = make_room_scene(1, 320, 240, textured=False, noise=False)
     depth = np.where(sc.mask, sc.depth_clean, 0).astype(np.float32)

@@ -1,3 +1,5 @@
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -107,6 +109,20 @@ def test_depth_float_formats(tmp_path, ext):
     d, m = io.read_depth(p)
     assert m.tolist() == [[True, False], [False, False], [True, False]]
     np.testing.assert_allclose(d, np.where(m, z, 0), rtol=1e-6)
+
+
+def test_no_surface_depth_is_missing(tmp_path):
+    # a renderer's sky (MPI Sintel stores 1e11): no surface, so no valid pixel and no warning flood
+    z = np.full((6, 8), 2.0, np.float32)
+    z[:2] = 1e11
+    z[2, 0] = io.NO_SURFACE_DEPTH
+    z[2, 1] = 0.99 * io.NO_SURFACE_DEPTH
+    np.save(tmp_path / "sky.npy", z)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d, m = io.read_depth(tmp_path / "sky.npy")
+    assert not m[:2].any() and not m[2, 0] and m[2, 1] and m[3:].all()
+    assert np.all(d[~m] == 0) and np.array_equal(io.surface_mask(z), m)
 
 
 def test_exr_rgb_round_trip(tmp_path):
