@@ -1,14 +1,18 @@
-"""Intrinsic decomposition (§3.2, issue 4): accuracy on synthetic rooms, real frames, speed.
+"""Intrinsic decomposition (§3.2, issues 4 and 12): accuracy on synthetic rooms, real frames, speed.
 
-Accuracy: synthetic rooms (``geo_relight.synthetic.make_room_scene``) at
-640x480 on the evaluation seeds (parameters were tuned on seed 0 only), with
+Accuracy: synthetic rooms (``geo_relight.synthetic.make_room_scene``, every
+lighting family of ``ROOM_FAMILIES``) at 640x480 on the evaluation seeds
+(parameters were tuned on seed 0 only), with
 the noisy depth and its Open3D normals (refinement not applied), and with
 what ``scene.run_pipeline`` feeds the stage (``refine.refine_depth`` depth,
 its normals, the RTV structure image). Reflectance
 is compared with the true albedo by scale-invariant MSE against two
 references: the input image used as albedo and the Retinex baseline. The
 shading estimate is ``S * H`` (both gray) against the true shading (si-MSE and
-Grosse et al. 2009 LMSE).
+Grosse et al. 2009 LMSE). Cast shadows: on the families with a key light,
+the share of its true shadow (``key_shadow``) and of its lit pixels
+(``key_lit``) where ``H < 0.7``, with the defaults and with the shadow
+configuration ``SHADOW_CONFIG`` (raw inputs).
 
 Run: ``python -m benchmarks.bench_intrinsic [out_dir]``.
 """
@@ -29,12 +33,15 @@ from geo_relight.geometry import estimate_normals
 from geo_relight.intrinsic import IntrinsicConfig, decompose
 from geo_relight.metrics import lmse, si_mse
 from geo_relight.refine import refine_depth
-from geo_relight.synthetic import make_room_scene
+from geo_relight.synthetic import ROOM_FAMILIES, make_room_scene
 
 from .common import EVAL_SEEDS, table
 
 TARGET_S = 10.0
 WIDTH, HEIGHT = 640, 480
+#: The opt-in configuration that puts cast shadows into H (shadow prior, a sun through an unseen window,
+#: 3 chromaticity segments so that a sunlit patch is not an albedo segment of its own).
+SHADOW_CONFIG = IntrinsicConfig(shadow_prior=1.0, aperture_lights=True, room_light_clusters=3)
 
 
 def _srgb(x):
@@ -78,34 +85,50 @@ def run(out_dir: Path) -> str:
     load0 = os.getloadavg()[0]
 
     # --- synthetic rooms -------------------------------------------------------------------
-    rows, srows, times, times_ref, pics = [], [], [], [], []
-    for seed in EVAL_SEEDS:
-        sc = make_room_scene(seed, WIDTH, HEIGHT)
-        nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
-        res, wall, cpu = _timed(decompose, sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
-        times.append((seed, wall, cpu, res.timings))
-        # what the pipeline feeds it (scene.run_pipeline): refined depth, its normals, the RTV structure
-        ref = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
-        d_ref = np.where(sc.mask, ref.depth, 0.0).astype(np.float32)
-        n_ref = np.where(sc.mask[..., None], ref.normals, 0.0).astype(np.float32)
-        res_ref, wall_ref, cpu_ref = _timed(decompose, sc.rgb, d_ref, sc.mask, n_ref, sc.intrinsics, cfg,
-                                            structure=np.asarray(ref.structure, np.float32))
-        times_ref.append((seed, wall_ref, cpu_ref, res_ref.timings))
-        r_ret, s_ret = retinex(sc.rgb, None)
-        e_in, e_ret = si_mse(sc.rgb, sc.albedo), si_mse(r_ret, sc.albedo)
-        const = np.ones_like(sc.shading)
-        for inp, rr in (("raw", res), ("refined", res_ref)):
-            sh = rr.shading * rr.shadow
-            e_ours = si_mse(rr.reflectance, sc.albedo)
-            rows.append([seed, inp, e_in, e_ret, e_ours, e_ours / e_in, "yes" if e_ours <= 0.5 * e_in else "NO",
-                         "yes" if e_ours < e_ret else "NO", rr.reconstruction_error])
-            srows.append([seed, inp, si_mse(const, sc.shading), si_mse(s_ret, sc.shading), si_mse(sh, sc.shading),
-                          lmse(const, sc.shading), lmse(s_ret, sc.shading), lmse(sh, sc.shading)])
-        sh = res.shading * res.shadow
-        name = f"intrinsic_seed{seed}.png"
-        _montage(out_dir / name, [_disp(sc.rgb), _disp(sc.albedo), _disp(res.reflectance), _disp(r_ret),
-                                  _disp(sc.shading), _disp(sh), _disp(s_ret), _disp(res.confidence)], 4)
-        pics.append(name)
+    rows, srows, hrows, times, times_ref, pics = [], [], [], [], [], []
+    for family in ROOM_FAMILIES:
+        for seed in EVAL_SEEDS:
+            sc = make_room_scene(seed, WIDTH, HEIGHT, family=family)
+            nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+            res, wall, cpu = _timed(decompose, sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
+            if family == "point":
+                times.append((seed, wall, cpu, res.timings))
+            # what the pipeline feeds it (scene.run_pipeline): refined depth, its normals, the RTV structure
+            ref = refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+            d_ref = np.where(sc.mask, ref.depth, 0.0).astype(np.float32)
+            n_ref = np.where(sc.mask[..., None], ref.normals, 0.0).astype(np.float32)
+            res_ref, wall_ref, cpu_ref = _timed(decompose, sc.rgb, d_ref, sc.mask, n_ref, sc.intrinsics, cfg,
+                                                structure=np.asarray(ref.structure, np.float32))
+            if family == "point":
+                times_ref.append((seed, wall_ref, cpu_ref, res_ref.timings))
+            r_ret, s_ret = retinex(sc.rgb, None)
+            e_in, e_ret = si_mse(sc.rgb, sc.albedo), si_mse(r_ret, sc.albedo)
+            const = np.ones_like(sc.shading)
+            for inp, rr in (("raw", res), ("refined", res_ref)):
+                sh = rr.shading * rr.shadow
+                e_ours = si_mse(rr.reflectance, sc.albedo)
+                lights = "".join(lt.kind[0] + ("*" if lt.aperture else "") for lt in rr.room_light.lights) \
+                    if rr.room_light is not None else "-"
+                rows.append([family, seed, inp, e_in, e_ret, e_ours, e_ours / e_in,
+                             "yes" if e_ours <= 0.4 * e_in else "NO", "yes" if e_ours < e_ret else "NO",
+                             rr.reconstruction_error, lights or "none"])
+                srows.append([family, seed, inp, si_mse(const, sc.shading), si_mse(s_ret, sc.shading),
+                              si_mse(sh, sc.shading), lmse(const, sc.shading), lmse(s_ret, sc.shading),
+                              lmse(sh, sc.shading)])
+            if sc.key_shadow.any() and sc.key_lit.any():
+                res_sh = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, SHADOW_CONFIG)
+                cover = [float(np.mean(r.shadow[sc.key_shadow] < 0.7)) for r in (res, res_sh)]
+                false = [float(np.mean(r.shadow[sc.key_lit] < 0.7)) for r in (res, res_sh)]
+                hrows.append([family, seed, float(sc.key_shadow.mean()), cover[0], false[0], cover[1], false[1],
+                              "yes" if cover[1] >= 0.8 and false[1] < 0.05 else "NO",
+                              si_mse(res_sh.reflectance, sc.albedo) / e_in])
+            if family == "point" or seed == EVAL_SEEDS[0]:
+                sh = res.shading * res.shadow
+                name = f"intrinsic_{family}_seed{seed}.png"
+                _montage(out_dir / name, [_disp(sc.rgb), _disp(sc.albedo), _disp(res.reflectance), _disp(r_ret),
+                                          _disp(sc.shading_rgb), _disp(sh), _disp(res.shadow),
+                                          _disp(res.confidence)], 4)
+                pics.append((f"{family} seed {seed}", name))
 
     # --- real frames -----------------------------------------------------------------------
     real_rows, real_pics = [], []
@@ -142,16 +165,25 @@ def run(out_dir: Path) -> str:
         " `scene.run_pipeline` feeds the stage, i.e. `refine.refine_depth` (default config) depth, its normals"
         " (side-window planes) and its RTV structure image. Retinex: `baselines.retinex` (sigma 15 px).",
         "",
-        "Reflectance scale-invariant MSE against the true albedo (targets: ours <= 0.5 x input, ours < Retinex):",
+        "Reflectance scale-invariant MSE against the true albedo (targets: ours <= 0.4 x input (issue 12;"
+        " issue 4 asked for 0.5), ours < Retinex); lights: the kinds the fit kept, key light first"
+        " (p point, d directional, * its visibility read from the image):",
         "",
-        table(["seed", "depth/normals", "input as albedo", "Retinex", "ours", "ours / input", "<= 0.5x",
-               "< Retinex", "rel. reconstruction err"], rows),
+        table(["family", "seed", "depth/normals", "input as albedo", "Retinex", "ours", "ours / input", "<= 0.4x",
+               "< Retinex", "rel. reconstruction err", "lights"], rows),
         "",
         "Shading: ours is S*H; constant shading is the trivial reference (LMSE: Grosse et al. 2009, 20-px windows,"
         " shift 10):",
         "",
-        table(["seed", "depth/normals", "si-MSE const", "si-MSE Retinex", "si-MSE ours", "LMSE const",
+        table(["family", "seed", "depth/normals", "si-MSE const", "si-MSE Retinex", "si-MSE ours", "LMSE const",
                "LMSE Retinex", "LMSE ours"], srows),
+        "",
+        "Cast shadows of the key light, raw inputs: share of its true shadow and of its lit pixels with H < 0.7"
+        " (target on a family with hard shadows: >= 0.8 of the shadow, < 0.05 of the lit), with the defaults and"
+        " with `SHADOW_CONFIG` (shadow prior 1, aperture lights, 3 segments; its reflectance ratio last):",
+        "",
+        table(["family", "seed", "shadow share of pixels", "default: H<0.7 in shadow", "default: in lit",
+               "shadow cfg: in shadow", "shadow cfg: in lit", "target", "shadow cfg: R ratio"], hrows),
         "",
         f"Time at {WIDTH}x{HEIGHT} (wall, target < {TARGET_S:.0f} s on 2 cores): "
         + ", ".join(f"seed {s}: {wl:.1f} s (CPU {c:.1f} s)" for s, wl, c, _ in times)
@@ -162,10 +194,10 @@ def run(out_dir: Path) -> str:
         " With the refined inputs (decomposition only, refinement not timed): "
         + ", ".join(f"seed {s}: {wl:.1f} s (CPU {c:.1f} s)" for s, wl, c, _ in times_ref) + ".",
         "",
-        "Pictures (rows: input, true albedo, our R, Retinex R / true shading, our S*H, Retinex S, C_B):",
+        "Pictures (rows: input, true albedo, our R, Retinex R / true RGB shading, our S*H, our H, C_B):",
         "",
     ]
-    lines += [f"![seed {s}]({p})" for s, p in zip(EVAL_SEEDS, pics, strict=True)]
+    lines += [f"![{s}]({p})" for s, p in pics]
     lines += [
         "",
         "Real frames (`datasets.shared_frames()`, registered ones; Open3D normals of the raw depth):",

@@ -20,6 +20,7 @@ BENCHES = [
     "bench_geometry",
     "bench_refine",
     "bench_intrinsic",
+    "bench_sintel",
     "bench_relight",
     "bench_relight_pipeline",
     "bench_pipeline",

@@ -73,6 +73,7 @@ from . import solvers
 from .geometry import backproject, fill_nearest
 from .lightfit import (
     _ROOM_LIGHT_MIN_PIXELS,
+    LIGHT_KINDS,
     LUMA_WEIGHTS,
     RoomLight,
     _check_inputs,
@@ -331,6 +332,15 @@ class IntrinsicConfig:
     room_light_clusters: int = 8
     room_light_ridge: float = 0.01
     room_light_normal_window: float | None = 16.0
+    room_light_max_lights: int = 3
+    room_light_kinds: tuple = LIGHT_KINDS
+    shadow_prior: float = 0.0
+    shadow_softness: float = 0.003
+    lambda_a: float = 0.0
+    guide_residual: float = 1.0
+    guide_residual_sigma: float = 0.02
+    image_shadows: bool = False
+    aperture_lights: bool = False
     guide_blur: float = 0.005
 
     def __post_init__(self):
@@ -389,6 +399,17 @@ class IntrinsicConfig:
         number = isinstance(w_, (int, float, np.integer, np.floating))
         if w_ is not None and not (number and np.isfinite(w_) and w_ > 0):
             raise ValueError(f"IntrinsicConfig.room_light_normal_window must be > 0 or None, got {w_!r}")
+        if int(self.room_light_max_lights) != self.room_light_max_lights or self.room_light_max_lights < 0:
+            raise ValueError(
+                f"IntrinsicConfig.room_light_max_lights must be an integer >= 0, got {self.room_light_max_lights!r}"
+            )
+        kinds = tuple(self.room_light_kinds)
+        if not kinds or any(kd not in LIGHT_KINDS for kd in kinds):
+            raise ValueError(f"IntrinsicConfig.room_light_kinds must be a subset of {LIGHT_KINDS}, got {kinds!r}")
+        for name in ("shadow_prior", "shadow_softness", "lambda_a", "guide_residual", "guide_residual_sigma"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be >= 0, got {v!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
             raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
         if self.sh_init not in ("luma", "solve"):
@@ -624,6 +645,19 @@ def _grid_average(h: int, w: int) -> sp.csr_matrix:
     return sp.diags(1.0 / deg) @ adj
 
 
+def _segment_levels(values: np.ndarray, weights: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """(n,) the weighted mean of ``values`` over each pixel's segment (label < 0 or no labels: over all)."""
+    glob = float(np.sum(weights * values) / max(float(np.sum(weights)), 1e-300))
+    out = np.full(values.shape, glob)
+    if labels is not None and np.any(labels >= 0):
+        ok = labels >= 0
+        k = int(labels.max()) + 1
+        lv = np.bincount(labels[ok], weights[ok] * values[ok], k) / np.maximum(np.bincount(labels[ok], weights[ok], k),
+                                                                              1e-12)
+        out[ok] = lv[labels[ok]]
+    return out
+
+
 def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
     """Log of the robust order-``sh_order`` SH fit of a linear gray shading on the normals.
 
@@ -833,6 +867,9 @@ def decompose(
         guide_job = solvers.pool().submit(
             estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
             ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
+            max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
+            shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
+            aperture_lights=bool(cfg.aperture_lights),
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():
@@ -906,7 +943,7 @@ def decompose(
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
     dw = sp.diags(w_iw)
-    a_rr = (dw + cfg.lambda_s * l_r).tocsr()
+    a_rr = (dw + cfg.lambda_s * l_r + cfg.lambda_a * sp.diags(w_iw)).tocsr()  # + the absolute prior on rho
     a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
     w_sh = None
     if cfg.lambda_sh > 0 and measured.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
@@ -943,28 +980,61 @@ def decompose(
     # --- shading guide: eq. 17 on s - g instead of s (one right-hand-side term) --
     t_g = time.perf_counter()
     room_light = None
+    h_log = None
     if guide_job is not None:
         try:
             room_light = guide_job.result()
             shading_guide = room_light.shading
         except ValueError as exc:  # no usable lighting fit (e.g. a frame without positive shading)
             log.warning("room-light guide skipped: %s", exc)
+    if room_light is not None and cfg.shadow_prior > 0 and room_light.lights:
+        # cast shadows go to H: the guide is the unshadowed model, and h is drawn toward the predicted
+        # soft shadow ratio, lambda_H sum_p (h_p - log H^_p)^2; predicted-shadow pixels leave N_b
+        shading_guide = room_light.unshadowed
+        h_log = np.log(np.clip(room_light.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
+        in_shadow = nb & (h_log < np.log(0.9))
+        d_h = cfg.shadow_prior * np.ones(n) - cfg.lambda_c * cfg.alpha * in_shadow
+        big = (big + sp.csr_matrix((d_h, (3 * np.arange(n) + 2, 3 * np.arange(n) + 2)), shape=big.shape)).tocsr()
+        blocks[:, 2, 2] += d_h
+        rhs_g[2::3] += cfg.shadow_prior * h_log
+    lab = None if room_light is None or room_light.labels is None else room_light.labels.ravel()
+    if lab is not None and lab.shape != (n,):
+        lab = None
+    h0 = 0.0 if h_log is None else h_log
     if shading_guide is not None:
         g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
         if cfg.guide_blur > 0:
             g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
         g_log = (g_log - g_log.mean()).ravel()
+        if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
+            # what the fit leaves unexplained at low frequency, beyond one albedo level per segment, is
+            # taken for shading: g += beta G_sigma * (i - g - h - level_k) (texture is above sigma)
+            res_ = ibar.ravel() - i0 - g_log - h0
+            res_ = (res_ - _segment_levels(res_, w_iw, lab)).reshape(h, w)
+            sig = cfg.guide_residual_sigma * w
+            wgt = w_iw.reshape(h, w)
+            u = ndimage.gaussian_filter(res_ * wgt, sig, mode="nearest") / np.maximum(
+                ndimage.gaussian_filter(wgt, sig, mode="nearest"), 1e-12)
+            g_log = g_log + cfg.guide_residual * u.ravel()
+            g_log = g_log - g_log.mean()
         rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * (l_s @ g_log)
+    if cfg.lambda_a > 0:
+        # absolute reflectance prior: rho drawn toward one level per chromaticity segment of the light fit,
+        # the segment's mean of i - g - h (without a fit: one level for the image)
+        resid = ibar.ravel() - i0 - (0.0 if shading_guide is None else g_log) - h0
+        rhs_g[0::3] += cfg.lambda_a * w_iw * _segment_levels(resid, w_iw, lab)
     timings["guide"] = time.perf_counter() - t_g
 
     t3 = time.perf_counter()
     solve = solvers.two_grid_solver(big, blocks, (h, w))
     if w_sh is None:
         x0 = None
-        if shading_guide is not None:  # warm start at the guide: s = g, rho = i - g, h = 0
+        if shading_guide is not None:  # warm start at the guide: s = g, rho = i - g - h, h = h^ (or 0)
             x0 = np.zeros(3 * n)
-            x0[0::3] = ibar.ravel() - i0 - g_log
+            x0[0::3] = ibar.ravel() - i0 - g_log - (0.0 if h_log is None else h_log)
             x0[1::3] = g_log
+            if h_log is not None:
+                x0[2::3] = h_log
         sol = solve(rhs_g, x0, cfg.tol, int(cfg.maxiter)).reshape(n, 3)
     else:
         # (b) first target: SH fit to the luma itself; albedo varies independently of the normal,

@@ -23,9 +23,14 @@ import scipy.sparse as sp
 from scipy import ndimage
 
 from .geometry import backproject, fill_nearest
+from .visibility import directional_light_terms as _directional_light_terms
+from .visibility import point_irradiance as _point_irradiance
 from .visibility import point_light_terms as _point_light_terms
 
-__all__ = ["LUMA_WEIGHTS", "RoomLight", "estimate_room_light"]
+__all__ = ["LUMA_WEIGHTS", "LIGHT_KINDS", "FittedLight", "RoomLight", "estimate_room_light"]
+
+#: Light kinds :func:`estimate_room_light` can add to the ambient.
+LIGHT_KINDS = ("point", "directional")
 
 log = logging.getLogger(__name__)
 
@@ -81,13 +86,32 @@ class RoomLight(NamedTuple):
         so that ``E(n) = sum E_lm Y_lm(n)``; bands above the fitted order are
         0. (Before 2026-12-14 this held the radiance ``L_lm = E_lm / A_l``.)
     light_position : (3,) float64
-        Point light, metres, camera frame.
+        The first (strongest) fitted point light, metres, camera frame;
+        zeros if the fit chose none.
     light_intensity : float
-        ``P`` of ``S = E(n) + P max(0, n.(l - p)) / |l - p|^3 V(p)``.
+        Its ``P`` (0 if none).
     shading : (H, W) float32
-        That model on the given geometry, floored at 1 % of its 99th percentile.
+        The model ``S = E(n) AO + sum_j P_j g_j V_j`` on the given geometry
+        (hard visibility ``V_j``), floored at 1 % of its 99th percentile.
     segments : int
         Number of chromaticity segments that entered the fit.
+    lights : tuple of FittedLight
+        Every light the model selection kept, the key light (largest mean
+        contribution) first.
+    unshadowed : (H, W) float32
+        The same model without cast shadows (``V_j = 1``).
+    shadow : (H, W) float32
+        Predicted shadow ratio in [0.01, 1]: the model with soft visibility
+        (``V_j`` blurred over ``shadow_softness`` of the width) over
+        ``unshadowed``; the prior of ``H`` (eq. 11) in
+        :func:`geo_relight.intrinsic.decompose`.
+    selection : tuple of (str, float)
+        The models tried, in order, and their Bayesian information criterion
+        (``"ambient"``, then ``"+point"`` / ``"+directional"``); the last
+        one tried that did not lower it was rejected.
+    labels : (H, W) int32
+        The chromaticity segment of each pixel (one free albedo each in the
+        fit), -1 where there is no geometry.
     """
 
     irradiance: np.ndarray
@@ -95,6 +119,36 @@ class RoomLight(NamedTuple):
     light_intensity: float
     shading: np.ndarray
     segments: int
+    lights: tuple = ()
+    unshadowed: np.ndarray | None = None
+    shadow: np.ndarray | None = None
+    selection: tuple = ()
+    labels: np.ndarray | None = None
+
+
+class FittedLight(NamedTuple):
+    """One light found by :func:`estimate_room_light`.
+
+    Attributes
+    ----------
+    kind : {"point", "directional"}
+    vector : (3,) float64
+        Position in metres (point) or unit direction from the scene toward
+        the light (directional), camera frame.
+    intensity : float
+        ``P`` of its term: ``P max(0, n.(l - p)) / |l - p|^3 V`` (point) or
+        ``P max(0, n.d) V`` (directional), in the units of the gray image up to
+        the albedo scale.
+    aperture : bool
+        A directional light whose visibility is not the depth mesh's but read
+        from the image (a sun through an opening the camera does not see; see
+        ``aperture_lights`` of :func:`estimate_room_light`).
+    """
+
+    kind: str
+    vector: np.ndarray
+    intensity: float
+    aperture: bool = False
 
 
 
@@ -106,8 +160,10 @@ _ROOM_LIGHT_MIN_PIXELS = 500
 
 
 def _with_geometry(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Pixels of ``mask`` with a finite positive depth and a (unit) normal."""
-    return np.asarray(mask, bool) & np.isfinite(depth) & (depth > 0) & (np.linalg.norm(normals, axis=2) > 0.5)
+    """Pixels of ``mask`` with a surface (:func:`geo_relight.io.surface_mask`) and a (unit) normal."""
+    from .io import surface_mask
+
+    return np.asarray(mask, bool) & surface_mask(depth) & (np.linalg.norm(normals, axis=2) > 0.5)
 
 
 def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,
@@ -167,14 +223,21 @@ def estimate_room_light(
     ao_t_min: float = 0.1,
     ridge: float = 0.01,
     normal_window: float | None = 16.0,
+    max_lights: int = 3,
+    kinds: tuple = LIGHT_KINDS,
+    shadow_softness: float = 0.003,
+    image_shadows: bool = False,
+    aperture_lights: bool = False,
+    min_gain: float = 0.02,
 ) -> RoomLight:
-    """Fit an SH ambient plus one point light with cast shadows to the image (inverse rendering).
+    """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
-    The model is the synthetic rooms' image formation:
-    ``Y(p) = rho_k(p) [E(n_p) AO(p) + P g(p; l)]`` with ``E`` an order-2
-    SH irradiance, ``AO`` an ambient obscurance ray cast through the depth
-    mesh (``ao``), ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)``, ``V`` ray cast
-    through the depth mesh (Open3D), and one free albedo ``rho_k`` per
+    The model is ``Y(p) = rho_k(p) [E(n_p) AO(p) + sum_j P_j g_j(p)]`` with
+    ``E`` an order-2 SH irradiance, ``AO`` an ambient obscurance ray cast
+    through the depth mesh (``ao``), and lights chosen by evidence: a point
+    light ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)`` or a directional one
+    (a sun) ``g = max(0, n.d) V(p, d)``, ``V`` ray cast through the depth mesh
+    (:mod:`geo_relight.visibility`), and one free albedo ``rho_k`` per
     *chromaticity segment*: k-means (scipy) of the Gaussian-smoothed rg
     chromaticity into ``clusters`` groups, not necessarily connected. Same
     chromaticity is taken for the same albedo up to texture, which then acts as
@@ -227,6 +290,36 @@ def estimate_room_light(
         given normals 0.561, radius 8: 0.495, 16: 0.426, 24: 0.463,
         32: 0.476; refined inputs: given normals 0.404, radius 16: 0.404,
         24: 0.438, 32: 0.520.
+    max_lights : int
+        Most lights added to the ambient (0: the ambient alone).
+    kinds : tuple of str
+        Light kinds the selection may add (:data:`LIGHT_KINDS`).
+    shadow_softness : float
+        Standard deviation of the blur of each light's visibility, as a
+        fraction of the width (soft shadow edges of ``RoomLight.shadow``).
+    image_shadows : bool
+        Read the key light's visibility from the image where its term is at
+        least a quarter of the rest of the model: lit where ``(y / rho_k -
+        S_other) / (P g0) > 1/2``, then a morphological closing over 4 % of
+        the width (the dark cells of a texture of one chromaticity read as
+        shadow), instead of the depth mesh's. It sees cast
+        shadows of occluders outside the depth mesh (a window frame behind
+        the camera, trees off screen); ``shading`` and ``shadow`` then use it.
+    min_gain : float
+        A light is kept only if it lowers the criterion by more than
+        ``min_gain`` per sample beyond its parameters' ``log N`` each: the
+        residuals of textured surfaces are far from Gaussian, and with the
+        bare criterion spurious lights of small gains (15-31 on 3000 samples,
+        against 126-625 for true ones; synthetic seed 0 of each family at
+        320x240) were kept and cast wrong shadows.
+    aperture_lights : bool
+        Also try, in each round, a directional light whose visibility during
+        the search is the set of samples at least 1.65 times brighter than
+        the ambient-only fit (its lit patch), not the depth mesh: a sun
+        through a window behind the camera, whose frame is not in the mesh,
+        would otherwise be placed where the mesh shadows most of the room.
+        At full size its visibility is read from the image (as with
+        ``image_shadows``).
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -245,10 +338,23 @@ def estimate_room_light(
 
     Notes
     -----
+    Model selection is greedy: start from the ambient alone; in each round
+    search the best point light and the best directional light on top of the
+    current model, keep the one with the lower search energy, refit
+    everything, and accept it if the Bayesian information criterion
+    ``N log(L / N) + p log N`` drops by more than ``min_gain N`` (``L`` the sum of the squared log
+    residuals, truncated at 2.5 robust standard deviations of the
+    ambient-only fit; ``p`` the segment albedos, the SH coefficients, 4 per
+    point light and 3 per directional one); stop at the first rejection or
+    at ``max_lights``. The first round searches against a constant ambient
+    times AO, as the single-light fit did, so ``max_lights=1,
+    kinds=("point",)`` is that fit.
+
     The light search scores each candidate position with a constant ambient
     (order 0): then the per-segment albedos have a closed form for every
     ratio of point light to ambient, and the score is one pass over the
-    samples (variable projection). The final fit at the found position uses
+    samples (variable projection). Directions start from a Fibonacci sphere
+    of ``2 candidates``. The final fit at the found position uses
     order 2 by alternating least squares and drops outliers beyond 2.5
     robust standard deviations of the log residual, twice; if that ambient
     has a negative mean or is negative on more than 2 % of the samples,
@@ -273,6 +379,13 @@ def estimate_room_light(
         raise ValueError(f"estimate_room_light: ridge must be a number >= 0, got {ridge!r}")
     if normal_window is not None and not (np.isfinite(normal_window) and normal_window > 0):
         raise ValueError(f"estimate_room_light: normal_window must be > 0 pixels or None, got {normal_window!r}")
+    if int(max_lights) != max_lights or max_lights < 0:
+        raise ValueError(f"estimate_room_light: max_lights must be an integer >= 0, got {max_lights!r}")
+    kinds = tuple(kinds)
+    if not kinds or any(kd not in LIGHT_KINDS for kd in kinds):
+        raise ValueError(f"estimate_room_light: kinds must be a non-empty subset of {LIGHT_KINDS}, got {kinds!r}")
+    if not (np.isfinite(shadow_softness) and shadow_softness >= 0):
+        raise ValueError(f"estimate_room_light: shadow_softness must be >= 0, got {shadow_softness!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
@@ -314,7 +427,7 @@ def estimate_room_light(
     sub = np.zeros((h, w), bool)
     sub[::stride, ::stride] = True
     idx = np.flatnonzero(sub.ravel() & flat_geo)
-    _, seg = np.unique(seg_full[idx], return_inverse=True)
+    seg_ids, seg = np.unique(seg_full[idx], return_inverse=True)
     k = int(seg.max()) + 1
     y = (rgb @ LUMA_WEIGHTS).ravel()[idx]
     p_s, n_s = pts[idx], nrm[idx]
@@ -328,63 +441,128 @@ def estimate_room_light(
 
     ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
     onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))
-    b_ = np.bincount(seg, y * ao_s, k)
-    d_ = np.bincount(seg, ao_s * ao_s, k)
     yy = float(np.sum(y * y))
 
-    def energies(positions):
-        # constant ambient (times AO a) + point light, y = c_k (a + t g): for a fixed ratio t the
-        # per-segment scales c_k are closed-form, so SSE(t) follows from per-segment sums
-        # (variable projection)
-        g = _point_light_terms(scene, p_s, n_s, positions)  # (C, P)
-        c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
-        e_ = np.asarray(onehot.T @ (g * ao_s).T).T
-        f_ = np.asarray(onehot.T @ (g * g).T).T
-        gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
-        t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
-        num = (b_[None, None] + t * c_[:, None]) ** 2
-        den = np.maximum(d_[None, None] + 2 * t * e_[:, None] + t * t * f_[:, None], 1e-12)
-        return yy - (num / den).sum(axis=2).max(axis=1)
+    aperture = {"s": None}  # the image's lit mask on the samples, for a sun through an unseen opening
 
-    # search: random candidates in the box of the points, then shrinking random balls around the best
+    def terms(kind, vecs, p_, n_):
+        if kind == "point":
+            return _point_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
+        g = _directional_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
+        if kind == "aperture":  # only on the samples: lit where the image is much brighter than the ambient fit
+            g = g * aperture["s"][None]
+        return g
+
+    def search(kind, base, rng):
+        """Best position (point) or direction (directional) of one more light on top of ``base``."""
+        b_ = np.bincount(seg, y * base, k)
+        d_ = np.bincount(seg, base * base, k)
+
+        def energies(vecs):
+            # y = c_k (base + t g): for a fixed ratio t the per-segment scales c_k are closed-form, so
+            # SSE(t) follows from per-segment sums (variable projection)
+            g = terms(kind, vecs, p_s, n_s)  # (C, P)
+            c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
+            e_ = np.asarray(onehot.T @ (g * base).T).T
+            f_ = np.asarray(onehot.T @ (g * g).T).T
+            gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
+            t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
+            num = (b_[None, None] + t * c_[:, None]) ** 2
+            den = np.maximum(d_[None, None] + 2 * t * e_[:, None] + t * t * f_[:, None], 1e-12)
+            return yy - (num / den).sum(axis=2).max(axis=1)
+
+        if kind == "point":  # random candidates in the box of the points, then shrinking balls
+            cand = lo + rng.random((int(candidates), 3)) * (hi - lo)
+            radius = 0.1 * float(np.linalg.norm(hi - lo))
+        else:  # directions: a Fibonacci sphere, then shrinking cones
+            cand = _fibonacci_sphere(2 * int(candidates))
+            radius = 0.25
+        e = energies(cand)
+        vec, best = cand[int(np.argmin(e))], float(np.min(e))
+        for _ in range(int(refine_rounds)):
+            cand = vec[None] + rng.normal(0.0, radius, (int(candidates) // 2, 3))
+            if kind != "point":
+                cand /= np.maximum(np.linalg.norm(cand, axis=1, keepdims=True), 1e-12)
+            e = energies(cand)
+            if float(np.min(e)) < best:
+                vec, best = cand[int(np.argmin(e))], float(np.min(e))
+            radius *= 0.6
+        return np.asarray(vec, dtype=np.float64), best
+
+    def fit(components):
+        """ALS fit of the ambient (orders 2, 1, 0) plus the lights' powers at fixed geometry."""
+        cols = [terms(kind, vec, p_s, n_s)[0] for kind, vec in components]
+        for order in (2, 1, 0):
+            nb = (order + 1) ** 2
+            basis = np.concatenate([b_env[:, :nb]] + [c[:, None] for c in cols], axis=1)
+            wts = np.ones(idx.size)
+            pen = np.zeros(basis.shape[1])
+            pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the lights stay free
+            theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
+            for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
+                r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
+                med = np.median(r)
+                mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
+                wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
+                theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
+            if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
+                theta = -theta
+            # an ambient that is negative for many normals is an over-fit: drop to a lower order
+            if theta[0] > 0 and np.mean(b_env[:, :nb] @ theta[:nb] <= 0) <= 0.02:
+                break
+        theta[nb:] = np.maximum(theta[nb:], 0.0)  # a light of negative power is no light
+        r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
+        return {"theta": theta, "rho": rho, "nb": nb, "basis": basis, "resid": r - np.median(r)}
+
+    def bic(model, n_lights_params, clip):
+        # truncated-quadratic log residual (texture and unmodelled edges are outliers) on all samples
+        loss = float(np.sum(np.minimum(model["resid"] ** 2, clip * clip)))
+        n_par = k + model["nb"] + n_lights_params
+        return idx.size * np.log(max(loss, 1e-300) / idx.size) + n_par * np.log(idx.size)
+
     lo, hi = np.percentile(pts[flat_geo], 2, axis=0), np.percentile(pts[flat_geo], 98, axis=0)
     lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
-    rng = np.random.default_rng(seed)
-    cand = lo + rng.random((int(candidates), 3)) * (hi - lo)
-    e = energies(cand)
-    pos, best = cand[int(np.argmin(e))], float(np.min(e))
-    radius = 0.1 * float(np.linalg.norm(hi - lo))
-    for _ in range(int(refine_rounds)):
-        cand = pos[None] + rng.normal(0.0, radius, (int(candidates) // 2, 3))
-        e = energies(cand)
-        if float(np.min(e)) < best:
-            pos, best = cand[int(np.argmin(e))], float(np.min(e))
-        radius *= 0.6
-    pos = np.asarray(pos, dtype=np.float64)
-
-    g_s = _point_light_terms(scene, p_s, n_s, pos[None])[0]
-    for order in (2, 1, 0):
-        nb = (order + 1) ** 2
-        basis = np.concatenate([b_env[:, :nb], g_s[:, None]], axis=1)
-        wts = np.ones(idx.size)
-        pen = np.zeros(nb + 1)
-        pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the point light stay free
-        theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
-        for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
-            r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
-            med = np.median(r)
-            mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
-            wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
-            theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
-        if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
-            theta = -theta
-        # an ambient that is negative for many normals is an over-fit: drop to a lower order
-        if theta[0] > 0 and np.mean(b_env[:, :nb] @ theta[:nb] <= 0) <= 0.02:
+    components: list = []
+    model = fit(components)
+    # the samples much brighter (x 1.65) than the ambient-only fit: a sun's lit patch when its occluder
+    # (a window frame, trees) is not in the depth mesh; the "aperture" kind uses it as the sun's visibility
+    aperture["s"] = (model["resid"] > 0.5).astype(np.float64)
+    clip = 2.5 * 1.4826 * float(np.median(np.abs(model["resid"]))) + 1e-12  # fixed from the ambient-only fit
+    n_par = 0
+    score = bic(model, n_par, clip)
+    selection = [("ambient", score)]
+    for round_ in range(int(max_lights)):
+        if round_ == 0:  # against a constant ambient (times AO), as the single-light fit always did
+            base = ao_s.copy()
+        else:
+            base = np.maximum(model["basis"] @ model["theta"], 0.0)
+            base = base / max(float(np.median(base[base > 0])) if np.any(base > 0) else 1.0, 1e-12)
+        found = []
+        tries = list(kinds)
+        if "directional" in kinds and aperture_lights and not any(kd == "aperture" for kd, _ in components):
+            tries.append("aperture")
+        for j, kind in enumerate(tries):
+            rng = np.random.default_rng(seed if (round_ == 0 and j == 0) else [seed, round_, j])
+            vec, e = search(kind, base, rng)
+            found.append((e, kind, vec))
+        _, kind, vec = min(found, key=lambda t: t[0])
+        trial = fit(components + [(kind, vec)])
+        extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
+        trial_score = bic(trial, n_par + extra, clip)
+        selection.append((f"+{kind}", trial_score))
+        if not trial_score < score - float(min_gain) * idx.size:
             break
+        components, model, score, n_par = components + [(kind, vec)], trial, trial_score, n_par + extra
+    theta, nb = model["theta"], model["nb"]
     irr = np.zeros(9)
     irr[:nb] = bands[:nb] * theta[:nb]  # the fit's unknowns are radiance (basis Y_lm A_l): E_lm = A_l L_lm
-    p_int = max(float(theta[-1]), 0.0)
-    g_all = _point_light_terms(scene, pts, nrm, pos[None])[0]
+    powers = [float(v) for v in theta[nb:]]
+    lights = [FittedLight("directional" if kind == "aperture" else kind, np.asarray(vec, np.float64), pw,
+                          kind == "aperture") for (kind, vec), pw in zip(components, powers, strict=True)]
+    # key light first: the largest mean contribution over the samples
+    contrib = [pw * float(np.mean(model["basis"][:, nb + i])) for i, pw in enumerate(powers)]
+    lights = [lights[i] for i in np.argsort(contrib)[::-1]]
+
     ao_all = np.ones(h * w)
     if ao:  # on every 4th pixel, resized bilinearly: AO is smooth and the guide is blurred
         q = np.zeros((h, w), bool)
@@ -392,17 +570,83 @@ def estimate_room_light(
         hq, wq = (h + 3) // 4, (w + 3) // 4
         ao_q = ambient_obscurance(scene, pts[q.ravel()], nrm[q.ravel()], t_min=ao_t_min).reshape(hq, wq)
         ao_all = cv2.resize(ao_q, (wq * 4, hq * 4), interpolation=cv2.INTER_LINEAR)[:h, :w].ravel()
-    s_all = sh_basis(nrm, 2) @ irr * ao_all + p_int * g_all
+    amb = sh_basis(nrm, 2) @ irr * ao_all
+    s_all, s_free, s_soft = amb.copy(), amb.copy(), amb.copy()
+    soft = max(0.0, float(shadow_softness)) * w
+    per_light = []
+    for lt in lights:
+        g = terms(lt.kind, lt.vector, pts, nrm)[0]
+        if lt.kind == "point":
+            g0 = _point_irradiance(pts, nrm, lt.vector).astype(np.float64)
+        else:
+            g0 = np.maximum(nrm @ lt.vector, 0.0)
+        per_light.append((g, g0, np.where(g0 > 0, (g > 0).astype(np.float64), 0.0)))
+    if (image_shadows or lights and lights[0].aperture) and lights:
+        # the key light's visibility from the image where the fit can read it: y = rho_k (S_other + P g0 v),
+        # so v = (y / rho_k - S_other) / (P g0), clipped to [0, 1] and median-filtered against texture.
+        # It sees the shadows of occluders the depth mesh lacks (a window frame behind the camera)
+        g_k, g0_k, vis_k = per_light[0]
+        other = amb + sum(lt.intensity * pl[0] for lt, pl in zip(lights[1:], per_light[1:], strict=True))
+        rho_lab = np.full(int(clusters), np.nan)
+        rho_lab[seg_ids] = model["rho"]
+        rho_pix = np.where(seg_full >= 0, rho_lab[np.maximum(seg_full, 0)], np.nan)
+        contrib = lights[0].intensity * g0_k
+        readable = np.isfinite(rho_pix) & (rho_pix > 0) & (contrib > 0.25 * np.maximum(other, 1e-12))
+        y_all = (rgb @ LUMA_WEIGHTS).ravel()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v_img = np.clip((y_all / rho_pix - other) / np.maximum(contrib, 1e-12), 0.0, 1.0)
+        # hard shadows: lit where v > 1/2, then a morphological closing over 4 % of the width fills the
+        # dark cells of a same-chroma texture inside a lit patch (a shadow must be larger than that)
+        lit = np.where(readable, v_img > 0.5, vis_k > 0.5).reshape(h, w).astype(np.uint8)
+        size = max(3, int(round(0.04 * w)) | 1)
+        lit = cv2.morphologyEx(lit, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+        v_img = lit.ravel().astype(np.float64) * (g0_k > 0)
+        per_light[0] = (g0_k * v_img, g0_k, v_img)
+    for lt, (g, g0, vis) in zip(lights, per_light, strict=True):
+        if soft > 0:  # soft edges: normalised blur of the visibility over the pixels the light faces
+            faces = (g0 > 0).reshape(h, w).astype(np.float64)
+            num = ndimage.gaussian_filter(vis.reshape(h, w), soft, mode="nearest")
+            den = ndimage.gaussian_filter(faces, soft, mode="nearest")
+            vis_soft = np.where(faces > 0, num / np.maximum(den, 1e-12), 0.0).ravel()
+        else:
+            vis_soft = vis
+        s_all += lt.intensity * g
+        s_free += lt.intensity * g0
+        s_soft += lt.intensity * g0 * vis_soft
     top = float(np.percentile(s_all, 99))
     if not np.isfinite(top) or top <= 0:
         raise ValueError("estimate_room_light: the fitted shading is not positive")
     s_all = np.maximum(s_all, 0.01 * top).reshape(h, w)
+    top_free = max(float(np.percentile(s_free, 99)), top)
+    s_free = np.maximum(s_free, 0.01 * top_free).reshape(h, w)
+    s_soft = np.maximum(s_soft, 0.01 * top_free).reshape(h, w)
+    shadow = np.clip(s_soft / s_free, 0.01, 1.0)
+    labels = seg_full.reshape(h, w).astype(np.int32)
     if f > 1:  # back to the input size, bilinear in the log (the guide is blurred further anyway)
-        s_all = np.exp(cv2.resize(np.log(s_all), (w_full, h_full), interpolation=cv2.INTER_LINEAR))
+        labels = cv2.resize(labels, (w_full, h_full), interpolation=cv2.INTER_NEAREST)
+        up = lambda a: np.exp(cv2.resize(np.log(a), (w_full, h_full), interpolation=cv2.INTER_LINEAR))  # noqa: E731
+        s_all, s_free, shadow = up(s_all), up(s_free), np.minimum(up(shadow), 1.0)
+    first_point = next((lt for lt in lights if lt.kind == "point"), None)
+    log.info("light fit: %s; chosen %s", [(d, round(float(v), 1)) for d, v in selection],
+             [(lt.kind, np.round(lt.vector, 2).tolist(), round(lt.intensity, 3)) for lt in lights])
     return RoomLight(
         irradiance=irr,
-        light_position=pos,
-        light_intensity=p_int,
+        light_position=np.zeros(3) if first_point is None else first_point.vector,
+        light_intensity=0.0 if first_point is None else float(first_point.intensity),
         shading=s_all.astype(np.float32),
         segments=k,
+        lights=tuple(lights),
+        unshadowed=s_free.astype(np.float32),
+        shadow=shadow.astype(np.float32),
+        selection=tuple(selection),
+        labels=labels,
     )
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (deterministic)."""
+    i = np.arange(int(n)) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)

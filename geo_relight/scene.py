@@ -469,6 +469,9 @@ def run_pipeline(
             "light_intensity": float(ir.room_light.light_intensity),
             "irradiance": [float(v) for v in ir.room_light.irradiance],
             "segments": int(ir.room_light.segments),
+            # every light the model selection kept (key light first): kind, position (m) or direction, power
+            "lights": [{"kind": lt.kind, "vector": [float(v) for v in lt.vector], "intensity": float(lt.intensity),
+                        "aperture": bool(lt.aperture)} for lt in ir.room_light.lights],
         },
         "size": [int(depth.shape[1]), int(depth.shape[0])],
         "valid_fraction": float(mask.mean()),

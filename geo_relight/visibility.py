@@ -2,7 +2,9 @@
 
 One module for every stage that asks "does this surface point see that
 light?": the relighter's cap lights (``add_light``) and point lights
-(``add_point_light``), the intrinsic stage's light fit, and local mode. The
+(``add_point_light``), the intrinsic stage's light fit (point lights and
+directional suns, :func:`point_light_terms`, :func:`directional_light_terms`),
+and local mode. The
 occluder is the grid mesh of the depth image (:func:`geo_relight.geometry.depth_raycaster`):
 sensor holes filled, cut at relative depth jumps, and, for *distant* lights,
 without the room shell (:func:`shell_mask`): a distant light is outside the
@@ -56,6 +58,7 @@ __all__ = [
     "point_visibility",
     "point_irradiance",
     "point_light_terms",
+    "directional_light_terms",
     "ShadowCache",
 ]
 
@@ -400,6 +403,49 @@ def point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.nda
         o = pts[pi] + 0.01 * np.abs(pts[pi, 2:3]) * nrm[pi]
         rays = np.concatenate([o, positions[ci] - o], axis=1).astype(np.float32)
         hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 - 1e-3).numpy()
+        g[ci[hit], pi[hit]] = 0.0
+    return g
+
+
+def directional_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, directions: np.ndarray, *,
+                            max_distance: float = math.inf, offset: float = 0.01) -> np.ndarray:
+    """``max(0, n.d)`` times the hard visibility along ``d``, for many candidate distant lights (suns).
+
+    Parameters
+    ----------
+    scene : open3d.t.geometry.RaycastingScene
+        The occluders: for a sun that may shine through a window or between
+        trees, the whole depth mesh (:func:`shadow_caster` with
+        ``drop_shell=False``); a 2.5-D mesh blocks rays that pass behind it,
+        which is where the unseen rest of the scene would be.
+    pts, nrm : (P, 3) float
+        Surface points (metres, camera frame) and unit normals.
+    directions : (C, 3) float
+        Unit vectors from the scene toward each light, camera frame.
+    max_distance : float
+        Occluders farther than this along a ray (metres) are ignored.
+    offset : float
+        Ray origins are lifted by ``offset z`` along the normal (as
+        :func:`point_light_terms`).
+
+    Returns
+    -------
+    terms : (C, P) float64
+        0 where the surface faces away or the ray hits the mesh. All rays go
+        to Open3D in one call.
+    """
+    import open3d as o3d
+
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(nrm, dtype=np.float64).reshape(-1, 3)
+    g = np.maximum(0.0, d @ nrm.T)  # (C, P)
+    ci, pi = np.nonzero(g > 0)
+    if ci.size:
+        o = pts[pi] + offset * np.abs(pts[pi, 2:3]) * nrm[pi]
+        rays = np.concatenate([o, d[ci]], axis=1).astype(np.float32)
+        hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(max_distance)).numpy()
         g[ci[hit], pi[hit]] = 0.0
     return g
 

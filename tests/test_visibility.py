@@ -104,3 +104,32 @@ def test_point_light_is_shadowed_by_walls_but_caps_are_not():
     assert cache.caster(distant=True)[0] is not cache.caster(distant=False)[0]
     behind_wall = np.array([0.0, 0.0, 2.5])
     assert np.all(cache.point(behind_wall) == 0)
+
+
+def test_directional_light_terms_cosine_and_shadow():
+    # a floor-like wall at z = 2 with a box in front of its left half: a sun from straight ahead of the
+    # wall (toward the camera) lights the wall with cos = 1 except behind the box
+    from geo_relight.camera import Intrinsics
+    from geo_relight.geometry import depth_raycaster
+    from geo_relight.visibility import directional_light_terms
+
+    h, w = 40, 60
+    k = Intrinsics(fx=50.0, fy=50.0, cx=w / 2 - 0.5, cy=h / 2 - 0.5, width=w, height=h)
+    z = np.full((h, w), 2.0, np.float32)
+    z[10:30, 5:25] = 1.0  # the box face, 1 m in front of the wall
+    rc, pts = depth_raycaster(z, np.ones((h, w), bool), k)
+    pts = pts.reshape(-1, 3)
+    nrm = np.tile([0.0, 0.0, -1.0], (h * w, 1))
+    up = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [-np.sin(0.5), 0.0, -np.cos(0.5)]])
+    g = directional_light_terms(rc, pts, nrm, up)
+    assert g.shape == (3, h * w)
+    lit = g[0].reshape(h, w)
+    np.testing.assert_allclose(lit[:, 40:], 1.0)  # the wall away from the box faces the sun
+    np.testing.assert_allclose(lit[15:25, 10:20], 1.0)  # the box face too
+    assert np.all(g[1] == 0)  # a sun behind the wall: every surface faces away
+    # from the left at 0.5 rad: a wall point at x sees the box plane 1 m nearer at x - tan(0.5) m, so
+    # the box (x in [-0.49, -0.11] m) shadows the wall at x in [0.06, 0.44] m, columns 31-40;
+    obl = g[2].reshape(h, w)
+    np.testing.assert_allclose(obl[15:25, 45:55], np.cos(0.5), rtol=1e-6)
+    assert np.all(obl[16:24, 32:40] == 0)  # rows: the box spans y in [-0.19, 0.19] m, rows 15-24 at z = 2
+    np.testing.assert_allclose(obl[15:25, 10:20], np.cos(0.5), rtol=1e-6)  # the box face is lit
