@@ -32,14 +32,20 @@ term vanish and the 5N-unknown problem splits *exactly* into
   one screened-Laplacian matrix.
 
 Beyond the paper, eq. 17 acts by default on ``s - g`` instead of ``s``, with
-``g`` the blurred log shading of a room lighting (SH ambient with ambient
-obscurance plus one point light with cast shadows) fitted to the image by :func:`estimate_room_light`:
-the local terms alone leave the shading nearly flat in a dim, noisy image
-(Notes of :func:`decompose`).
+``g`` the blurred log shading of a lighting (SH ambient with ambient
+obscurance plus point and directional lights with cast shadows, chosen by
+evidence) fitted to the image by :func:`geo_relight.lightfit.estimate_room_light`,
+plus the low-frequency part of what that fit leaves unexplained beyond one
+albedo level per chromaticity segment (``guide_residual``): the local terms
+alone leave the shading nearly flat in a dim, noisy image (Notes of
+:func:`decompose`). Optional, off by default: a prior on ``h`` from the
+fitted lights' soft visibility (``shadow_prior``: cast shadows go to ``H``,
+the guide is then the unshadowed model), and an absolute reflectance prior
+on ``rho`` (``lambda_a``, after Barron & Malik's SIRFS).
 
 Both are assembled vectorised with :mod:`scipy.sparse` (float64) and solved
 by preconditioned conjugate gradients (two-grid preconditioner for the gray
-system, Jacobi for the chroma one; see :func:`decompose`).
+system, Jacobi for the chroma one; :mod:`geo_relight.solvers`).
 
 References
 ----------
@@ -56,6 +62,8 @@ Xu, L., Yan, Q., Xia, Y., Jia, J., 2012. Structure extraction from texture via
 relative total variation. ACM TOG (SIGGRAPH Asia).
 Grosse, R., Johnson, M. K., Adelson, E. H., Freeman, W. T., 2009. Ground truth
 dataset and baseline evaluations for intrinsic image algorithms. ICCV.
+Barron, J. T., Malik, J., 2015. Shape, illumination, and reflectance from
+shading. IEEE TPAMI 37(8) (SIRFS; its absolute reflectance prior).
 """
 
 from __future__ import annotations
@@ -281,6 +289,48 @@ class IntrinsicConfig:
     room_light_normal_window : float or None
         ``normal_window`` of :func:`estimate_room_light` (px at 640 wide;
         None: the fit uses the ``normals`` given to :func:`decompose`).
+    room_light_max_lights : int
+        ``max_lights`` of :func:`estimate_room_light` (lights the model
+        selection may add to the ambient).
+    room_light_kinds : tuple of str
+        ``kinds`` of :func:`estimate_room_light` (``"point"``, ``"directional"``).
+    shadow_prior : float
+        ``lambda_H``: weight of ``sum_p (h_p - log H^_p)^2`` with ``H^`` the
+        fit's predicted soft shadow ratio (``RoomLight.shadow``), relative to
+        the data term (eq. 12 has weight ``omega_iw <= 1``). With it the guide
+        of eq. 17 is the fit's *unshadowed* shading, and pixels of a predicted
+        shadow leave ``N_b`` (eq. 22), so cast shadows go to ``H`` and ``R``
+        stays flat across them. 0 (default) disables it: on the point-light
+        rooms it made the reflectance worse on some seeds (spurious lights
+        cast wrong shadows; docs/notes/intrinsic_others_data.md).
+    shadow_softness : float
+        ``shadow_softness`` of :func:`estimate_room_light`.
+    image_shadows : bool
+        ``image_shadows`` of :func:`estimate_room_light` (the key light's
+        visibility read from the image).
+    aperture_lights : bool
+        ``aperture_lights`` of :func:`estimate_room_light` (a sun through an
+        opening that is not in the depth mesh).
+    lambda_a : float
+        Weight of an absolute reflectance prior ``sum_p omega_iw (rho_p -
+        t_k(p))^2`` drawing the gray log reflectance toward one level per
+        chromaticity segment of the fit (the segment's mean of ``i - g - h``;
+        Barron & Malik's SIRFS has a prior of this kind). 0 (default): on
+        MPI Sintel 0.05-1 lowered the albedo MSE (0.0298 -> 0.0278 at 0.05,
+        half size), but it flattens same-chromaticity textures of the
+        synthetic rooms (seed 0: 0.34 -> 0.37 at 0.05, 0.64 at 1).
+    guide_residual : float
+        ``beta``: the guide becomes ``g + beta G_sigma * (i - g - h - t_k)``,
+        the low-frequency part of what the fit leaves unexplained beyond one
+        albedo level ``t_k`` per chromaticity segment (texture lies above
+        ``sigma``); only for the fit's own guide, not for a given
+        ``shading_guide``. Measured at 320x240, raw inputs, reflectance
+        si-MSE / input-as-albedo, 0 -> 1: point-light seeds 0 / 1 / 2 0.391 /
+        0.423 / 0.303 -> 0.342 / 0.323 / 0.284, two_lights seed 0 0.394 ->
+        0.352; MPI Sintel albedo MSE (half size) 0.0455 -> 0.0373.
+    guide_residual_sigma : float
+        ``sigma`` of that low-pass, as a fraction of the width (0.01 / 0.04:
+        seed 0 0.42 / 0.33, Sintel 0.0357 / 0.0324, with 3 segments).
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is

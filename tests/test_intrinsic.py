@@ -505,3 +505,43 @@ def test_shading_guide_recovers_albedo():
                                                                    default.reflectance, plain.reflectance))
     assert e_true < 0.3 * min(e_in, e_plain)
     assert e_def < 0.9 * e_plain
+
+
+def test_shadow_prior_puts_cast_shadows_into_h():
+    # sun through a window (hard shadows of the window frame and the furniture), the noisy capture and its
+    # raw depth: with the shadow prior H < 0.7 covers the true shadow and spares the lit patch; measured
+    # 0.95 / 0.05 at this size (0.96 / 0.10 at 320x240), against 0.00 / 0.00 with the defaults
+    sc = make_room_scene(0, 160, 120, family="sun")
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    cfg = IntrinsicConfig(shadow_prior=1.0, aperture_lights=True, room_light_clusters=3)
+    res = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
+    assert np.mean(res.shadow[sc.key_shadow] < 0.7) > 0.8
+    assert np.mean(res.shadow[sc.key_lit] < 0.7) < 0.1
+    assert res.room_light.lights[0].kind == "directional"
+
+
+def test_sky_depth_is_no_surface():
+    # a renderer's sky (1e11, MPI Sintel) or NaN given straight to decompose: no error, finite output,
+    # the same result as 0 (missing) there
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
+    sky = depth.copy()
+    sky[:6] = 1e11
+    sky[6:8] = np.nan
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a = decompose(rgb, sky, mask, n, k)
+    zero = np.where(np.isfinite(sky) & (sky < 1e10), sky, 0.0)
+    b = decompose(rgb, zero, mask, n, k)
+    assert np.all(np.isfinite(a.reflectance)) and np.all(a.shading > 0)
+    np.testing.assert_allclose(a.reflectance, b.reflectance, rtol=1e-5, atol=1e-7)
+
+
+def test_new_config_fields_are_checked():
+    for kw, name in (({"shadow_prior": -1.0}, "shadow_prior"), ({"lambda_a": float("nan")}, "lambda_a"),
+                     ({"room_light_kinds": ("sun",)}, "room_light_kinds"),
+                     ({"room_light_max_lights": 1.5}, "room_light_max_lights"),
+                     ({"guide_residual_sigma": -0.1}, "guide_residual_sigma")):
+        with pytest.raises(ValueError, match=name):
+            IntrinsicConfig(**kw)

@@ -1,0 +1,59 @@
+"""Tests of geo_relight.lightfit: the light fit chooses its lights by evidence (known scenes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geo_relight.geometry import estimate_normals
+from geo_relight.lightfit import LIGHT_KINDS, estimate_room_light
+from geo_relight.synthetic import make_plane, make_room_scene
+
+
+def test_ambient_only_scene_gets_no_light():
+    # a textured plane under the SH environment alone: every light the search proposes is rejected
+    p = make_plane(1.5, width=128, height=96, checker=True)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    fit = estimate_room_light(p.rgb, p.depth, p.mask, n, p.intrinsics)
+    assert fit.lights == () and fit.light_intensity == 0.0 and np.all(fit.light_position == 0)
+    assert [d for d, _ in fit.selection][0] == "ambient" and len(fit.selection) == 2  # one rejected trial
+    np.testing.assert_allclose(fit.shadow, 1.0)  # no light, no cast shadow
+    assert fit.labels.shape == p.mask.shape and fit.labels.max() >= 0
+
+
+def test_two_point_lights_are_found():
+    # noise-free, untextured two_lights room with its true geometry: both lamps within 0.8 m (measured
+    # 0.52 and 0.63 m; the fit's third light is spurious but weak)
+    sc = make_room_scene(0, 160, 120, family="two_lights", noise=False, textured=False)
+    fit = estimate_room_light(sc.rgb, sc.depth_clean, sc.mask, sc.normals, sc.intrinsics, normal_window=None)
+    found = np.array([lt.vector for lt in fit.lights if lt.kind == "point"])
+    assert len(found) >= 2
+    for true in sc.lights:
+        assert np.min(np.linalg.norm(found - np.asarray(true.position), axis=1)) < 0.8
+    assert np.all(fit.unshadowed >= fit.shading * (1 - 1e-5))  # shadows only remove light
+
+
+def test_sun_through_an_unseen_window_is_found():
+    # the window frame is behind the camera, so the depth mesh cannot shadow the room: only the aperture
+    # search (visibility = the image's lit patch) places the sun; measured 15 degrees off
+    sc = make_room_scene(0, 160, 120, family="sun", noise=False, textured=False)
+    fit = estimate_room_light(sc.rgb, sc.depth_clean, sc.mask, sc.normals, sc.intrinsics, normal_window=None,
+                              clusters=3, aperture_lights=True)
+    key = fit.lights[0]
+    assert key.kind == "directional" and key.aperture
+    angle = np.degrees(np.arccos(np.clip(key.vector @ sc.lights[0].direction, -1, 1)))
+    assert angle < 25
+    # its predicted shadow follows the true one (the window frame's and the furniture's); measured 0.99 and
+    # 0.29: the direction's error makes the predicted sun too weak on some lit faces (decompose's energy
+    # corrects most of it: test_shadow_prior_puts_cast_shadows_into_h)
+    assert np.mean(fit.shadow[sc.key_shadow] < 0.7) > 0.8 and np.mean(fit.shadow[sc.key_lit] < 0.7) < 0.4
+
+
+def test_light_fit_arguments_are_checked():
+    sc = make_room_scene(0, 64, 48, noise=False)
+    args = (sc.rgb, sc.depth, sc.mask, sc.normals, sc.intrinsics)
+    for kw, name in (({"max_lights": -1}, "max_lights"), ({"kinds": ("spot",)}, "kinds"),
+                     ({"shadow_softness": -0.1}, "shadow_softness")):
+        with pytest.raises(ValueError, match=name):
+            estimate_room_light(*args, **kw)
+    assert LIGHT_KINDS == ("point", "directional")
