@@ -102,8 +102,8 @@ def run(out_dir: Path) -> str:
         times.append((fr.name, t_intr, t_all))
         est_r, est_s = encode(sc.reflectance), encode(sc.shading * sc.shadow)
         per["ours"].append(scores(est_r, est_s, albedo, shading))
-        rows.append([fr.name] + [per[k][-1][0] for k in ("image", "constant", "retinex15", "ours")]
-                    + [float(np.mean(sc.shadow < 0.7))])
+        rows.append([fr.name] + [f"{per[k][-1][0]:.4f}" for k in ("image", "constant", "retinex15", "ours")]
+                    + [f"{float(np.mean(sc.shadow < 0.7)):.3f}"])
         name = f"sintel_{fr.name}.png"
         tiles = [_tile(img8), _tile(est_r), _tile(encode(sc.shading)), _tile(sc.shadow, gray=True),
                  _tile(albedo), _tile(shading)]
@@ -115,7 +115,7 @@ def run(out_dir: Path) -> str:
     labels = {"image": "the image itself (shading constant)", "constant": "constant albedo (shading = luma)",
               "retinex15": "Retinex, sigma 15 px", "retinex5": "Retinex, sigma 5 px",
               "ours": "ours (`scene.run_pipeline`, defaults)"}
-    mrows = [[labels[k]] + [float(v) for v in means[k]] for k in per]
+    mrows = [[labels[k]] + [f"{float(v):.4f}" for v in means[k]] for k in per]
     ok = means["ours"][0] <= CONSTANT_ALBEDO_MSE
     lines = [
         "## Intrinsic decomposition on MPI Sintel (issue 12)",
