@@ -13,9 +13,7 @@ Writes ``color.png`` (dim 8-bit sRGB capture), ``depth.png`` (16-bit millimetres
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 
@@ -31,27 +29,24 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0, help="random seed of the scene (default 0)")
     ap.add_argument("--size", type=_size, default=(640, 480), help="image size WIDTHxHEIGHT in pixels")
-    ap.add_argument("--out", type=Path, required=True, help="output folder (replaced if it exists)")
+    ap.add_argument("--out", type=Path, required=True,
+                    help="output folder (an earlier synthetic scene folder is replaced; anything else is refused)")
     ap.add_argument("--bright", action="store_true", help="normal exposure instead of a dim capture")
     ap.add_argument("--untextured", action="store_true", help="piecewise-constant albedo only")
     ap.add_argument("--no-noise", action="store_true", help="no sensor noise, no depth noise or holes")
     args = ap.parse_args(argv)
 
+    from geo_relight.outputs import atomic_dir, check_output_dir
     from geo_relight.synthetic import make_room_scene, save_scene
 
+    def ours(p: Path) -> bool:  # what save_scene writes
+        return (p / "gt.npz").is_file() and (p / "intrinsics.json").is_file()
+
     try:
+        check_output_dir(args.out, ours, "synthetic scene folder")  # before the rendering, not after
         scene = make_room_scene(args.seed, *args.size, dim=not args.bright, textured=not args.untextured,
                                 noise=not args.no_noise)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=".tmp_synthetic_", dir=args.out.parent))
-        try:
-            save_scene(scene, tmp)
-            tmp.chmod(0o755)  # mkdtemp makes it private
-            if args.out.exists():
-                shutil.rmtree(args.out)
-            tmp.rename(args.out)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        atomic_dir(args.out, lambda tmp: save_scene(scene, tmp), is_ours=ours, what="synthetic scene folder")
     except (ValueError, OSError) as exc:
         print(f"make_synthetic: error: {exc}", file=sys.stderr)
         return 1

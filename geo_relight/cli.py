@@ -8,18 +8,20 @@ Subcommands
 ``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
 ``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
 
-Library errors become one line on stderr and exit status 2; outputs are
-written to a temporary name first and renamed, so a failed run leaves no
-half-written file.
+Library errors become one line on stderr and exit status 2 (an interrupt:
+status 130). Outputs go through :mod:`geo_relight.outputs`: written under a
+temporary name and swapped in, so a failed or interrupted run leaves nothing
+half-written; an output folder may replace only an earlier one of the tool's
+(a bundle by its ``scene.json``), and an output file an existing one only
+with ``--overwrite``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
+import re
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -41,18 +43,44 @@ def _vec3(text: str) -> list[float]:
     return _floats(text, 3, "a direction/color")
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename onto ``path`` (same folder, same extension)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+#: Options whose value is a comma-separated vector: "-1,0,0" is their value, not an option.
+VECTOR_OPTIONS = ("--add-light", "--remove-light", "--color")
+_VECTOR = re.compile(r"^[-+]?[\d.]+(?:[eE][-+]?\d+)?(?:,[-+]?[\d.]+(?:[eE][-+]?\d+)?)*$")
+
+
+def _join_vector_values(argv: list[str]) -> list[str]:
+    """``--add-light -1,0,0`` -> ``--add-light=-1,0,0``: argparse takes a value starting with "-" for an option."""
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in VECTOR_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") and _VECTOR.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
+def _write_file(path, write, overwrite: bool) -> None:
+    """Write one output file atomically (:func:`geo_relight.outputs.atomic_file`)."""
+    from .outputs import atomic_file
+
+    atomic_file(path, write, overwrite=overwrite)
+
+
+def _check_image_out(path: str, overwrite: bool) -> Path:
+    """Fail before the work, not after it: the output's extension and whether it may be written."""
+    from .outputs import check_output_file
+
+    out = Path(path)
+    if out.suffix.lower() not in (".png", ".npy", ".exr"):
+        raise ValueError(f"output {out}: extension must be .png, .npy or .exr, got {out.suffix.lower() or 'none'!r}")
+    return check_output_file(out, overwrite=overwrite)
+
+
+def _add_overwrite(parser) -> None:
+    parser.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,7 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--normal-radius", type=float, default=0.05, help="normal estimation search radius in metres"
     )
     d.add_argument("--normal-max-nn", type=int, default=30, help="normal estimation neighbour count")
-    d.add_argument("--out", required=True, help="bundle directory to write")
+    d.add_argument(
+        "--out", required=True,
+        help="bundle folder to write; may replace only an earlier bundle (a folder with scene.json) or an empty folder",
+    )
     d.add_argument("--quiet", action="store_true", help="no progress messages")
 
     e = sub.add_parser("envmap", help="export the environment map of a bundle")
@@ -100,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--layout", default="cross", choices=("cross", "faces", "equirect"))
     e.add_argument("--size", type=int, default=64, help="cube face size in pixels (equirect: height)")
     e.add_argument("--edits", help="edits JSON applied before export")
+    _add_overwrite(e)
 
     r = sub.add_parser("relight", help="render a bundle under edited lighting")
     r.add_argument("bundle", help="scene bundle directory")
@@ -132,15 +164,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep the photo's sensor noise (default: render with an NL-means-denoised reflectance)",
     )
     r.add_argument("--out", required=True, help="output .png (8-bit sRGB) or .npy/.exr (linear float32)")
+    _add_overwrite(r)
 
     n = sub.add_parser("enhance", help="LIME / gamma low-light enhancement baselines")
     n.add_argument("rgb", help="color image")
     n.add_argument("--method", choices=("lime", "gamma"), required=True)
     n.add_argument("--gamma", type=float, default=0.7, help="gamma (LIME: I * T^(gamma-1); plain: I^gamma)")
     n.add_argument("--out", required=True, help="output .png/.npy/.exr")
+    _add_overwrite(n)
 
     m = sub.add_parser("demo", help="run everything on the embedded synthetic scene")
-    m.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    m.add_argument(
+        "--out", default="demo_out", help="output folder (default demo_out); may replace only an earlier demo output"
+    )
     m.add_argument("--size", default="640x480", help="WxH of the synthetic scene")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--quiet", action="store_true")
@@ -181,8 +217,10 @@ def _progress(quiet: bool):
 
 def _cmd_decompose(args) -> None:
     from .geometry import NormalConfig
-    from .scene import PipelineConfig, Scene
+    from .outputs import check_output_dir
+    from .scene import PipelineConfig, Scene, is_bundle
 
+    check_output_dir(args.out, is_bundle, "geo_relight scene bundle (no scene.json)")  # before minutes of work
     config = PipelineConfig(normals=NormalConfig(args.normal_radius, args.normal_max_nn))
     if args.no_refine:
         config = PipelineConfig(normals=config.normals, refine=None)
@@ -201,51 +239,73 @@ def _cmd_decompose(args) -> None:
 
 
 def _cmd_envmap(args) -> None:
+    import os
+    import shutil
+    import tempfile
+
+    from .envmap import _face_paths
+    from .outputs import TEMP_TAG, check_output_file
     from .scene import Scene
 
+    out = Path(args.out)
+    if out.suffix.lower() not in (".png", ".exr"):
+        raise ValueError(f"envmap path must end in .png or .exr, got {out.name!r}")
+    targets = _face_paths(out) if args.layout == "faces" else [out]  # faces: six files named after out
+    for t in targets:
+        check_output_file(t, overwrite=args.overwrite)
     scene = Scene.load(args.bundle)
     edits = args.edits or ()
     base = Path(args.edits).resolve().parent if args.edits else None
-    out = Path(args.out)
 
     def export(path):
         scene.export_envmap(path, edits=edits, layout=args.layout, size=args.size, base_dir=base)
 
-    if args.layout == "faces":  # six files named after ``out``: written as they are
-        export(out)
-    else:
-        _atomic_write(out, export)
+    if args.layout != "faces":
+        _write_file(out, export, args.overwrite)
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.stem}{TEMP_TAG}", dir=out.parent))
+    try:  # all six faces first, then each moved into place
+        export(tmp / out.name)
+        for t in targets:
+            _write_file(t, lambda p, t=t: os.replace(tmp / t.name, p), args.overwrite)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _cmd_relight(args) -> None:
     from .io import write_image
     from .scene import Scene
 
+    out = _check_image_out(args.out, args.overwrite)
     scene = Scene.load(args.bundle)
     if args.edits:
         edits, base = args.edits, Path(args.edits).resolve().parent
     else:
         edits, base = edits_from_args(args), Path.cwd()
     img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None)
-    _atomic_write(Path(args.out), lambda t: write_image(t, img))
+    _write_file(out, lambda t: write_image(t, img), args.overwrite)
 
 
 def _cmd_enhance(args) -> None:
     from .baselines import gamma_correct, lime
     from .io import read_color, write_image
 
+    out = _check_image_out(args.out, args.overwrite)
     rgb = read_color(args.rgb)
-    out = lime(rgb, gamma=args.gamma) if args.method == "lime" else gamma_correct(rgb, args.gamma)
-    _atomic_write(Path(args.out), lambda t: write_image(t, out))
+    img = lime(rgb, gamma=args.gamma) if args.method == "lime" else gamma_correct(rgb, args.gamma)
+    _write_file(out, lambda t: write_image(t, img), args.overwrite)
 
 
 def _cmd_demo(args) -> None:
-    from .demo import run_demo
+    from .demo import is_demo_output, run_demo
+    from .outputs import check_output_dir
 
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError as exc:
         raise ValueError(f"--size must be WxH, e.g. 640x480, got {args.size!r}") from exc
+    check_output_dir(args.out, is_demo_output, "geo_relight demo folder")
     out = run_demo(args.out, width=w, height=h, seed=args.seed, progress=_progress(args.quiet))
     print(f"demo written to {out} (contact sheet: {out / 'contact_sheet.png'})", file=sys.stderr)
 
@@ -256,9 +316,13 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 def main(argv=None) -> int:
     """Entry point of the ``geo-relight`` console script."""
+    from .outputs import install_signal_handlers, restore_signal_handlers
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_vector_values(list(sys.argv[1:] if argv is None else argv)))
     warnings.showwarning = _show_warning
+    # SIGTERM cleans up like Ctrl-C: no partial output, no temporary folder
+    old_handlers = install_signal_handlers() if threading_is_main() else {}
     commands = {
         "decompose": _cmd_decompose,
         "envmap": _cmd_envmap,
@@ -272,7 +336,19 @@ def main(argv=None) -> int:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"geo-relight {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"geo-relight {args.command}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    finally:
+        restore_signal_handlers(old_handlers)
     return 0
+
+
+def threading_is_main() -> bool:
+    """Signal handlers can only be installed from the main thread (``main`` may run in a worker)."""
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":  # pragma: no cover

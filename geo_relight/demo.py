@@ -48,6 +48,11 @@ def run_demo(
 ) -> Path:
     """Generate the default scene, decompose it, relight it, write ``contact_sheet.png``.
 
+    The folder is built under a temporary name and swapped in
+    (:func:`geo_relight.outputs.atomic_dir`): ``out_dir`` may exist only as an
+    earlier demo output (it has ``contact_sheet.png`` and ``bundle/scene.json``)
+    or as an empty folder.
+
     Returns
     -------
     out : Path
@@ -55,19 +60,35 @@ def run_demo(
         ``bundle/`` (the scene bundle), ``edits/*.json``, ``relit_*.png``,
         ``envmap_*.png`` and ``contact_sheet.png``.
     """
+    from .outputs import atomic_dir
+
+    final = Path(out_dir).absolute()
+    return atomic_dir(
+        out_dir, lambda tmp: _build_demo(tmp, final, width, height, seed, progress or (lambda msg: None)),
+        is_ours=is_demo_output, what="geo_relight demo folder (no contact_sheet.png and bundle/)",
+    )
+
+
+def is_demo_output(path) -> bool:
+    """Whether ``path`` is a folder written by :func:`run_demo`."""
+    p = Path(path)
+    return (p / "contact_sheet.png").is_file() and (p / "bundle" / "scene.json").is_file()
+
+
+def _build_demo(out: Path, final: Path, width: int, height: int, seed: int, say) -> None:
     from . import io, synthetic
     from .scene import Scene
     from .viz import contact_sheet, display, normals_to_rgb
 
-    say = progress or (lambda msg: None)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     say(f"generating the synthetic scene (seed {seed}, {width}x{height})")
     syn = synthetic.make_room_scene(seed=seed, width=width, height=height)
     paths = synthetic.save_scene(syn, out / "input")
     scene = Scene.from_files(
         paths["color"], paths["depth"], intrinsics=str(paths["intrinsics"]), progress=say
     )
+    # the bundle records where its inputs will be once the folder is in place, not the temporary name
+    scene.meta["inputs"] = {k: v.replace(str(out), str(final)) if isinstance(v, str) else v
+                            for k, v in scene.meta["inputs"].items()}
     scene.save(out / "bundle")
     scene = Scene.load(out / "bundle")
 
@@ -96,4 +117,3 @@ def run_demo(
     io.write_png8(
         out / "contact_sheet.png", contact_sheet(tiles, cols=4).astype(np.float32) / 255.0, srgb=False
     )
-    return out

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -44,7 +42,7 @@ from .geometry import NormalConfig, check_rgbd
 from .viz import display as _display
 from .viz import normals_to_rgb
 
-__all__ = ["PipelineConfig", "Scene", "run_pipeline", "ARRAY_NAMES"]
+__all__ = ["PipelineConfig", "Scene", "run_pipeline", "is_bundle", "ARRAY_NAMES"]
 
 #: Arrays of a bundle, in the order they are produced.
 ARRAY_NAMES = (
@@ -252,21 +250,27 @@ class Scene:
     # ---- bundle I/O -----------------------------------------------------------------------------
 
     def save(self, directory) -> Path:
-        """Write the bundle atomically (into a temporary folder, then renamed over ``directory``)."""
-        from . import io
+        """Write the bundle atomically: built in a temporary folder, then swapped in for ``directory``.
 
-        target = Path(directory).resolve()
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
+        ``directory`` may exist only as a previous bundle (it has a
+        ``scene.json``) or as an empty folder; anything else raises
+        :class:`geo_relight.outputs.OutputExistsError` (a ``ValueError``) and
+        nothing is touched. The old bundle stays readable until the new one
+        is complete (:func:`geo_relight.outputs.atomic_dir`).
+        """
+        from . import io
+        from .outputs import atomic_dir
+
+        meta = dict(self.meta)
+        meta["intrinsics"] = self.intrinsics.to_dict()
+        meta.setdefault("versions", _versions())
+        meta["arrays"] = [n for n in ARRAY_NAMES if getattr(self, n) is not None]
+
+        def build(tmp: Path) -> None:
             for name in ARRAY_NAMES:
                 arr = getattr(self, name)
                 if arr is not None:
                     np.save(tmp / f"{name}.npy", arr)
-            meta = dict(self.meta)
-            meta["intrinsics"] = self.intrinsics.to_dict()
-            meta.setdefault("versions", _versions())
-            meta["arrays"] = [n for n in ARRAY_NAMES if getattr(self, n) is not None]
             if self.irradiance is not None:
                 (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2))
             self._write_previews(tmp, io)
@@ -275,16 +279,8 @@ class Scene:
                 meta["envmap_exposure"] = self.meta["envmap_exposure"]
             io.write_ply(tmp / "cloud.ply", self.cloud())
             (tmp / "scene.json").write_text(json.dumps(_jsonable(meta), indent=2))
-            if target.exists():
-                old = target.with_name(f".{target.name}.old.{os.getpid()}")
-                target.rename(old)
-                tmp.rename(target)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+
+        target = atomic_dir(directory, build, is_ours=is_bundle, what="geo_relight scene bundle (no scene.json)")
         self.meta = meta
         return target
 
@@ -325,6 +321,11 @@ class Scene:
         if (d / "sh.json").is_file():
             irr = np.asarray(json.loads((d / "sh.json").read_text())["irradiance"], dtype=np.float64)
         return cls(intrinsics=Intrinsics.from_dict(meta["intrinsics"]), irradiance=irr, meta=meta, **arrays)
+
+
+def is_bundle(path) -> bool:
+    """Whether ``path`` is a folder written by :meth:`Scene.save` (it holds ``scene.json``)."""
+    return (Path(path) / "scene.json").is_file()
 
 
 def _sh_json(irradiance: np.ndarray) -> dict:
