@@ -7,9 +7,10 @@ Subcommands
 ``relight DIR ... --out OUT``       render the scene under edited lighting
 ``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
 ``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
+``batch MANIFEST --edits E --out DIR``  every frame of a manifest, as Dask tasks
 
 Library errors become one line on stderr and exit status 2 (an interrupt:
-status 130). Outputs go through :mod:`geo_relight.outputs`: written under a
+status 130; ``batch``: status 1 when some frames failed). Outputs go through :mod:`geo_relight.outputs`: written under a
 temporary name and swapped in, so a failed or interrupted run leaves nothing
 half-written; an output folder may replace only an earlier one of the tool's
 (a bundle by its ``scene.json``), and an output file an existing one only
@@ -77,6 +78,16 @@ def _check_image_out(path: str, overwrite: bool) -> Path:
     if out.suffix.lower() not in (".png", ".npy", ".exr"):
         raise ValueError(f"output {out}: extension must be .png, .npy or .exr, got {out.suffix.lower() or 'none'!r}")
     return check_output_file(out, overwrite=overwrite)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
 
 
 def _add_overwrite(parser) -> None:
@@ -180,6 +191,41 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--size", default="640x480", help="WxH of the synthetic scene")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--quiet", action="store_true")
+
+    b = sub.add_parser(
+        "batch", help="decompose and relight every frame of a manifest, as Dask tasks (local or on a cluster)"
+    )
+    b.add_argument(
+        "manifest",
+        help="CSV or JSON with rgb, depth, intrinsics (preset, JSON file or fx,fy,cx,cy), optional depth_scale, "
+        "depth_format, id; paths relative to the manifest",
+    )
+    b.add_argument(
+        "--edits", action="append", required=True, metavar="EDITS.json",
+        help="edits JSON (repeatable); each frame gets <id>/<edits-name>.png",
+    )
+    b.add_argument(
+        "--out", required=True,
+        help="output folder: new, empty, or an earlier batch output (it has batch_report.json), which is resumed",
+    )
+    b.add_argument(
+        "--scheduler", default="local", metavar="local|ADDRESS",
+        help="'local' (default: a Dask LocalCluster on this machine) or a running scheduler, e.g. tcp://host:8786",
+    )
+    b.add_argument(
+        "--workers", type=_positive_int, metavar="N",
+        help="local worker processes (default: one per core, as memory and the frame count allow)",
+    )
+    b.add_argument(
+        "--threads-per-worker", type=_positive_int, metavar="T",
+        help="frames run at once by each local worker (default 1); the cores left go to each frame's solver",
+    )
+    b.add_argument("--no-refine", action="store_true", help="skip shading-based depth refinement (§3.1)")
+    b.add_argument(
+        "--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)"
+    )
+    b.add_argument("--no-denoise", action="store_true", help="render with the photo's sensor noise kept")
+    b.add_argument("--quiet", action="store_true", help="no progress, only errors and the summary")
     return p
 
 
@@ -310,6 +356,83 @@ def _cmd_demo(args) -> None:
     print(f"demo written to {out} (contact sheet: {out / 'contact_sheet.png'})", file=sys.stderr)
 
 
+class _BatchProgress:
+    """Progress over frames on stderr: a bar that redraws itself on a terminal, one line per frame otherwise."""
+
+    def __init__(self, stream, quiet: bool):
+        self.stream, self.quiet = stream, quiet
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self.width = 0
+
+    def _line(self, text: str) -> None:
+        if self.tty and self.width:
+            self.stream.write("\r" + " " * self.width + "\r")
+            self.width = 0
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def _bar(self, finished: int, todo: int, failed: int) -> None:
+        elapsed = time.perf_counter() - self.t0
+        n = 30
+        fill = int(n * finished / max(todo, 1))
+        eta = f", ~{_hms(elapsed / finished * (todo - finished))} left" if 0 < finished < todo else ""
+        text = (f"[{'#' * fill}{'.' * (n - fill)}] {finished}/{todo} frames"
+                f"{f', {failed} failed' if failed else ''}, {_hms(elapsed)}{eta}")
+        self.stream.write("\r" + text.ljust(self.width))
+        self.stream.flush()
+        self.width = len(text)
+
+    def __call__(self, event: str, info: dict) -> None:
+        if event == "start":
+            self.t0 = time.perf_counter()  # the bar's clock starts with the frames, not the cluster
+            if info.get("skipped"):
+                self._line(f"batch: {info['skipped']} of {info['total']} frames already complete, skipped")
+            if not info["todo"]:
+                return
+            self._line(f"batch: {info['todo']} frame(s) on {info['scheduler']}")
+            if info.get("dashboard"):
+                self._line(f"batch: Dask dashboard at {info['dashboard']}")
+            if self.tty and not self.quiet:
+                self._bar(0, info["todo"], 0)
+            return
+        f, t = info["finished"], info["todo"]
+        if info["status"] == "failed":
+            self._line(f"batch: frame {info['id']} failed: {info.get('error', '?')}")
+        elif not self.tty and not self.quiet:
+            secs = info.get("timings_s", {}).get("total")
+            self._line(f"[{time.perf_counter() - self.t0:7.1f} s] {f}/{t} frame {info['id']} done"
+                       + (f" in {secs:.1f} s" if secs is not None else ""))
+        if self.tty and not self.quiet:
+            self._bar(f, t, info["failed"])
+            if f == t:
+                self.stream.write("\n")
+                self.width = 0
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
+
+
+def _cmd_batch(args) -> int:
+    from .batch import BatchOptions, run_batch
+
+    options = BatchOptions(refine=not args.no_refine, model=args.model, denoise=False if args.no_denoise else None)
+    show = _BatchProgress(sys.stderr, args.quiet)
+    try:
+        res = run_batch(args.manifest, args.edits, args.out, scheduler=args.scheduler, workers=args.workers,
+                        threads_per_worker=args.threads_per_worker, options=options, progress=show)
+    except KeyboardInterrupt:
+        show._line(f"geo-relight batch: interrupted; finished frames are kept in {args.out}, "
+                   "run the same command again to resume")
+        return 130
+    c = res.report["counts"]
+    print(f"batch: {c['done']} done, {c['skipped']} skipped, {c['failed']} failed of {c['frames']}; "
+          f"report {res.path}", file=sys.stderr)
+    return 1 if c["failed"] else 0
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"geo-relight: warning: {message}", file=sys.stderr)
 
@@ -329,9 +452,10 @@ def main(argv=None) -> int:
         "relight": _cmd_relight,
         "enhance": _cmd_enhance,
         "demo": _cmd_demo,
+        "batch": _cmd_batch,
     }
     try:
-        commands[args.command](args)
+        status = commands[args.command](args)
     except (ValueError, OSError, json.JSONDecodeError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"geo-relight {args.command}: error: {msg}", file=sys.stderr)
@@ -341,7 +465,7 @@ def main(argv=None) -> int:
         return 130
     finally:
         restore_signal_handlers(old_handlers)
-    return 0
+    return int(status or 0)
 
 
 def threading_is_main() -> bool:

@@ -977,12 +977,10 @@ _POOL_LOCK = threading.Lock()
 
 
 def _n_threads() -> int:
-    """CPUs this process may run on (at most 4: the products are memory-bound)."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        n = os.cpu_count() or 1
-    return max(1, min(4, n))
+    """``GEO_RELIGHT_THREADS``, else the CPUs this process may run on; at most 4 (the products are memory-bound)."""
+    from .threads import n_threads
+
+    return n_threads(cap=4)
 
 
 def _pool() -> ThreadPoolExecutor:
