@@ -403,6 +403,7 @@ def plan_local_cluster(
     *,
     workers: int | None = None,
     threads_per_worker: int | None = None,
+    solver_threads: int | None = None,
     cpus: int | None = None,
     memory_bytes: float | None = None,
     frame_pixels: int | None = None,
@@ -419,8 +420,9 @@ def plan_local_cluster(
     ----------
     n_frames : int
         Frames to process (>= 1).
-    workers, threads_per_worker : int, optional
-        The user's choice; the other values adapt.
+    workers, threads_per_worker, solver_threads : int, optional
+        The user's choice (``solver_threads``: ``GEO_RELIGHT_THREADS``); the
+        other values adapt.
     cpus : int, optional
         Cores to use (default :func:`geo_relight.threads.available_cpus`).
     memory_bytes : float, optional
@@ -434,7 +436,8 @@ def plan_local_cluster(
     """
     from .threads import available_cpus
 
-    for name, v in (("workers", workers), ("threads_per_worker", threads_per_worker)):
+    for name, v in (("workers", workers), ("threads_per_worker", threads_per_worker),
+                    ("solver_threads", solver_threads)):
         if v is not None and (not isinstance(v, int) or v < 1):
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
     cpus = available_cpus() if cpus is None else max(1, int(cpus))
@@ -449,8 +452,8 @@ def plan_local_cluster(
     threads = threads_per_worker or 1
     if workers is None:
         by_memory = max(1, int(memory_bytes // (per_frame * threads)))
-        workers = max(1, min(cpus // threads or 1, max(1, n_frames), by_memory))
-    solver = max(1, cpus // (workers * threads))
+        workers = max(1, min(cpus // (threads * (solver_threads or 1)) or 1, max(1, n_frames), by_memory))
+    solver = solver_threads or max(1, cpus // (workers * threads))
     return ClusterPlan(workers, threads, solver)
 
 
@@ -520,20 +523,33 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
 
-def _configure_threads() -> int:
-    """Per-task thread budget on a worker: ``GEO_RELIGHT_THREADS`` if set (a LocalCluster sets it), else the
-    worker's CPUs shared among its task threads; applied to OpenCV as well."""
+_OUR_THREADS: str | None = None  # the value this module put into GEO_RELIGHT_THREADS in this worker process
+
+
+def _configure_threads(budgets: dict | None = None) -> int:
+    """The task's thread budget on its worker, applied to the library (``GEO_RELIGHT_THREADS``) and OpenCV.
+
+    ``GEO_RELIGHT_THREADS`` set by the user (or by the LocalCluster's plan) is
+    kept. Otherwise the budget is ``budgets[this worker]``, the worker host's
+    CPUs shared among all task threads of the workers on that host (the client
+    computes it), or, for a worker that joined later, its CPUs shared among
+    its own task threads.
+    """
+    global _OUR_THREADS
     from .threads import ENV, available_cpus, n_threads
 
-    if not os.environ.get(ENV, "").strip():
-        slots = 1
+    current = os.environ.get(ENV, "").strip()
+    if not current or current == _OUR_THREADS:
+        me, slots = None, 1
         try:
             from distributed import get_worker
 
-            slots = max(1, int(get_worker().state.nthreads))
+            w = get_worker()
+            me, slots = w.address, max(1, int(w.state.nthreads))
         except Exception:  # noqa: BLE001 - not on a worker (called directly)
             pass
-        os.environ[ENV] = str(max(1, available_cpus() // slots))
+        n = (budgets or {}).get(me) or max(1, available_cpus() // slots)
+        _OUR_THREADS = os.environ[ENV] = str(int(n))
     n = n_threads()
     try:
         import cv2
@@ -542,6 +558,16 @@ def _configure_threads() -> int:
     except Exception:  # noqa: BLE001 - OpenCV missing: nothing to configure
         pass
     return n
+
+
+def _thread_budgets(client, probes: dict) -> dict:
+    """Per worker: its host's CPUs divided by the task threads of all workers on that host (>= 1)."""
+    workers = client.scheduler_info(n_workers=-1)["workers"]
+    per_host: dict[str, int] = {}
+    for w in workers.values():
+        per_host[w["host"]] = per_host.get(w["host"], 0) + int(w["nthreads"])
+    return {a: max(1, int(probes[a]["cpus"]) // max(1, per_host[w["host"]]))
+            for a, w in workers.items() if a in probes}
 
 
 def _link_tree(src: Path, dst: Path) -> None:
@@ -573,7 +599,7 @@ def _worker_name() -> str | None:
 
 
 def process_frame(frame: Frame, edits: Sequence[EditsFile], out_dir, options: BatchOptions,
-                  frame_sig: dict, edits_sigs: dict) -> dict:
+                  frame_sig: dict, edits_sigs: dict, thread_budgets: dict | None = None) -> dict:
     """Decompose one frame, save its bundle, render every edits file: the body of one Dask task.
 
     Writes ``out_dir/<id>/`` atomically (built under a temporary name, then
@@ -589,12 +615,12 @@ def process_frame(frame: Frame, edits: Sequence[EditsFile], out_dir, options: Ba
         ``worker``, ``reused_bundle``. Exceptions are caught and reported here,
         so one frame's failure never stops the others.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     record = {"id": frame.id, "row": frame.row, "worker": _worker_name()}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            record["solver_threads"] = _configure_threads()
+            record["solver_threads"] = _configure_threads(thread_budgets)
             record.update(_write_frame(frame, edits, Path(out_dir), options, frame_sig, edits_sigs, t0))
             record["status"] = "done"
         except Exception as exc:  # noqa: BLE001 - reported as the frame's one-line error
@@ -602,7 +628,11 @@ def process_frame(frame: Frame, edits: Sequence[EditsFile], out_dir, options: Ba
     msgs = list(dict.fromkeys(str(w.message).splitlines()[0] for w in caught))
     if msgs:
         record["warnings"] = msgs
-    record.setdefault("timings_s", {})["total"] = round(time.perf_counter() - t0, 3)
+    timings = record.setdefault("timings_s", {})
+    timings["total"] = round(time.perf_counter() - t0, 3)
+    # CPU seconds of the worker process while the task ran: the work itself, whatever else loads the machine
+    # (exact with one task thread per worker)
+    timings["cpu"] = round(time.process_time() - c0, 3)
     return record
 
 
@@ -728,7 +758,7 @@ def _stage_summary(entries: list[dict]) -> dict:
     sums: dict[str, list[float]] = {}
     for e in entries:
         for k, v in e.get("timings_s", {}).items():
-            if e.get("reused_bundle") and k not in ("relight", "total"):
+            if e.get("reused_bundle") and k not in ("relight", "total", "cpu"):
                 continue  # the decomposition of an earlier run
             if k == "relight" and isinstance(v, dict):
                 if v:
@@ -770,7 +800,7 @@ def _local_cluster(plan: ClusterPlan, dashboard_address: str | None):
                 threads_per_worker=plan.threads_per_worker,
                 processes=True,
                 dashboard_address=dashboard_address,
-                silence_logs=logging.ERROR,
+                silence_logs=logging.CRITICAL,  # failures are reported per frame
                 env=env,
             )
     finally:
@@ -849,6 +879,12 @@ def run_batch(
         LocalCluster dashboard (served only when bokeh is installed).
     worker_timeout_s : float
         How long to wait for a remote scheduler to have a worker.
+
+    Notes
+    -----
+    The local cluster's workers are new processes (``spawn``): a script that
+    calls this must guard its top level with ``if __name__ == "__main__":``,
+    as for any Dask LocalCluster or ``multiprocessing`` pool.
 
     Returns
     -------
@@ -930,10 +966,12 @@ def run_batch(
                            write_report=write_report)
             else:
                 say("start", {**info, "scheduler": None, "dashboard": None})
-        except KeyboardInterrupt:
+        except BaseException as exc:
             if local:  # its workers are gone: what they were building is ours to remove
                 report["removed_leftovers"] = leftovers + _clean_leftovers(out)
-            report["status"] = "interrupted"
+            report["status"] = "interrupted" if isinstance(exc, KeyboardInterrupt) else "error"
+            if not isinstance(exc, KeyboardInterrupt):
+                report["error"] = _one_line(exc)
             report["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             write_report(final=True)
             raise
@@ -950,7 +988,10 @@ def _run_tasks(todo, edit_files, out, options, frame_sigs, edits_sigs, entries, 
     with contextlib.ExitStack() as stack:
         t0 = time.perf_counter()
         if local:
+            from .threads import ENV, n_threads
+
             plan = plan_local_cluster(len(todo), workers=workers, threads_per_worker=threads_per_worker,
+                                      solver_threads=n_threads() if os.environ.get(ENV, "").strip() else None,
                                       frame_pixels=_frame_pixels(todo))
             cluster = stack.enter_context(_local_cluster(plan, dashboard_address))
             client = stack.enter_context(Client(cluster))
@@ -981,6 +1022,7 @@ def _run_tasks(todo, edit_files, out, options, frame_sigs, edits_sigs, entries, 
                              "the workers, at the same path")
         report["scheduler"]["start_s"] = round(time.perf_counter() - t0, 3)
         report["scheduler"]["versions"] = sorted({p["geo_relight"] for p in probes.values()})
+        budgets = _thread_budgets(client, probes)
         dash = _dashboard(client)
         report["dashboard"] = dash
         say("start", {**info, "scheduler": described, "dashboard": dash})
@@ -988,7 +1030,7 @@ def _run_tasks(todo, edit_files, out, options, frame_sigs, edits_sigs, entries, 
         futures = {}
         for f in todo:
             fut = client.submit(process_frame, f, edit_files, str(out), options, frame_sigs[f.id], edits_sigs,
-                                key=f"geo_relight-frame-{f.id}-{token}", retries=0, pure=False)
+                                budgets, key=f"geo_relight-frame-{f.id}-{token}", retries=0, pure=False)
             futures[fut] = f
         write_report()
         finished = failed = 0
@@ -999,10 +1041,12 @@ def _run_tasks(todo, edit_files, out, options, frame_sigs, edits_sigs, entries, 
                     rec = fut.result()
                 else:  # the task itself did not return: its worker died (memory, a crash) or it was cancelled
                     exc = fut.exception() if fut.status == "error" else None
-                    rec = {"id": f.id, "row": f.row, "status": "failed",
-                           "error": "the worker died running this frame (out of memory?): " + _one_line(exc)
-                           if exc is not None and type(exc).__name__ == "KilledWorker"
-                           else (_one_line(exc) if exc is not None else f"task {fut.status}")}
+                    if exc is not None and type(exc).__name__ == "KilledWorker":
+                        error = ("every worker that ran this frame died (out of memory, or a crash in native "
+                                 "code); see the worker logs")
+                    else:
+                        error = _one_line(exc) if exc is not None else f"task {fut.status}"
+                    rec = {"id": f.id, "row": f.row, "status": "failed", "error": error}
                 fut.release()
                 entries[f.id] = rec
                 finished += 1

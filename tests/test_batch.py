@@ -231,3 +231,8 @@ def test_out_must_be_ours_and_manifest_errors_write_nothing(dataset, tmp_path, c
     assert not out.exists()
     assert main(_args(dataset, out, "--scheduler", "tcp://127.0.0.1:8786", "--workers", "2")) == 2
     assert "--workers/--threads-per-worker size the local cluster" in capsys.readouterr().err
+
+
+def test_plan_keeps_the_users_solver_threads():
+    p = batch.plan_local_cluster(10, solver_threads=2, cpus=8, memory_bytes=1e12)
+    assert p == batch.ClusterPlan(4, 1, 2)
