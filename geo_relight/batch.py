@@ -1022,6 +1022,9 @@ def _run_tasks(todo, edit_files, out, options, frame_sigs, edits_sigs, entries, 
                              "the workers, at the same path")
         report["scheduler"]["start_s"] = round(time.perf_counter() - t0, 3)
         report["scheduler"]["versions"] = sorted({p["geo_relight"] for p in probes.values()})
+        if report["scheduler"]["versions"] != [__version__]:
+            warnings.warn(f"the workers run geo_relight {', '.join(report['scheduler']['versions'])}, this client "
+                          f"{__version__}; results follow the workers' version", stacklevel=3)
         budgets = _thread_budgets(client, probes)
         dash = _dashboard(client)
         report["dashboard"] = dash
