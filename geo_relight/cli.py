@@ -7,6 +7,9 @@ Subcommands
 ``relight DIR ... --out OUT``       render the scene under edited lighting
 ``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
 ``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
+``view DIR``                        the pyvista relighting viewer (``--screenshot OUT.png``: off-screen)
+``compare-normals DIR``             raw vs refined normals in 3-D, their angular difference
+``report DIR --out report.png``     a labelled contact sheet of a bundle
 
 Library errors become one line on stderr and exit status 2 (an interrupt:
 status 130). Outputs go through :mod:`geo_relight.outputs`: written under a
@@ -180,6 +183,33 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--size", default="640x480", help="WxH of the synthetic scene")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--quiet", action="store_true")
+
+    v = sub.add_parser("view", help="the 3-D relighting viewer: the cloud lit like the 2-D image, widgets, picking")
+    v.add_argument("bundle", help="scene bundle directory")
+    v.add_argument("--edits", help="edits JSON to start from (default: none; a light from above for --screenshot)")
+    v.add_argument("--screenshot", metavar="OUT.png",
+                   help="render off-screen (EGL, no display needed), write the window as PNG and exit")
+    v.add_argument("--window", default="1280x720", help="window size WxH in pixels (default 1280x720)")
+    v.add_argument("--stride", type=int, default=None,
+                   help="draw every N-th pixel's point (default: at most 80000 points; 1: every valid pixel)")
+    v.add_argument("--mesh", action="store_true", help="start with the depth mesh instead of the points")
+    v.add_argument("--save-edits", default="edits.json", help="where key s writes the edits (default edits.json)")
+    v.add_argument("--save-image", default="relit.png", help="where key s writes the relit image (default relit.png)")
+    _add_overwrite(v)
+
+    c = sub.add_parser("compare-normals", help="raw vs refined normals in 3-D and their angular difference")
+    c.add_argument("bundle", help="scene bundle directory")
+    c.add_argument("--screenshot", metavar="OUT.png", help="render off-screen, write the window as PNG and exit")
+    c.add_argument("--glyphs", type=int, default=0, metavar="N",
+                   help="draw normal arrows on about N points of each cloud (default 0: none)")
+    c.add_argument("--window", default="1800x600", help="window size WxH in pixels (default 1800x600)")
+    _add_overwrite(c)
+
+    rp = sub.add_parser("report", help="a labelled contact sheet of a bundle (input, depth, normals, R S H, relit)")
+    rp.add_argument("bundle", help="scene bundle directory")
+    rp.add_argument("--out", required=True, help="output .png")
+    rp.add_argument("--tile-width", type=int, default=320, help="tile width in pixels (default 320)")
+    _add_overwrite(rp)
     return p
 
 
@@ -310,6 +340,53 @@ def _cmd_demo(args) -> None:
     print(f"demo written to {out} (contact sheet: {out / 'contact_sheet.png'})", file=sys.stderr)
 
 
+def _size(text: str, what: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        w = h = 0
+    if w <= 0 or h <= 0:
+        raise ValueError(f"{what} must be WxH in pixels, e.g. 1280x720, got {text!r}")
+    return w, h
+
+
+def _cmd_view(args) -> None:
+    from viewers.relight_view import view
+
+    if args.screenshot:
+        from .outputs import check_output_file
+
+        check_output_file(args.screenshot, overwrite=args.overwrite)
+    v = view(args.bundle, edits=args.edits, screenshot=args.screenshot, overwrite=args.overwrite,
+             window_size=_size(args.window, "--window"), stride=args.stride, mesh=args.mesh,
+             save_edits=args.save_edits, save_image=args.save_image)
+    if args.screenshot:
+        print(f"wrote {args.screenshot}", file=sys.stderr)
+    if v.status:
+        print(f"geo-relight view: {v.status}", file=sys.stderr)
+
+
+def _cmd_compare_normals(args) -> None:
+    from viewers.compare import compare_normals
+
+    if args.screenshot:
+        from .outputs import check_output_file
+
+        check_output_file(args.screenshot, overwrite=args.overwrite)
+    result = compare_normals(args.bundle, screenshot=args.screenshot, glyphs=args.glyphs,
+                             window_size=_size(args.window, "--window"), overwrite=args.overwrite)
+    print(result.histogram_text(), flush=True)
+    if args.screenshot:
+        print(f"wrote {args.screenshot}", file=sys.stderr)
+
+
+def _cmd_report(args) -> None:
+    from viewers.report import write_report
+
+    out = write_report(args.bundle, args.out, overwrite=args.overwrite, tile_width=args.tile_width)
+    print(f"wrote {out}", file=sys.stderr)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"geo-relight: warning: {message}", file=sys.stderr)
 
@@ -329,6 +406,9 @@ def main(argv=None) -> int:
         "relight": _cmd_relight,
         "enhance": _cmd_enhance,
         "demo": _cmd_demo,
+        "view": _cmd_view,
+        "compare-normals": _cmd_compare_normals,
+        "report": _cmd_report,
     }
     try:
         commands[args.command](args)
