@@ -129,7 +129,9 @@ class RelightViewer:
         self._shown = False
         self._kdtree: dict = {}
         self.window_size = tuple(int(v) for v in window_size)
+        self._building = True  # pyvista calls slider callbacks once when it creates them: ignored
         self._build(off_screen)
+        self._building = False
         self.update()
 
     # ---- construction -------------------------------------------------------------------------------
@@ -391,7 +393,7 @@ class RelightViewer:
     # ---- callbacks (widgets, keys, picking) ------------------------------------------------------------
 
     def _changed(self, changed: bool, *, preview: bool = False) -> bool:
-        if changed:
+        if changed and not self._building:
             self.status = ""
             self.update(preview=preview)
         return changed
@@ -411,6 +413,8 @@ class RelightViewer:
 
     def on_radius(self, value) -> bool:
         """Radius slider (degrees); a preview while dragged."""
+        if self._building:
+            return False
         self._dragging = True
         return self._changed(self.state.set_radius(value), preview=True)
 
@@ -423,16 +427,26 @@ class RelightViewer:
 
     def on_intensity(self, value) -> bool:
         """Intensity slider (multiples of the environment's mean radiance for cap lights)."""
+        if self._building:
+            return False
         return self._changed(self.state.set_intensity(value))
 
     def on_exposure(self, value) -> bool:
+        """Exposure slider (the trailing ``exposure`` edit's gain)."""
+        if self._building:
+            return False
         return self._changed(self.state.set_exposure(value))
 
     def on_gamma(self, value) -> bool:
+        """Gamma slider (the trailing ``gamma`` edit)."""
+        if self._building:
+            return False
         return self._changed(self.state.set_gamma(value))
 
     def on_color_preset(self, name) -> bool:
         """Colour preset slider: a name of :data:`viewers.state.COLOR_PRESETS`."""
+        if self._building:
+            return False
         return self._changed(self.state.set_color(name))
 
     def on_mesh(self, flag) -> bool:

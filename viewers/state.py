@@ -210,6 +210,8 @@ class EditState:
         self.color_name = cfg.color
         lights = [i for i, e in enumerate(ops) if e["type"] in _SELECTABLE]
         self.selected: int | None = lights[-1] if lights else None
+        if self.selected is not None:  # the controls start at the selected light's values
+            self._adopt(ops[self.selected])
         self._undo: list[_Snapshot] = []
         self._merge_key = None
 
@@ -323,7 +325,7 @@ class EditState:
         c = tuple(_vec(rgb, 3))
         self.color, self.color_name = c, name
         sel = self.selected_edit
-        if sel is None or sel["type"] not in LIGHT_TYPES or sel.get("color") == list(c):
+        if sel is None or sel["type"] not in LIGHT_TYPES or sel.get("color", [1.0, 1.0, 1.0]) == list(c):
             return False
         self._push()
         self._break_merge()
