@@ -166,7 +166,7 @@ class RelightViewer:
                                            interaction_event="always", test_callback=False)
         self._sphere.AddObserver("EndInteractionEvent", lambda *_: self.end_drag())
         self._camera_3d(centre)
-        W, H = self.window_size[0] // 2, self.window_size[1]  # noqa: N806 - the pane's pixel size
+        H = self.window_size[1]  # noqa: N806 - the pane height in pixels
         p.add_text(_KEYS_HELP, position=(8, H - 18), font_size=8, color="lightgray", name="keys")
         self._text_edits = p.add_text("", position=(8, H - 34), font_size=8, color="white", name="edits")
         self._text_edits.prop.SetVerticalJustificationToTop()
