@@ -23,6 +23,7 @@ BENCHES = [
     "bench_relight",
     "bench_relight_pipeline",
     "bench_pipeline",
+    "bench_viewer",
 ]
 
 

@@ -20,7 +20,7 @@ Controls (each calls one method of :class:`RelightViewer`, which tests call
 directly):
 
 * drag the yellow sphere: the selected cap light's direction (from the
-  cloud's centre toward the sphere; camera frame);
+  pivot (on the ray to the cloud's centre, at 0.6 of its depth) toward the sphere; camera frame);
 * ``p`` with the mouse on the cloud: a point light ``point_offset_m`` off
   the surface along the picked point's normal (an ``add_point_light`` edit);
 * sliders: radius, intensity, exposure, gamma; the colour preset slider;
@@ -154,8 +154,8 @@ class RelightViewer:
         g = self.frames.geometry(True)
         centre = np.median(g.points, axis=0)
         extent = float(np.linalg.norm(np.percentile(g.points, 95, axis=0) - np.percentile(g.points, 5, axis=0)))
-        self._pivot = centre.astype(np.float64)
-        self._handle_r = 0.35 * max(extent, 1e-3)
+        self._pivot = 0.6 * centre.astype(np.float64)  # in front of the scene, where the handle stays visible
+        self._handle_r = 0.22 * max(extent, 1e-3)
         self._line = pv.Line(self._pivot, self._handle_pos())
         p.add_mesh(self._line, color="yellow", line_width=2, pickable=False, name="direction_line")
         self._markers = pv.PolyData(np.zeros((0, 3), np.float32))
@@ -399,7 +399,7 @@ class RelightViewer:
         return changed
 
     def on_direction_widget(self, center) -> bool:
-        """Direction widget moved to ``center``: the selected cap points from the cloud's centre toward it."""
+        """Direction widget moved to ``center``: the selected cap points from the pivot toward it."""
         d = np.asarray(center, dtype=np.float64) - self._pivot
         if not np.linalg.norm(d) > 0:
             return False
