@@ -46,48 +46,42 @@ def _median_ms(values) -> float:
     return float(np.median(values) * 1000.0)
 
 
-def _edits_timings(v, repeat: int, offset_deg: float = 0.0) -> list[tuple[str, float]]:
-    """Median wall time (ms) of each kind of edit, as its widget triggers it."""
-    rows = []
-    t = []
-    for k in range(repeat):  # intensity slider: same light geometry, shadows cached
-        v.on_intensity(4.0 + 0.5 * k)
-        t.append(v.last_update_s)
-    rows.append(("intensity slider (cast shadows, cached)", _median_ms(t)))
-    t = []
-    for k in range(repeat):
-        v.on_exposure(1.0 + 0.1 * (k + 1))
-        t.append(v.last_update_s)
-    rows.append(("exposure slider", _median_ms(t)))
-    t = []
-    for k in range(repeat):
-        v.on_color_preset(["warm", "cool"][k % 2])
-        t.append(v.last_update_s)
-    rows.append(("colour preset", _median_ms(t)))
-    t = []
+def _timed(fn, *args) -> tuple[float, float]:
+    """(wall, CPU of this process's threads) seconds of one call."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def _row(name, samples) -> tuple[str, float, float]:
+    wall, cpu = zip(*samples, strict=True)
+    return name, _median_ms(wall), _median_ms(cpu)
+
+
+def _edits_timings(v, repeat: int, offset_deg: float = 0.0) -> list[tuple[str, float, float]]:
+    """Median wall and CPU time (ms) of each kind of edit, as its widget triggers it."""
+    rows = [
+        # intensity slider: the same light geometry, its shadows cached
+        _row("intensity slider (cast shadows, cached)",
+             [_timed(v.on_intensity, 4.0 + 0.5 * k) for k in range(repeat)]),
+        _row("exposure slider", [_timed(v.on_exposure, 1.0 + 0.1 * (k + 1)) for k in range(repeat)]),
+        _row("colour preset", [_timed(v.on_color_preset, ["warm", "cool"][k % 2]) for k in range(repeat)]),
+    ]
+    drag = []
     for k in range(repeat):  # direction widget dragged: previews without cast shadows
         a = np.radians(10.0 * (k + 1) + offset_deg)  # directions no earlier run has ray cast
-        v.on_direction_widget(v._pivot + np.array([np.sin(a), -np.cos(a), 0.3]))
-        t.append(v.last_update_s)
-    rows.append(("direction widget drag (preview, no cast shadows)", _median_ms(t)))
-    t0 = time.perf_counter()
-    v.end_drag()
-    rows.append(("end of the drag: a new light geometry, ray cast once", (time.perf_counter() - t0) * 1000.0))
+        drag.append(_timed(v.on_direction_widget, v._pivot + np.array([np.sin(a), -np.cos(a), 0.3])))
+    rows.append(_row("direction widget drag (preview, no cast shadows)", drag))
+    rows.append(_row("end of the drag: a new light geometry, ray cast once", [_timed(v.end_drag)]))
     return rows
 
 
-def _parts(v, repeat: int) -> list[tuple[str, float]]:
-    t_frame, t_draw = [], []
+def _parts(v, repeat: int) -> list[tuple[str, float, float]]:
     edits = v.state.edits
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        v.frames.render(edits)
-        t_frame.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        v.plotter.render_window.Render()
-        t_draw.append(time.perf_counter() - t0)
-    return [("Frames.render: relight + sRGB + environment", _median_ms(t_frame)),
-            ("window render only (drawing, nothing changed)", _median_ms(t_draw))]
+    return [_row("Frames.render: relight + sRGB + environment",
+                 [_timed(v.frames.render, edits) for _ in range(repeat)]),
+            _row("window render only (drawing, nothing changed)",
+                 [_timed(v.plotter.render_window.Render) for _ in range(repeat)])]
 
 
 def bench(size=(640, 480), repeat: int = 7, seed: int = 1, out_dir: Path | None = None) -> dict:
@@ -134,13 +128,15 @@ def report(res: dict) -> str:
             "light's shadows, which the second reuses); "
             f"load average before {run['load_before']}, after {run['load_after']}):",
             "",
-            table(["edit", "ms", "target"],
-                  [(name, ms, ("✔" if ms < TARGET_MS else "✘") if "ray cast" not in name and "only" not in name
-                    and "Frames" not in name else "") for name, ms in run["rows"]]),
+            table(["edit", "wall ms", "CPU ms (all threads)", f"wall < {TARGET_MS:.0f} ms"],
+                  [(name, ms, cpu, ("✔" if ms < TARGET_MS else "✘") if "ray cast" not in name and "only" not in name
+                    and "Frames" not in name else "") for name, ms, cpu in run["rows"]]),
             "",
         ]
     lines.append("The machine is shared: the load averages above are those of the whole host "
-                 "(2 cores), and the timings scale with them.")
+                 "(2 cores), and the wall times scale with them. The CPU column is the work of this "
+                 "process per edit (its llvmpipe threads included): on an idle machine the wall time would "
+                 "be about that or less (less where llvmpipe's threads run in parallel).")
     return "\n".join(lines) + "\n"
 
 

@@ -330,3 +330,35 @@ def test_report(bundle, tmp_path):
     seg_cell = cv2.imread(str(tmp_path / "r2.png"))[2 * tile_h + 22: 3 * tile_h, 3 * 160:]
     assert seg_cell.std() > 10
     assert main(["report", str(bundle), "--out", str(out)]) == 2  # exists: refused without --overwrite
+
+
+def test_view_without_display_says_what_to_do(bundle, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(bundle)]) == 2
+    assert "--screenshot" in capsys.readouterr().err
+
+
+def test_readme_viewer_commands_run(bundle, tmp_path, monkeypatch):
+    """The off-screen commands of the README's viewer block, on the small bundle (scene_tum -> it)."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    i = readme.index("## Viewer, normals comparison, report")
+    block = re.compile(r"```sh\n(.*?)```", re.S).search(readme, i).group(1)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "edits.json").write_text(json.dumps([LIGHT]))
+    ran = 0
+    for line in block.splitlines():
+        words = shlex.split(line, comments=True)
+        assert words[0] == "geo-relight"
+        if "--screenshot" not in words and "--out" not in words:
+            continue  # the interactive window
+        args = [str(bundle) if w == "scene_tum" else w for w in words[1:]]
+        assert main(args) == 0, line
+        out = args[args.index("--screenshot" if "--screenshot" in args else "--out") + 1]
+        assert (tmp_path / out).stat().st_size > 10_000
+        ran += 1
+    assert ran == 3
