@@ -354,7 +354,7 @@ class RelightViewer:
         st = self.state
         sel = st.selected_edit
         if sel is not None and sel["type"] in CAP_TYPES:
-            st.direction = tuple(sel["direction"])
+            st.adopt({"direction": sel["direction"]})
         pos = self._handle_pos()
         self._sphere.SetCenter(*map(float, pos))
         self._line.points[1] = pos

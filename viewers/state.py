@@ -211,7 +211,7 @@ class EditState:
         lights = [i for i, e in enumerate(ops) if e["type"] in _SELECTABLE]
         self.selected: int | None = lights[-1] if lights else None
         if self.selected is not None:  # the controls start at the selected light's values
-            self._adopt(ops[self.selected])
+            self.adopt(ops[self.selected])
         self._undo: list[_Snapshot] = []
         self._merge_key = None
 
@@ -259,13 +259,16 @@ class EditState:
         self._merge_key = None
         sel = self.selected_edit
         if sel is not None:  # the controls follow the restored selection
-            self._adopt(sel)
+            self.adopt(sel)
         return True
 
-    def _adopt(self, e: dict) -> None:
+    def adopt(self, e: dict) -> None:
         """Make the controls' values those of edit ``e`` (after a selection change or undo)."""
         if "direction" in e:
-            self.direction = tuple(e["direction"])
+            try:
+                self.direction = tuple(_vec(_unit(e["direction"], "direction")))
+            except ValueError:  # an invalid loaded edit: the renderer reports it; the controls keep theirs
+                pass
         if "radius_deg" in e:
             self.radius_deg = float(e["radius_deg"])
         if "intensity" in e:
@@ -394,7 +397,7 @@ class EditState:
         after = [i for i, e in enumerate(self.ops) if e["type"] in _SELECTABLE]
         self.selected = before[-1] if before else (after[0] if after else None)
         if self.selected is not None:
-            self._adopt(self.ops[self.selected])
+            self.adopt(self.ops[self.selected])
         return True
 
     def select_next(self) -> bool:
@@ -406,7 +409,7 @@ class EditState:
         changed = nxt != self.selected
         self.selected = nxt
         self._break_merge()
-        self._adopt(self.ops[nxt])
+        self.adopt(self.ops[nxt])
         return changed
 
     def describe(self, max_lines: int = 12) -> str:
