@@ -111,6 +111,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--depth-format", default="auto", choices=DEPTH_FORMATS, help="depth encoding (default: auto)"
     )
     d.add_argument(
+        "--depth-upsample", default="guided", choices=("guided", "nearest", "none"),
+        help="depth smaller than the color: joint-bilateral upsampling guided by the color (default), nearest "
+        "samples, or none (work at the depth's resolution)",
+    )
+    d.add_argument(
+        "--depth-intrinsics",
+        help="the depth camera's intrinsics (same forms as --intrinsics) when its field of view differs from the "
+        "color's",
+    )
+    d.add_argument(
+        "--max-width", type=int, help="work at most this many pixels wide (color area-averaged, intrinsics scaled)"
+    )
+    d.add_argument(
+        "--exif-orientation", default="refuse", choices=("refuse", "apply", "ignore"),
+        help="a JPEG whose EXIF orientation rotates it: refuse (default), apply it, or ignore it (keep the "
+        "stored pixels, which match a depth in the sensor's orientation)",
+    )
+    d.add_argument(
         "--no-refine",
         action="store_true",
         help="skip shading-based depth refinement (paper Fig. 13 ablation)",
@@ -232,6 +250,10 @@ def _cmd_decompose(args) -> None:
         depth_format=args.depth_format,
         config=config,
         progress=_progress(args.quiet),
+        depth_upsample=args.depth_upsample,
+        depth_intrinsics=args.depth_intrinsics,
+        max_width=args.max_width,
+        exif_orientation=args.exif_orientation,
     )
     out = scene.save(args.out)
     if not args.quiet:

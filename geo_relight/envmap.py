@@ -213,7 +213,11 @@ def _validate(raw: dict, base_dir: Path | None) -> Edit:
     cls, required, optional = _SCHEMA[kind]
     unknown = sorted(set(raw) - {"type", *required, *optional})
     if unknown:
-        raise ValueError(f"unknown field {unknown[0]!r}; allowed fields: {', '.join(required + optional)}")
+        import difflib
+
+        close = difflib.get_close_matches(str(unknown[0]), required + optional, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown field {unknown[0]!r}{hint}; allowed fields: {', '.join(required + optional)}")
     missing = [f for f in required if f not in raw]
     if missing:
         raise ValueError(f"missing field {missing[0]!r} (required: {', '.join(required)})")

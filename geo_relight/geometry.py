@@ -22,6 +22,7 @@ from .camera import Intrinsics
 __all__ = [
     "NormalConfig",
     "check_rgbd",
+    "valid_depth",
     "backproject",
     "depth_to_cloud",
     "estimate_normals",
@@ -80,9 +81,21 @@ def check_rgbd(rgb, depth, mask, intrinsics: Intrinsics | None = None) -> None:
         )
 
 
+def valid_depth(depth) -> np.ndarray:
+    """(H, W) bool: depth that is a surface: finite, > 0 and below :data:`geo_relight.io.NO_SURFACE_M`.
+
+    0, NaN, inf and the 1e10+ that renderers store for sky all mean "no surface".
+    """
+    from .io import NO_SURFACE_M
+
+    d = np.asarray(depth)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (d > 0) & (d < NO_SURFACE_M)
+
+
 def _valid(depth, mask):
     d = np.asarray(depth, dtype=np.float32)
-    m = np.isfinite(d) & (d > 0)
+    m = valid_depth(d)
     if mask is not None:
         m &= np.asarray(mask, dtype=bool)
     return d, m

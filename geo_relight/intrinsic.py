@@ -64,6 +64,7 @@ import logging
 import os
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -824,7 +825,14 @@ def estimate_room_light(
     eps = 1e-3 * max(float(np.percentile(blur @ LUMA_WEIGHTS, 99)), 1e-12)
     chrom = ((blur[..., :2] + eps) / (blur.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)
     flat_geo = geo.ravel()
-    _, lab = kmeans2(chrom[flat_geo], int(clusters), minit="++", seed=np.random.default_rng(seed))
+    pts_c = chrom[flat_geo]
+    # a gray or one-coloured image has fewer distinct chromaticities than clusters: k-means++ would divide
+    # by zero and leave clusters empty (warnings for the user, nothing wrong with the labels)
+    k_c = max(1, min(int(clusters), len(np.unique(np.round(pts_c, 4), axis=0))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
+        _, lab = kmeans2(pts_c, k_c, minit="++", seed=np.random.default_rng(seed))
     seg_full = np.full(h * w, -1)
     seg_full[flat_geo] = lab
 

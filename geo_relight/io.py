@@ -29,6 +29,7 @@ __all__ = [
     "srgb_to_linear",
     "linear_to_srgb",
     "read_color",
+    "exif_orientation_of",
     "read_depth",
     "read_pgm",
     "read_exr",
@@ -47,11 +48,16 @@ DEPTH_FORMATS = ("auto", "png16", "pgm16", "nyu-raw", "sun-bitshift", "npy", "ex
 COLOR_EXTS = (".png", ".jpg", ".jpeg", ".ppm", ".pnm", ".bmp", ".tif", ".tiff")
 #: A room's median depth outside this range (metres) means the scale is likely wrong.
 PLAUSIBLE_MEDIAN_M = (0.1, 20.0)
+#: Depth at or beyond this (metres) means "no surface" (sky, far background: renderers store 1e10 and more).
+NO_SURFACE_M = 1e5
 
 
 def _cv2():
     import cv2
 
+    # OpenCV logs decoder complaints ("IHDR chunk shall be first") to stderr besides returning None; the
+    # reader raises its own one-line error instead
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     return cv2
 
 
@@ -80,8 +86,40 @@ def _check_file(path, what: str) -> Path:
     return p
 
 
-def read_color(path) -> np.ndarray:
+#: EXIF orientation tag values -> (cv2.rotate code or None, flip code or None) that display the image upright.
+_EXIF_OPS = {2: (None, 1), 3: ("ROTATE_180", None), 4: (None, 0), 5: ("ROTATE_90_CLOCKWISE", 1),
+             6: ("ROTATE_90_CLOCKWISE", None), 7: ("ROTATE_90_COUNTERCLOCKWISE", 1),
+             8: ("ROTATE_90_COUNTERCLOCKWISE", None)}
+EXIF_ORIENTATION = ("refuse", "apply", "ignore")
+
+
+def exif_orientation_of(path) -> int:
+    """The EXIF orientation tag of an image file (1 = as stored; 1 when there is none)."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - Pillow comes with pyvista
+        return 1
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1) or 1)
+    except Exception:  # noqa: BLE001 - not an image Pillow reads: no orientation to honour
+        return 1
+
+
+def read_color(path, *, exif_orientation: str = "refuse") -> np.ndarray:
     """Read an 8- or 16-bit color image (PNG/JPG/PPM/...) as linear RGB.
+
+    Parameters
+    ----------
+    path : path-like
+    exif_orientation : {"refuse", "apply", "ignore"}
+        What to do with a JPEG/TIFF whose EXIF orientation is not "as
+        stored": its pixels are stored rotated and a depth map carries no such
+        tag, so the two would not line up. ``refuse`` (default) raises a
+        ValueError saying so; ``apply`` rotates/flips the pixels upright
+        (when the depth was saved upright too); ``ignore`` keeps them as
+        stored (when the depth is in the sensor's orientation, as phones
+        store it).
 
     Returns
     -------
@@ -90,7 +128,11 @@ def read_color(path) -> np.ndarray:
         three channels; an alpha channel is dropped.
     """
     cv2 = _cv2()
+    if exif_orientation not in EXIF_ORIENTATION:
+        raise ValueError(f"exif_orientation must be one of {EXIF_ORIENTATION}, got {exif_orientation!r}")
     p = _check_file(path, "color")
+    if p.stat().st_size == 0:
+        raise ValueError(f"color image {p} is an empty file")
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"cannot decode color image {p} (expected PNG, JPG, PPM, BMP or TIFF)")
@@ -100,12 +142,26 @@ def read_color(path) -> np.ndarray:
         scale = 65535.0
     else:
         raise ValueError(f"color image {p} has dtype {img.dtype}; expected 8- or 16-bit")
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim == 2 or img.shape[2] == 1:
+        img = np.repeat(img.reshape(img.shape[0], img.shape[1], 1), 3, axis=2)
     elif img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    tag = exif_orientation_of(p) if exif_orientation != "ignore" else 1
+    if tag in _EXIF_OPS:
+        if exif_orientation == "refuse":
+            raise ValueError(
+                f"color image {p.name} has EXIF orientation {tag} (its pixels are stored rotated or mirrored) "
+                "and a depth map has none, so they may not line up: pass --exif-orientation apply (the depth "
+                "was saved upright) or ignore (the depth is in the sensor's orientation)"
+            )
+        rot, flip = _EXIF_OPS[tag]
+        if rot is not None:
+            img = cv2.rotate(img, getattr(cv2, rot))
+        if flip is not None:
+            img = cv2.flip(img, flip)
+        img = np.ascontiguousarray(img)
     return srgb_to_linear(img.astype(np.float32) / scale)
 
 
@@ -176,6 +232,8 @@ def read_depth(
     depth_scale : float, optional
         Integer units per metre for 16-bit encodings (default 1000, i.e.
         millimetres; TUM uses 5000). Ignored for float and disparity formats.
+        An 8-bit PNG is read only when it is given: such files are almost
+        always visualisations, not measurements.
     depth_format : str
         One of :data:`DEPTH_FORMATS` (see the module docstring).
 
@@ -184,10 +242,14 @@ def read_depth(
     depth : (H, W) float32
         Metres along z; 0 where missing.
     mask : (H, W) bool
-        True where the depth is valid (finite and > 0).
+        True where the depth is valid: finite, > 0 and below
+        :data:`NO_SURFACE_M` (NaN, inf, 0 and values of 1e10 and more mean
+        "no surface", e.g. sky in a rendered frame).
     """
     cv2 = _cv2()
     p = _check_file(path, "depth")
+    if p.stat().st_size == 0:
+        raise ValueError(f"depth map {p} is an empty file")
     fmt = depth_format.lower().replace("_", "-")
     if fmt not in DEPTH_FORMATS:
         raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {depth_format!r}")
@@ -222,10 +284,17 @@ def read_depth(
         v = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if v is None:
             raise ValueError(f"cannot decode depth image {p}")
-        if v.dtype != np.uint16:
+        if v.dtype == np.uint8 and depth_scale is None:
+            raise ValueError(
+                f"{p}: 8-bit depth is almost always a visualisation, not a measurement; "
+                "give --depth-scale (units per metre) to read it anyway"
+            )
+        if v.dtype not in (np.uint16, np.uint8):
             raise ValueError(f"{p}: a {fmt} depth must be 16-bit, got {v.dtype} with shape {v.shape}")
         if v.ndim != 2:
             raise ValueError(f"{p}: depth must have one channel, got shape {v.shape}")
+        if v.dtype == np.uint8 and fmt == "sun-bitshift":
+            raise ValueError(f"{p}: a sun-bitshift depth must be 16-bit, got 8-bit")
         if fmt == "sun-bitshift":
             v = ((v >> 3) | (v << 13)).astype(np.uint16)
         z = v.astype(np.float32) / scale
@@ -233,7 +302,8 @@ def read_depth(
         z = z[..., 0]
     if z.ndim != 2:
         raise ValueError(f"{p}: depth must be a 2-D array, got shape {z.shape}")
-    mask = np.isfinite(z) & (z > 0)
+    with np.errstate(invalid="ignore"):
+        mask = np.isfinite(z) & (z > 0) & (z < NO_SURFACE_M)
     z = np.where(mask, z, 0.0).astype(np.float32)
     if mask.any():
         med = float(np.median(z[mask]))

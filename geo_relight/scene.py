@@ -44,6 +44,12 @@ from .viz import normals_to_rgb
 
 __all__ = ["PipelineConfig", "Scene", "run_pipeline", "is_bundle", "ARRAY_NAMES"]
 
+#: Version of the bundle layout this code writes and the newest it reads (``scene.json`` ``bundle_format``).
+BUNDLE_FORMAT = 1
+
+#: Fewest valid depth pixels, as a fraction of the frame, that the pipeline accepts.
+MIN_VALID_FRACTION = 0.01
+
 #: Arrays of a bundle, in the order they are produced.
 ARRAY_NAMES = (
     "rgb",
@@ -126,12 +132,18 @@ class Scene:
         depth_format: str = "auto",
         config: PipelineConfig | None = None,
         progress: Callable[[str], None] | None = None,
+        **load_options,
     ) -> Scene:
-        """Load a color + depth pair (see :func:`geo_relight.datasets.load_rgbd`) and run the pipeline."""
+        """Load a color + depth pair and run the pipeline.
+
+        ``load_options`` go to :func:`geo_relight.datasets.load_rgbd`
+        (``depth_upsample``, ``depth_intrinsics``, ``max_width``,
+        ``exif_orientation``) and are recorded in ``meta["inputs"]``.
+        """
         from .datasets import load_rgbd
 
         frame = load_rgbd(
-            color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format
+            color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format, **load_options
         )
         scene = run_pipeline(*frame, config=config, progress=progress)
         scene.meta["inputs"] = {
@@ -139,6 +151,7 @@ class Scene:
             "depth": str(depth),
             "depth_scale": depth_scale,
             "depth_format": depth_format,
+            **{k: (v if v is None or isinstance(v, (str, int, float)) else str(v)) for k, v in load_options.items()},
             "intrinsics": intrinsics
             if isinstance(intrinsics, str) or intrinsics is None
             else str(intrinsics),
@@ -263,6 +276,7 @@ class Scene:
 
         meta = dict(self.meta)
         meta["intrinsics"] = self.intrinsics.to_dict()
+        meta["bundle_format"] = BUNDLE_FORMAT
         meta.setdefault("versions", _versions())
         meta["arrays"] = [n for n in ARRAY_NAMES if getattr(self, n) is not None]
 
@@ -304,23 +318,60 @@ class Scene:
 
     @classmethod
     def load(cls, directory) -> Scene:
-        """Read a bundle written by :meth:`save`; arrays come back bit-identical."""
+        """Read a bundle written by :meth:`save`; arrays come back bit-identical.
+
+        Raises
+        ------
+        ValueError
+            Naming the bundle and the file: no ``scene.json``, a bundle format
+            newer than :data:`BUNDLE_FORMAT`, a missing or unreadable array, or
+            arrays whose shapes or dtypes disagree with the intrinsics.
+        """
         d = Path(directory)
         meta_path = d / "scene.json"
         if not meta_path.is_file():
             raise ValueError(f"{d} is not a geo_relight scene bundle (no scene.json)")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = json.loads(meta_path.read_text())
+            intrinsics = Intrinsics.from_dict(meta["intrinsics"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"bundle {d}: scene.json is not readable ({type(exc).__name__}: {exc})") from None
+        fmt = meta.get("bundle_format", 1)  # bundles before the field existed are format 1
+        if not isinstance(fmt, int) or fmt < 1 or fmt > BUNDLE_FORMAT:
+            raise ValueError(
+                f"bundle {d} has format {fmt!r} (written by geo_relight {meta.get('geo_relight', '?')}); this "
+                f"geo_relight {__version__} reads formats 1-{BUNDLE_FORMAT}: re-run decompose, or update geo_relight"
+            )
         arrays = {}
         for name in ARRAY_NAMES:
             p = d / f"{name}.npy"
-            arrays[name] = np.load(p) if p.is_file() else None
+            try:
+                arrays[name] = np.load(p) if p.is_file() else None
+            except (OSError, ValueError, EOFError) as exc:
+                raise ValueError(f"bundle {d}: {name}.npy is not readable ({exc})") from None
         for name in ("rgb", "depth_raw", "depth", "mask", "normals_raw", "normals"):
             if arrays[name] is None:
                 raise ValueError(f"bundle {d} lacks {name}.npy")
+        hw = (intrinsics.height, intrinsics.width)
+        for name, arr in arrays.items():
+            if arr is None:
+                continue
+            want = hw + (3,) if name in ("rgb", "normals_raw", "normals", "reflectance") else hw
+            kind = "b" if name == "mask" else "f"
+            if arr.shape != want or arr.dtype.kind != kind:
+                raise ValueError(
+                    f"bundle {d}: {name}.npy is {arr.dtype} {arr.shape}, expected {'bool' if kind == 'b' else 'float'} "
+                    f"{want} for the {intrinsics.width}x{intrinsics.height} frame of scene.json"
+                )
         irr = None
         if (d / "sh.json").is_file():
-            irr = np.asarray(json.loads((d / "sh.json").read_text())["irradiance"], dtype=np.float64)
-        return cls(intrinsics=Intrinsics.from_dict(meta["intrinsics"]), irradiance=irr, meta=meta, **arrays)
+            try:
+                irr = np.asarray(json.loads((d / "sh.json").read_text())["irradiance"], dtype=np.float64)
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"bundle {d}: sh.json is not readable ({type(exc).__name__}: {exc})") from None
+            if irr.ndim != 1 or irr.shape[0] < 9 or not np.all(np.isfinite(irr)):
+                raise ValueError(f"bundle {d}: sh.json irradiance must be >= 9 finite numbers, got shape {irr.shape}")
+        return cls(intrinsics=intrinsics, irradiance=irr, meta=meta, **arrays)
 
 
 def is_bundle(path) -> bool:
@@ -405,17 +456,20 @@ def run_pipeline(
     -------
     Scene
     """
-    from .geometry import estimate_normals
+    from .geometry import estimate_normals, valid_depth
     from .intrinsic import decompose
     from .relight import estimate_lighting
 
     config = PipelineConfig() if config is None else config
     rgb = np.asarray(rgb, dtype=np.float32)
     depth = np.asarray(depth, dtype=np.float32)
-    mask = np.asarray(mask, dtype=bool) & np.isfinite(depth) & (depth > 0)
     check_rgbd(rgb, depth, mask, intrinsics)
-    if not mask.any():
-        raise ValueError("depth has no valid pixel: nothing to relight")
+    mask = np.asarray(mask, dtype=bool) & valid_depth(depth)
+    if mask.mean() < MIN_VALID_FRACTION:
+        raise ValueError(
+            f"only {100 * mask.mean():.2g} % of the depth pixels are valid (need >= {100 * MIN_VALID_FRACTION:g} %): "
+            "check the depth file, --depth-scale and --depth-format"
+        )
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     timings: dict[str, float] = {}
     say = progress or (lambda msg: None)

@@ -47,10 +47,11 @@ def test_wrong_scale_is_caught():
     assert 1.0 < float(np.median(ok.depth[ok.mask])) < 5.0
 
 
-def test_size_mismatch_is_an_error(tmp_path):
+def test_aspect_mismatch_is_an_error(tmp_path):
+    # sizes may differ (low-resolution depth is upsampled), aspect ratios may not without depth intrinsics
     import cv2
 
     cv2.imwrite(str(tmp_path / "c.png"), np.zeros((10, 12, 3), np.uint8))
     cv2.imwrite(str(tmp_path / "d.png"), np.full((10, 13), 1000, np.uint16))
-    with pytest.raises(ValueError, match="is 12x10 but depth d.png is 13x10"):
+    with pytest.raises(ValueError, match=r"is 12x10 \(aspect 1.200\) but depth d.png is 13x10 \(aspect 1.300\)"):
         load_rgbd(tmp_path / "c.png", tmp_path / "d.png", intrinsics="1,1,1,1")

@@ -127,8 +127,13 @@ def test_depth_errors(tmp_path):
     with pytest.raises(ValueError, match="not found"):
         io.read_depth(tmp_path / "none.png")
     cv2.imwrite(str(tmp_path / "c.png"), np.zeros((4, 4, 3), np.uint8))
-    with pytest.raises(ValueError, match="must be 16-bit"):
+    with pytest.raises(ValueError, match="8-bit depth is almost always a visualisation"):
         io.read_depth(tmp_path / "c.png")
+    with pytest.raises(ValueError, match="one channel"):  # read as units when a scale is given: still one channel
+        io.read_depth(tmp_path / "c.png", depth_scale=10)
+    cv2.imwrite(str(tmp_path / "f.tiff"), np.zeros((4, 4), np.float32))
+    with pytest.raises(ValueError, match="must be 16-bit"):
+        io.read_depth(tmp_path / "f.tiff", depth_format="png16")
     with pytest.raises(ValueError, match="depth_format must be one of"):
         io.read_depth(tmp_path / "c.png", depth_format="kinect")
     with pytest.raises(ValueError, match="depth_scale must be a positive"):
