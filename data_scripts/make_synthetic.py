@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", type=_size, default=(640, 480), help="image size WIDTHxHEIGHT in pixels")
     ap.add_argument("--out", type=Path, required=True,
                     help="output folder (an earlier synthetic scene folder is replaced; anything else is refused)")
+    ap.add_argument("--family", default="point", help="lighting: point, sun, two_lights or lamp_wall (default point)")
     ap.add_argument("--bright", action="store_true", help="normal exposure instead of a dim capture")
     ap.add_argument("--untextured", action="store_true", help="piecewise-constant albedo only")
     ap.add_argument("--no-noise", action="store_true", help="no sensor noise, no depth noise or holes")
@@ -44,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         check_output_dir(args.out, ours, "synthetic scene folder")  # before the rendering, not after
-        scene = make_room_scene(args.seed, *args.size, dim=not args.bright, textured=not args.untextured,
-                                noise=not args.no_noise)
+        scene = make_room_scene(args.seed, *args.size, family=args.family, dim=not args.bright,
+                                textured=not args.untextured, noise=not args.no_noise)
         atomic_dir(args.out, lambda tmp: save_scene(scene, tmp), is_ours=ours, what="synthetic scene folder")
     except (ValueError, OSError) as exc:
         print(f"make_synthetic: error: {exc}", file=sys.stderr)
