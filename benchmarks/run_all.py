@@ -24,6 +24,7 @@ BENCHES = [
     "bench_relight_pipeline",
     "bench_pipeline",
     "bench_batch",
+    "bench_viewer",
 ]
 
 
