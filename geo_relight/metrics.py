@@ -1,9 +1,17 @@
 """Error measures used by the tests and benchmarks.
 
+Images are linear RGB (H, W, 3) or linear luma (H, W); normals (H, W, 3)
+unit vectors. The relighting measures (:func:`si_psnr`, :func:`ssim_luma`,
+:func:`gradient_error`) are scale invariant: the prediction is first
+multiplied by its least-squares gain against the truth, because a relit
+photo's exposure is the user's choice.
+
 References
 ----------
 Grosse, R., Johnson, M. K., Adelson, E. H., Freeman, W. T., 2009. Ground truth
 dataset and baseline evaluations for intrinsic image algorithms. ICCV.
+Wang, Z., Bovik, A. C., Sheikh, H. R., Simoncelli, E. P., 2004. Image quality
+assessment: from error visibility to structural similarity. IEEE TIP 13(4).
 """
 
 from __future__ import annotations
@@ -12,7 +20,12 @@ import numpy as np
 
 from .io import linear_to_srgb
 
-__all__ = ["angular_error_deg", "si_mse", "lmse", "si_psnr", "best_gain"]
+__all__ = ["angular_error_deg", "normal_gradient_energy", "si_mse", "lmse", "si_psnr", "best_gain", "luma",
+           "ssim_luma", "gradient_error"]
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+#: Offset of the log in :func:`gradient_error` (linear luma units, the truth's scale).
+LOG_EPS = 1e-3
 
 
 def _mask(shape, mask):
@@ -104,3 +117,133 @@ def si_psnr(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None) 
     ts = linear_to_srgb(t).astype(np.float64)
     mse = float(np.mean((ps[m] - ts[m]) ** 2))
     return float("inf") if mse == 0 else float(10.0 * np.log10(1.0 / mse))
+
+
+def _forward_pairs(mask: np.ndarray):
+    """Boolean masks of the forward-difference pairs (rows: (H-1, W); columns: (H, W-1)) with both ends in mask."""
+    return mask[1:] & mask[:-1], mask[:, 1:] & mask[:, :-1]
+
+
+def normal_gradient_energy(normals: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean squared forward difference of a normal field, ``mean |n_q - n_p|^2`` over 4-neighbour pairs.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+        Unit normals; pixels with a zero normal are left out.
+    mask : (H, W) bool, optional
+        Pairs count only when both pixels are inside.
+
+    Returns
+    -------
+    energy : float
+        Per pair, over both axes. Compared with the truth's on the same
+        pixels it measures facets: a smooth field that follows a curved
+        surface has the truth's energy; piecewise-planar facets of ``L``
+        pixels concentrate the same total turn into ``1/L`` of the pairs and
+        raise it about ``L``-fold; over-smoothing lowers it.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    if n.ndim != 3 or n.shape[-1] != 3:
+        raise ValueError(f"normals must be (H, W, 3), got shape {n.shape}")
+    m = _mask(n.shape[:2], mask) & (np.linalg.norm(n, axis=-1) > 0.5)
+    my, mx = _forward_pairs(m)
+    if not (my.any() or mx.any()):
+        raise ValueError("no pair of neighbouring pixels with valid normals inside mask")
+    dy = np.sum((n[1:] - n[:-1]) ** 2, -1)[my]
+    dx = np.sum((n[:, 1:] - n[:, :-1]) ** 2, -1)[mx]
+    return float((dy.sum() + dx.sum()) / (dy.size + dx.size))
+
+
+def luma(rgb: np.ndarray) -> np.ndarray:
+    """Linear luma ``0.2126 R + 0.7152 G + 0.0722 B`` (Rec. 709) of (H, W, 3) linear RGB; (H, W) passes through."""
+    a = np.asarray(rgb, dtype=np.float64)
+    if a.ndim == 3 and a.shape[-1] == 3:
+        return a @ LUMA
+    if a.ndim == 2:
+        return a
+    raise ValueError(f"expected (H, W, 3) linear RGB or (H, W) luma, got shape {a.shape}")
+
+
+def _scaled_luma(pred, true, mask):
+    p, t = luma(pred), luma(true)
+    if p.shape != t.shape:
+        raise ValueError(f"pred {np.shape(pred)} and true {np.shape(true)} shapes differ")
+    m = _mask(p.shape, mask)
+    if m.shape != p.shape:
+        raise ValueError(f"mask shape {m.shape} differs from the image's {p.shape}")
+    if not m.any():
+        raise ValueError("mask selects no pixel")
+    return best_gain(p, t, m) * p, t, m
+
+
+def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """SSIM of the sRGB-encoded luma after the best scale (Wang et al. 2004), averaged over ``mask``.
+
+    Parameters
+    ----------
+    pred, true : (H, W, 3) linear RGB or (H, W) linear luma
+    mask : (H, W) bool, optional
+        Pixels whose SSIM values are averaged (the windows still read their
+        neighbours).
+
+    Returns
+    -------
+    ssim : float
+        1 for identical images up to a global gain.
+
+    Notes
+    -----
+    ``Y = luma``, ``a = argmin ||a Y_pred - Y_true||^2`` over ``mask``; both
+    ``a Y_pred`` and ``Y_true`` are sRGB-encoded and clipped to [0, 1], then
+    ``SSIM = (2 mu_x mu_y + C1)(2 s_xy + C2) / ((mu_x^2 + mu_y^2 + C1)(s_x^2 + s_y^2 + C2))``
+    with an 11x11 Gaussian window of sigma 1.5 px, ``C1 = (0.01 L)^2``,
+    ``C2 = (0.03 L)^2`` (the paper's constants). OpenCV's contrib module
+    ``cv2.quality.QualitySSIM`` computes exactly that map for ``L = 255``,
+    so the encoded luma is passed times 255; it is already a dependency,
+    which is why scikit-image (``structural_similarity`` with
+    ``gaussian_weights=True``, the same definition) is not added.
+    """
+    import cv2
+
+    from .io import linear_to_srgb
+
+    p, t, m = _scaled_luma(pred, true, mask)
+    ps = 255.0 * np.clip(linear_to_srgb(np.clip(p, 0.0, None)).astype(np.float64), 0.0, 1.0)
+    ts = 255.0 * np.clip(linear_to_srgb(np.clip(t, 0.0, None)).astype(np.float64), 0.0, 1.0)
+    q = cv2.quality.QualitySSIM_create(np.ascontiguousarray(ts))
+    q.compute(np.ascontiguousarray(ps))
+    smap = np.asarray(q.getQualityMap(), dtype=np.float64)
+    return float(smap[m].mean())
+
+
+def gradient_error(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None, *,
+                   eps: float = LOG_EPS) -> float:
+    """``mean |grad log(Y + eps) - grad log(Y_gt + eps)|`` over both axes, ``Y`` the linear luma after the best scale.
+
+    Parameters
+    ----------
+    pred, true : (H, W, 3) linear RGB or (H, W) linear luma
+    mask : (H, W) bool, optional
+        Forward differences count when both pixels are inside.
+    eps : float
+        Offset of the log (1e-3), in the truth's linear units.
+
+    Returns
+    -------
+    error : float
+        Mean absolute difference of the forward differences of the log-luma,
+        over the row and the column differences together (natural-log units
+        per pixel); 0 for identical images up to a global gain.
+    """
+    if not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps!r}")
+    p, t, m = _scaled_luma(pred, true, mask)
+    lp = np.log(np.clip(p, 0.0, None) + eps)
+    lt = np.log(np.clip(t, 0.0, None) + eps)
+    my, mx = _forward_pairs(m)
+    if not (my.any() or mx.any()):
+        raise ValueError("no pair of neighbouring pixels inside mask")
+    dy = np.abs((lp[1:] - lp[:-1]) - (lt[1:] - lt[:-1]))[my]
+    dx = np.abs((lp[:, 1:] - lp[:, :-1]) - (lt[:, 1:] - lt[:, :-1]))[mx]
+    return float((dy.sum() + dx.sum()) / (dy.size + dx.size))
