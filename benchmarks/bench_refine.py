@@ -23,7 +23,7 @@ import numpy as np
 from geo_relight import refine as R
 from geo_relight.baselines import guided_filter_depth, joint_bilateral_depth
 from geo_relight.geometry import estimate_normals
-from geo_relight.metrics import angular_error_deg
+from geo_relight.metrics import angular_error_deg, normal_gradient_energy
 
 from .common import EVAL_SEEDS, table
 
@@ -53,10 +53,36 @@ def _err(n, scene):
     return angular_error_deg(n, scene.normals, scene.mask)
 
 
+def curved_mask(scene, erode: int = 2) -> np.ndarray:
+    """Pixels with depth on the scene's curved surfaces: spheres and cylinder sides, eroded by ``erode`` px.
+
+    From the ground truth (``geometry_ids``, ``primitives[i].kind``); the erosion keeps the 4-neighbour
+    pairs of :func:`geo_relight.metrics.normal_gradient_energy` off the silhouettes and the cylinder caps,
+    where the true normal jumps.
+    """
+    from scipy import ndimage
+
+    out = np.zeros(scene.mask.shape, bool)
+    for i, prim in enumerate(scene.primitives):
+        sel = scene.geometry_ids == i
+        if prim.kind == "cylinder":
+            sel &= np.abs(scene.normals @ np.asarray(prim.axis, float)) < 0.5
+        elif prim.kind != "sphere":
+            continue
+        out |= ndimage.binary_erosion(sel, iterations=erode) if erode else sel
+    return out & scene.mask
+
+
+def _curved(n, scene, cm):
+    """(mean angular error, normal-gradient energy / the truth's) on the curved-surface mask ``cm``."""
+    return (angular_error_deg(n, scene.normals, cm),
+            normal_gradient_energy(n, cm) / normal_gradient_energy(scene.normals, cm))
+
+
 def _rooms(out_dir: Path):
     from geo_relight.synthetic import make_room_scene
 
-    rows, ablation, timings = [], [], []
+    rows, ablation, curved, timings = [], [], [], []
     seeds = (TUNE_SEED, *EVAL_SEEDS)
     for seed in seeds:
         sc = make_room_scene(seed, *SIZE)
@@ -64,6 +90,7 @@ def _rooms(out_dir: Path):
         res = R.refine_depth(rgb, depth, mask, intr)
         timings.append(res.timings)
         e_raw, e_ref = _err(res.normals_raw, sc), _err(res.normals, sc)
+        cm = curved_mask(sc)
         n_gf = estimate_normals(guided_filter_depth(depth, mask, rgb, **GUIDED), mask, intr)
         n_jb = estimate_normals(joint_bilateral_depth(depth, mask, rgb, **BILATERAL), mask, intr)
         e_gf, e_jb = _err(n_gf, sc), _err(n_jb, sc)
@@ -72,7 +99,17 @@ def _rooms(out_dir: Path):
         # ablation on the same structure image: which part of the method does the work
         kw = {"structure": res.structure}
         e_pre = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(n_outer=0), **kw).normals, sc)
-        e_noshade = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(data_scale=0.0), **kw).normals, sc)
+        n_noshade = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(data_scale=0.0), **kw).normals
+        e_noshade = _err(n_noshade, sc)
+        # facets: the normals before 2026-12-14 (argmin of the side windows, 16 px; shading term as printed)
+        n_argmin = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_blend=None, normal_window=16.0,
+                                                                          data_scale=1.0, albedo_normals="depth"),
+                                  **kw).normals
+        c_raw, c_ref, c_noshade, c_argmin = (_curved(n, sc, cm) for n in (res.normals_raw, res.normals, n_noshade,
+                                                                            n_argmin))
+        curved.append([f"{seed} (tuning)" if seed == TUNE_SEED else str(seed), int(cm.sum()), c_raw[0], c_argmin[0],
+                       c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_raw[1], c_argmin[1], c_noshade[1], c_ref[1],
+                       _err(n_argmin, sc)])
         e_uniform = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(noise_adaptive=False), **kw).normals,
                          sc)
         e_gauss = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="gaussian"), **kw).normals, sc)
@@ -89,7 +126,10 @@ def _rooms(out_dir: Path):
     mean = ["mean of " + ",".join(map(str, EVAL_SEEDS))] + [float(np.mean([r[i] for r in ev])) for i in range(1, 6)]
     ab_ev = [r for r in ablation if not str(r[0]).endswith("(tuning)")]
     ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 10)]
-    return rows + [mean], ablation + [ab_mean], timings
+    cu_ev = [r for r in curved if not str(r[0]).endswith("(tuning)")]
+    cu_mean = ["mean of eval seeds", int(np.sum([r[1] for r in cu_ev]))] + [
+        float(np.mean([r[i] for r in cu_ev])) for i in range(2, len(curved[0]))]
+    return rows + [mean], ablation + [ab_mean], curved + [cu_mean], timings
 
 
 def _texture_copy():
@@ -168,7 +208,7 @@ def _real(out_dir: Path):
 def run(out_dir: Path) -> str:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows, ablation, _ = _rooms(out_dir)
+    rows, ablation, curved, _ = _rooms(out_dir)
     tex = _texture_copy()
     speed, tim = _speed()
     real = _real(out_dir)
@@ -199,6 +239,18 @@ def run(out_dir: Path) -> str:
         "",
         table(["seed", "no prefilter", "gaussian prefilter", "bilateral prefilter", "PCA normals",
                "bilateral + PCA", "prefilter only", "uniform fidelity", "no shading", "full"], ablation),
+        "",
+        "Curved surfaces (facets): the pixels with depth on spheres and cylinder sides, from the ground truth"
+        " (`geometry_ids`, `primitives[i].kind`), eroded by 2 px (`curved_mask`). Mean angular error (degrees)"
+        " and the normal-gradient energy `mean |n_q - n_p|^2` over 4-neighbour pairs divided by the truth's"
+        " on the same pairs (`metrics.normal_gradient_energy`; 1 = as smooth as the truth, flat facets raise"
+        " it, over-smoothing lowers it). `argmin`: the output normals before 2026-12-14 (the winning side"
+        " window alone, 16 px, shading term on forward-difference normals at weight 1; its image-wide error"
+        " in the last column); `no shading`: the defaults with `data_scale=0`; `shading gain`: `no shading`"
+        " minus `full`, the §3.1 shading term's margin on curved surfaces.",
+        "",
+        table(["seed", "curved px", "err raw", "err argmin", "err no shading", "err full", "shading gain",
+               "energy raw", "energy argmin", "energy no shading", "energy full", "argmin, whole image"], curved),
         "",
         "Texture copy on a checkerboard plane (320x240, 3 cm cells, dim, noisy depth; 12 px border excluded):"
         " normal errors (degrees) and the correlation of the depth error with the albedo, for the RTV"

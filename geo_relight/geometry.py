@@ -27,6 +27,7 @@ __all__ = [
     "estimate_normals",
     "side_window_planes",
     "side_window_normals",
+    "MAX_BLEND",
     "scale_window",
     "depth_to_mesh",
     "depth_raycaster",
@@ -256,10 +257,33 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
     ----------
     Yin, H., Gong, Y., Qiu, G., 2019. Side window filtering. CVPR.
     """
-    import cv2
-
     z = np.asarray(depth, dtype=np.float64)
     m = np.asarray(valid, dtype=bool) & np.isfinite(z) & (z > 0)
+    h, w = z.shape
+    disp = np.where(m, 1.0 / np.where(m, z, 1.0), 0.0)
+    best = np.full((h, w), np.inf)
+    out = np.where(m, disp, np.nan)
+    gu_best = np.zeros((h, w))
+    gv_best = np.zeros((h, w))
+    for ok, res, val, gu, gv in _side_window_fits(z, m, radius, min_count, centre_preference):
+        take = ok & (res < best)
+        best = np.where(take, res, best)
+        out = np.where(take, val, out)
+        gu_best = np.where(take, gu, gu_best)
+        gv_best = np.where(take, gv, gv_best)
+    return out, np.stack([gu_best, gv_best], -1), best
+
+
+def _side_window_fits(z: np.ndarray, m: np.ndarray, radius, min_count: int, centre_preference: float):
+    """Yield ``(ok, residual, disparity at the pixel, d/du, d/dv)`` of each window's plane (see side_window_planes).
+
+    ``residual`` is the mean squared disparity residual, the centred
+    window's divided by ``centre_preference``; ``ok`` marks pixels where the
+    window has ``min_count`` valid pixels, a well-conditioned fit and a
+    positive disparity at the pixel.
+    """
+    import cv2
+
     r = int(radius)
     if r < 1:
         raise ValueError(f"radius must be an integer >= 1, got {radius!r}")
@@ -269,10 +293,6 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
     u = np.broadcast_to(np.arange(w, dtype=np.float64), (h, w))
     v = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))
     chans = [wgt, disp, u * wgt, v * wgt, u * u * wgt, u * v * wgt, v * v * wgt, u * disp, v * disp, disp * disp]
-    best = np.full((h, w), np.inf)
-    out = np.where(m, disp, np.nan)
-    gu_best = np.zeros((h, w))
-    gv_best = np.zeros((h, w))
     for i, (x0, x1, y0, y1) in enumerate(_SIDE_WINDOWS):
         if i == 0 and not centre_preference > 0:
             continue
@@ -297,22 +317,24 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
         if i == 0:
             res = res / centre_preference
         val = md + gu * (u - mu) + gv * (v - mv)
-        take = ok & (val > 0) & (res < best)
-        best = np.where(take, res, best)
-        out = np.where(take, val, out)
-        gu_best = np.where(take, gu, gu_best)
-        gv_best = np.where(take, gv, gv_best)
-    return out, np.stack([gu_best, gv_best], -1), best
+        yield ok & (val > 0), res, val, gu, gv
+
+
+#: Largest ``blend`` power of :func:`side_window_normals` (beyond it the weights overflow; 10 is an argmin already).
+MAX_BLEND = 10.0
 
 
 def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: Intrinsics, *,
-                        radius: int = 8, min_count: int = 6) -> np.ndarray:
+                        radius: int = 8, min_count: int = 6, blend: float | None = None) -> np.ndarray:
     """Camera-facing unit normals from side-window planes (:func:`side_window_planes`).
 
     The plane of the best window (:func:`side_window_planes`) gives the
     normal, so creases stay sharp and silhouettes keep their slope, where
-    Open3D's PCA over a centred neighbourhood rounds both. The refinement
-    uses it for its output normals; the raw normals of the pipeline stay
+    Open3D's PCA over a centred neighbourhood rounds both. With ``blend``
+    the normals of all windows are averaged with residual weights instead,
+    which keeps that and removes the flat facets the argmin leaves on curved
+    surfaces. The refinement uses it for its output normals
+    (``RefineConfig.normal_blend``); the raw normals of the pipeline stay
     Open3D's (:func:`estimate_normals`).
 
     Parameters
@@ -323,8 +345,14 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
     intrinsics : Intrinsics
     radius, min_count : int
         Side-window half-size in pixels and the valid pixels a window needs
-        (the refinement uses ``RefineConfig.normal_window``, 16 px at 640
-        wide).
+        (the refinement uses ``RefineConfig.normal_window`` of a 640-wide
+        image, scaled to the image).
+    blend : float, optional
+        ``None`` (default): the winning window's normal (a hard argmin). A
+        power ``p`` in (0, 10]: the normalised sum of every qualifying
+        window's unit normal ``n_i`` with weight ``r_i^-p``, ``r_i`` its mean
+        squared disparity residual (the centred window's divided by the
+        centre preference, as in :func:`side_window_planes`).
 
     Returns
     -------
@@ -337,23 +365,51 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
     With the plane ``1/z = a u + b v + c`` (disparity gradient ``a``, ``b``
     per pixel) the 3D plane ``n . X = const`` has
     ``n ~ (a f_x, b f_y, 1/z - a (u - c_x) - b (v - c_y))``.
+
+    Why the blend: the argmin switches abruptly between windows whose
+    planes differ, and a side window's plane has the normal of its
+    centroid, ``r / 2`` pixels off the pixel. On a curved surface that tiles
+    it with flat facets (Kinect quantisation adds more). The weighted mean
+    is a smooth function of the data; on a smooth surface opposite halves
+    weigh alike, so their offsets cancel to first order. At a crease or a
+    depth edge the windows that cross it misfit by orders of magnitude more
+    than the noise and weigh almost nothing. ``p -> inf`` is the argmin,
+    ``p = 0`` the plain mean. Measured on ``make_room_scene`` seed 0 in
+    ``docs/notes/normals_facets.md``.
     """
+    if blend is not None and not (np.isfinite(blend) and 0 < blend <= MAX_BLEND):
+        raise ValueError(f"blend must be None or a power in (0, {MAX_BLEND:g}], got {blend!r}")
     _, m = _valid(depth, mask)
     out = np.zeros(m.shape + (3,), dtype=np.float32)
     if m.sum() < 3:
         return out
-    disp, grad, res = side_window_planes(np.where(m, depth, 0.0), m, radius, min_count=min_count)
     h, w = m.shape
     u = np.arange(w, dtype=np.float64)[None, :]
     v = np.arange(h, dtype=np.float64)[:, None]
-    a, b = grad[..., 0], grad[..., 1]
-    n = np.stack([a * intrinsics.fx, b * intrinsics.fy,
-                  np.nan_to_num(disp) - a * (u - intrinsics.cx) - b * (v - intrinsics.cy)], -1)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
     ray = np.stack(np.broadcast_arrays((u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
                                        np.ones((h, w))), -1)
-    n[np.sum(n * ray, -1) > 0] *= -1.0  # face the camera: n . p < 0
-    fitted = m & np.isfinite(res)
+
+    def plane_normal(disp, a, b):
+        n = np.stack([a * intrinsics.fx, b * intrinsics.fy,
+                      np.nan_to_num(disp) - a * (u - intrinsics.cx) - b * (v - intrinsics.cy)], -1)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+        n[np.sum(n * ray, -1) > 0] *= -1.0  # face the camera: n . p < 0
+        return n
+
+    if blend is None:
+        disp, grad, res = side_window_planes(np.where(m, depth, 0.0), m, radius, min_count=min_count)
+        n = plane_normal(disp, grad[..., 0], grad[..., 1])
+        fitted = m & np.isfinite(res)
+    else:
+        z = np.where(m, np.asarray(depth, dtype=np.float64), 0.0)
+        acc = np.zeros((h, w, 3))
+        # residuals are (1/m)^2 of disparity; the floor (1e-10 rms against disparities ~0.1-3 /m) keeps r^-p finite
+        for ok, res, val, gu, gv in _side_window_fits(z, m, radius, min_count, CENTRE_PREFERENCE):
+            wt = np.where(ok, (np.maximum(res, 0.0) + 1e-20) ** -float(blend), 0.0)
+            acc += wt[..., None] * np.where(ok[..., None], plane_normal(np.where(ok, val, 1.0), gu, gv), 0.0)
+        norm = np.linalg.norm(acc, axis=-1, keepdims=True)
+        fitted = m & (norm[..., 0] > 0)
+        n = acc / np.maximum(norm, 1e-300)
     out[fitted] = n[fitted]
     if (m & ~fitted).any():
         out[m & ~fitted] = estimate_normals(depth, m, intrinsics)[m & ~fitted]

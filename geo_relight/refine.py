@@ -170,8 +170,24 @@ class RefineConfig:
         Gauss-Newton iterations of the depth update (each one sparse solve).
     data_scale : float
         Multiplier ``w_s`` of the shading residual in the depth energy
-        (default 1: the energy exactly as written, depth in mm, intensity
-        normalised to 1).
+        (1 is the energy exactly as written, depth in mm, intensity
+        normalised to 1). 20, tuned on seed 0 at 320x240 with
+        ``albedo_normals = "side_window"`` (0, 1, 10, 20, 30, 50: mean
+        normal error on spheres and cylinders 5.21, 5.18, 5.05, 4.97,
+        4.93, 4.93 degrees, over the image 2.72, 2.67, 2.61, 2.62, 2.64,
+        2.68). With ``albedo_normals = "depth"`` no weight helps (the same
+        weights: 5.21, 5.20, 5.18, 5.21, 5.25, 5.32), which is why it was 1.
+    albedo_normals : {"side_window", "depth"}
+        Normals on which ``rho`` (eq. 10) and ``beta`` are estimated before
+        the depth update. ``"depth"`` (the paper's reading, the default
+        before 2026-12-14): forward differences of the prefiltered depth
+        ``z0`` (:func:`depth_to_normals`). Those carry its facets and
+        quantisation steps, and ``rho = S / H`` absorbs the shading they
+        mispredict, so the shading term saw no residual to correct and was
+        neutral (0.02 degrees). ``"side_window"``: the blended side-window
+        normals of ``z0`` (``normal_window``, ``normal_blend``), smooth on
+        curved surfaces, so ``rho`` and ``beta`` stay free of the facet
+        pattern and the depth update's shading term can act on it.
     normal_radius, normal_max_nn : float, int
         Open3D hybrid search used for the coarse normals of the SH fit and
         for the output normals (metres, count), the same for raw and refined
@@ -209,11 +225,22 @@ class RefineConfig:
         normals, which the refined depth inherited before 2026-12-13).
     normal_window : float
         Side-window half-size of the output normals in pixels of a 640-wide
-        image (scaled by ``W / 640``, at least 1). 16, tuned on
-        ``make_room_scene`` seed 0 at 320x240 (mean normal error 4, 8, 16, 24,
-        32: 4.73, 4.53, 4.19, 4.45, 5.08 degrees before the prefilter's
-        halving; with it and the 32 px prefilter, 12, 16, 24: 3.78, 3.60,
+        image (scaled by ``W / 640``, at least 1). 12, tuned with the blend
+        on ``make_room_scene`` seed 0 at 320x240 (``normal_blend`` 0.5,
+        the other defaults; mean normal error 10, 12, 16, 20: 2.72, 2.62,
+        2.70, 3.04 degrees; on spheres and cylinders 5.27, 4.97, 5.48,
+        7.16). With the hard argmin it was 16 (12, 16, 24: 3.78, 3.60,
         3.94).
+    normal_blend : float or None
+        ``p`` of :func:`geo_relight.geometry.side_window_normals`: the
+        output normal is the mean of the 9 window normals weighted by
+        ``residual^-p``; ``None`` takes the winning window alone (the
+        default before 2026-12-14, which tiles curved surfaces with flat
+        facets). 0.5, tuned on seed 0 at 320x240 with the other defaults
+        (0.5, 0.75, 1, argmin: mean normal error 2.62, 2.50, 2.51, 3.10
+        degrees; on spheres and cylinders 4.97, 5.61, 6.15, 10.85; their
+        normal-gradient energy / the truth's 0.86, 0.99, 1.19, 9.4).
+        Details in ``docs/notes/normals_facets.md``.
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -247,7 +274,8 @@ class RefineConfig:
     lambda_d1: float = 0.004
     lambda_d2: float = 0.0075
     n_outer: int = 2
-    data_scale: float = 1.0
+    data_scale: float = 20.0
+    albedo_normals: str = "side_window"
     normal_radius: float | None = None
     normal_max_nn: int | None = None
     prefilter: str = "side_window"
@@ -255,7 +283,8 @@ class RefineConfig:
     prefilter_sigma: float = 7.0
     prefilter_sigma_disp: float = 0.02
     output_normals: str = "side_window"
-    normal_window: float = 16.0
+    normal_window: float = 12.0
+    normal_blend: float | None = 0.5
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
@@ -280,12 +309,21 @@ class RefineConfig:
         if self.prefilter not in ("side_window", "bilateral", "gaussian", "none"):
             raise ValueError(f"RefineConfig.prefilter must be 'side_window', 'bilateral', 'gaussian' or 'none', "
                              f"got {self.prefilter!r}")
+        if self.albedo_normals not in ("side_window", "depth"):
+            raise ValueError(f"RefineConfig.albedo_normals must be 'side_window' or 'depth', "
+                             f"got {self.albedo_normals!r}")
         if self.output_normals not in ("side_window", "pca"):
             raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
         for name in ("prefilter_window", "normal_window"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0 pixels, got {v!r}")
+        if self.normal_blend is not None:
+            from .geometry import MAX_BLEND
+
+            if not (np.isfinite(self.normal_blend) and 0 < self.normal_blend <= MAX_BLEND):
+                raise ValueError(f"RefineConfig.normal_blend must be None or a power in (0, {MAX_BLEND:g}], "
+                                 f"got {self.normal_blend!r}")
         if int(self.n_outer) != self.n_outer or self.n_outer < 0:
             raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
         if not 0 < self.noise_floor <= 1:
@@ -1010,7 +1048,12 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
 
     # 4. rho (eq. 10) and beta on the current normals
     t = time.perf_counter()
-    n_cur = depth_to_normals(z_fill, intrinsics)
+    if config.albedo_normals == "side_window":
+        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
+                                    radius=scale_window(config.normal_window, w),
+                                    blend=config.normal_blend).astype(np.float64)
+    else:
+        n_cur = depth_to_normals(z_fill, intrinsics)
     shade = h0 + n_cur @ h1
     rho = estimate_albedo(structure, shade, z_fill, valid, config)
     timings["rho"] = time.perf_counter() - t
@@ -1049,7 +1092,8 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     z_m = np.where(m_out, z / 1000.0, 0.0).astype(np.float32)
     z_m[m_out & ~(z_m > 0)] = 0.0
     if config.output_normals == "side_window":
-        normals = side_window_normals(z_m, m_out & (z_m > 0), intrinsics, radius=scale_window(config.normal_window, w))
+        normals = side_window_normals(z_m, m_out & (z_m > 0), intrinsics, radius=scale_window(config.normal_window, w),
+                                      blend=config.normal_blend)
     else:
         normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
     timings["normals"] = time.perf_counter() - t

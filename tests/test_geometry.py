@@ -207,3 +207,44 @@ def test_side_window_normals_at_a_silhouette_and_errors():
     with pytest.raises(ValueError, match="radius"):
         g.side_window_planes(z, z > 0, 0)
     assert np.all(g.side_window_normals(np.zeros_like(z), None, INTR) == 0)
+
+
+def test_blended_side_window_normals_exact_on_planes_and_crease():
+    # the blend averages window normals: on a plane every window has the plane's normal, and at a crease the
+    # windows that cross it misfit by orders of magnitude and weigh nothing
+    n_true = np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
+    z = _ray_plane_depth(n_true, -2.0)
+    assert _angles(g.side_window_normals(z, None, INTR, radius=4, blend=0.5), n_true).max() < 0.01  # float32 out
+    a = np.radians(35)
+    n_left, n_right = np.array([-np.sin(a), 0, -np.cos(a)]), np.array([np.sin(a), 0, -np.cos(a)])
+    z = np.maximum(_ray_plane_depth(n_left, -1.5 * np.cos(a)), _ray_plane_depth(n_right, -1.5 * np.cos(a)))
+    truth = np.where((np.arange(INTR.width) < INTR.cx)[None, :, None], n_left, n_right)
+    err = _angles(g.side_window_normals(z, None, INTR, radius=3, blend=0.5), truth)[5:-5, 5:-5]
+    assert np.median(err) < 0.01
+    assert err.max() < 1.0  # the pixels on the crease itself: windows on both sides fit exactly
+    with pytest.raises(ValueError, match="blend"):
+        g.side_window_normals(z, None, INTR, blend=0.0)
+    with pytest.raises(ValueError, match="blend"):
+        g.side_window_normals(z, None, INTR, blend=20.0)
+
+
+def test_blended_side_window_normals_are_facet_free_on_a_quantised_sphere():
+    # a sphere with Kinect-like 1 mm depth steps plus noise: the argmin tiles it with flat facets (normal-gradient
+    # energy many times the truth's), the residual-weighted blend follows the curvature
+    from geo_relight.metrics import normal_gradient_energy
+
+    c, r = np.array([0.0, 0.0, 1.0]), 0.3
+    zs = _sphere_depth(c, r)
+    rng = np.random.default_rng(0)
+    z = np.where(zs > 0, np.round((zs + 0.0008 * rng.standard_normal(zs.shape)) * 1000) / 1000, 0).astype(np.float32)
+    p = g.backproject(np.where(zs > 0, zs, 0), INTR)
+    truth = np.where((zs > 0)[..., None], (p - c) / r, 0)
+    inner = (zs > 0) & (np.linalg.norm(p[..., :2] - c[:2], axis=-1) < 0.75 * r)
+    e_true = normal_gradient_energy(truth, inner)
+    hard = g.side_window_normals(z, zs > 0, INTR, radius=6)
+    soft = g.side_window_normals(z, zs > 0, INTR, radius=6, blend=0.5)
+    ratio_hard = normal_gradient_energy(hard, inner) / e_true
+    ratio_soft = normal_gradient_energy(soft, inner) / e_true
+    assert ratio_hard > 3.0, ratio_hard
+    assert 0.5 < ratio_soft < 2.0, ratio_soft
+    assert _angles(soft, truth)[inner].mean() < _angles(hard, truth)[inner].mean()
