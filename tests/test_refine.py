@@ -178,6 +178,32 @@ def test_refine_depth_lowers_normal_error_on_noisy_sphere(sphere_scene, sphere_r
     assert np.abs(res.depth - sc.depth_clean)[m].mean() < np.abs(sc.depth - sc.depth_clean)[m].mean()
 
 
+def test_curved_surface_is_facet_free_and_the_shading_term_helps(sphere_scene, sphere_result):
+    """On the sphere (ground truth by construction), the blended output normals follow the curvature and the
+    shading term, with rho and beta estimated on those normals, lowers the error: refinement without it
+    (data_scale 0) and the argmin normals of before 2026-12-14 are both worse."""
+    from scipy import ndimage
+
+    from geo_relight.metrics import normal_gradient_energy
+
+    sc, res = sphere_scene, sphere_result
+    sph = ndimage.binary_erosion((sc.geometry_ids == 1) & sc.mask, iterations=2)  # primitive 1 is the sphere
+    kw = {"structure": res.structure}
+    noshade = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(data_scale=0.0), **kw)
+    argmin = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics,
+                            R.RefineConfig(normal_blend=None, normal_window=16.0, data_scale=1.0,
+                                           albedo_normals="depth"), **kw)
+    e_true = normal_gradient_energy(sc.normals, sph)
+    ratio = normal_gradient_energy(res.normals, sph) / e_true
+    ratio_argmin = normal_gradient_energy(argmin.normals, sph) / e_true
+    assert 0.5 < ratio < 2.0, ratio  # measured 1.53
+    assert ratio_argmin > 4.0, ratio_argmin  # flat facets (measured 8.1)
+    e_full = angular_error_deg(res.normals, sc.normals, sph)
+    e_noshade = angular_error_deg(noshade.normals, sc.normals, sph)
+    assert e_full < e_noshade, (e_full, e_noshade)  # measured 2.10 vs 2.27 degrees
+    assert e_full < 0.6 * angular_error_deg(argmin.normals, sc.normals, sph)  # 4.88
+
+
 def test_side_window_defaults_beat_the_bilateral_pca_path():
     # the defaults before 2026-12-13 (bilateral prefilter, Open3D PCA output normals) stay available and
     # are far worse in a room (creases, silhouettes; seed 4 is neither the tuning nor an evaluation seed)
@@ -286,6 +312,9 @@ def test_refine_depth_rejects_bad_inputs(which, value, exc, match):
         ({"lambda_d1": 0, "lambda_d2": 0}, ValueError, "singular"),
         ({"prefilter": "median"}, ValueError, "prefilter"),
         ({"output_normals": "jet"}, ValueError, "output_normals"),
+        ({"albedo_normals": "pca"}, ValueError, "albedo_normals"),
+        ({"normal_blend": 0.0}, ValueError, "normal_blend"),
+        ({"normal_blend": float("inf")}, ValueError, "normal_blend"),
         ({"prefilter_window": 0}, ValueError, "prefilter_window"),
         ({"normal_window": float("nan")}, ValueError, "normal_window"),
         ({"n_outer": -1}, ValueError, "n_outer"),
