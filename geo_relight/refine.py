@@ -955,8 +955,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     3. ``H = h1 . N + h0`` (eq. 6) fitted to ``S`` with ``rho = 1``,
        ``beta = 0`` on the Open3D normals of the input depth (Huber-robust).
     4. ``rho`` by eq. (10) (:func:`estimate_albedo`), ``beta`` by the
-       RGBD-Fusion energy (:func:`estimate_beta`), both on the normals of
-       ``z0`` (:func:`depth_to_normals`) and ``W_d`` on ``z0`` in mm.
+       RGBD-Fusion energy (:func:`estimate_beta`), both on the blended
+       side-window normals of ``z0`` (``albedo_normals``; the paper's
+       reading, forward differences :func:`depth_to_normals`, lets ``rho``
+       absorb the facets' shading) and ``W_d`` on ``z0`` in mm.
     5. ``n_outer`` Gauss-Newton steps of
 
        ``E(z) = w_s ||rho H(N(z)) + beta - S||^2 + lambda_d1 ||f (z - z0)||^2 + lambda_d2 ||L_e z||^2``
@@ -973,25 +975,27 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        ``f^2`` is the noise-adaptive fidelity weight (``noise_adaptive``).
        The shading term (weight ``w_s = data_scale``) is dropped on filled
        holes, across depth edges and at grazing normals.
-    6. Output normals by side-window planes of the refined depth
-       (:func:`geo_relight.geometry.side_window_normals`, ``output_normals``),
-       or by :func:`geo_relight.geometry.estimate_normals`, the Open3D
-       estimator of the raw normals.
+    6. Output normals by the residual-weighted blend of side-window planes
+       of the refined depth (:func:`geo_relight.geometry.side_window_normals`,
+       ``output_normals``, ``normal_window``, ``normal_blend``), or by
+       :func:`geo_relight.geometry.estimate_normals`, the Open3D estimator
+       of the raw normals.
 
     What does the work (mean over seeds 1-3 of ``make_room_scene``,
-    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, runs of
-    2026-12-13 22:48 and 23:13): raw depth 31.4 degrees; full method 4.27; without any
-    prefilter 8.23; Gaussian / disparity-bilateral instead of the
-    side-window prefilter 8.35 / 6.84; Open3D PCA instead of side-window
-    output normals 5.02; both (the defaults before 2026-12-13) 8.82;
-    prefilter alone (no depth update) 4.59; uniform instead of
-    noise-adaptive fidelity 4.60. Without the shading term
-    (``data_scale = 0``) 4.28: at the paper's
-    weights the shading term is neutral on these scenes, which have no
-    geometric detail finer than the noise, and weighting it 100-1000x more
-    made seed 0 slightly *worse* (rho and the first-order SH cannot explain
-    a point light with cast shadows and AO; rho absorbs the rest), so
-    ``data_scale = 1``, the energy exactly as written with depth in mm.
+    640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, run of
+    2026-12-14 04:00): raw depth 31.4 degrees; full method 3.23 (4.27 with
+    the argmin side-window normals before 2026-12-14); without any
+    prefilter 5.40; Gaussian / disparity-bilateral instead of the
+    side-window prefilter 9.45 / 6.72; Open3D PCA instead of side-window
+    output normals 4.57; bilateral + PCA (the defaults before 2026-12-13)
+    8.48; prefilter alone (no depth update) 3.57; uniform instead of
+    noise-adaptive fidelity 3.53; without the shading term
+    (``data_scale = 0``) 3.39. On the spheres and cylinders the argmin
+    normals had 15.6 degrees and 31x the truth's normal-gradient energy
+    (flat facets); the blended ones 7.5 and 2.7x. The shading term's
+    margin there is 0.11 degrees on the tuning seed and -0.02 on average
+    over seeds 1-3 (+0.10, -0.16, 0.00): it helps over the whole image, not
+    reliably on the curved surfaces (``docs/notes/normals_facets.md``).
     The colour-guided baselines reach 11.2 (guided filter) and 11.9 (joint
     bilateral).
 
