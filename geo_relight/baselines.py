@@ -167,8 +167,13 @@ def lime_illumination(
     gradient to zero gives the sparse SPD system
     ``(I + sum_d D_d^T diag(alpha W_d / (|D_d T_hat| + eps)) D_d) t = t_hat``
     (forward differences, zero at the far border), solved with scipy's sparse
-    direct solver (SuperLU; 0.7 s at 320 x 240, faster here than pyamg, whose
-    setup took 7 s on this badly scaled system).
+    direct solver (SuperLU) in a nested-dissection order of the grid
+    (:func:`grid_nested_dissection`). Measured in one run at 640x480 on a
+    loaded 2-core machine: spsolve (COLAMD) 5.75 s, SuperLU with MMD 5.68 s,
+    this order 2.65 s; Jacobi-preconditioned CG (float32, rtol 1e-3) 10.5 s;
+    pyamg Ruge-Stuben 40 and pairwise aggregation 37 CG iterations, both
+    slower than spsolve (the strategy-III weights span 5 decades, so the
+    flat regions are nearly rigid blocks).
 
     References
     ----------
@@ -209,11 +214,54 @@ def lime_illumination(
         weight = 1.0 / (np.abs(gaussian_filter(grad, sigma, mode="nearest")) + eps)
         a = alpha * weight / (np.abs(grad) + eps)
         m = m + d.T @ sp.diags(a.ravel()) @ d
-    b = t_hat.ravel()
-    from scipy.sparse.linalg import spsolve
+    from scipy.sparse.linalg import splu
 
-    t = spsolve(m.tocsc(), b)
+    # sparse Cholesky-like LU in a nested-dissection order of the pixel grid: the same system and the
+    # same answer as spsolve (to 1e-12), 2.2x faster in one run at 640x480 (COLAMD fills in more)
+    p = grid_nested_dissection(h, w)
+    lu = splu(m.tocsr()[p][:, p].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    t = np.empty(n)
+    t[p] = lu.solve(t_hat.ravel()[p])
     return t.reshape(h, w).astype(np.float32)
+
+
+def grid_nested_dissection(h: int, w: int, leaf: int = 16) -> np.ndarray:
+    """Nested-dissection order of the pixels of an (h, w) grid with a 5-point stencil.
+
+    The grid is cut in half across its longer side by a one-pixel separator
+    line, recursively, until blocks have at most ``leaf`` pixels; each block
+    is ordered before its separator. For a 5-point matrix this order keeps
+    the fill of a sparse factorisation at ``O(n log n)`` (George 1973).
+    Written by hand: scipy's SuperLU offers only minimum-degree and COLAMD
+    orderings. On LIME's 640x480 system (one run, loaded machine) the
+    factorisation took 2.4 s in this order (2.7e7 nonzeros in L + U)
+    against 5.7 s with MMD (2.1e7 nonzeros: fewer, but in smaller, slower
+    supernodes) and with COLAMD.
+
+    Returns
+    -------
+    order : (h * w,) int64
+        A permutation of the row-major pixel indices.
+    """
+    idx = np.arange(h * w).reshape(h, w)
+    out: list[np.ndarray] = []
+    stack = [(0, h, 0, w, False)]
+    while stack:  # iterative: separators are emitted after both halves (pushed first, popped last)
+        r0, r1, c0, c1, sep = stack.pop()
+        if sep:
+            out.append(idx[r0:r1, c0:c1].ravel())
+            continue
+        if (r1 - r0) * (c1 - c0) <= leaf or (r1 - r0 < 3 and c1 - c0 < 3):
+            out.append(idx[r0:r1, c0:c1].ravel())
+            continue
+        if r1 - r0 >= c1 - c0:
+            m = (r0 + r1) // 2
+            stack += [(m, m + 1, c0, c1, True), (m + 1, r1, c0, c1, False), (r0, m, c0, c1, False)]
+        else:
+            m = (c0 + c1) // 2
+            stack += [(r0, r1, m, m + 1, True), (r0, r1, m + 1, c1, False), (r0, r1, c0, m, False)]
+    return np.concatenate(out)
 
 
 def lime(

@@ -323,6 +323,31 @@ def test_lime_illumination_is_smooth_max_rgb():
     assert t[:, -8:].mean() > t[:, :8].mean()
 
 
+def test_lime_illumination_solves_its_sparse_system_exactly():
+    # the nested-dissection LU must give spsolve's answer of the same system (module docstring)
+    import scipy.sparse as sp
+    from scipy.ndimage import gaussian_filter
+    from scipy.sparse.linalg import spsolve
+
+    img = dim_textured_image()[:23, :37]
+    t = baselines.lime_illumination(img)
+    h, w = t.shape
+    t_hat = img.max(axis=2).astype(np.float64)
+    lap = sp.csr_matrix((h * w, h * w))
+    for axis in (1, 0):
+        n_ax = w if axis == 1 else h
+        d1 = sp.diags([-np.ones(n_ax), np.ones(n_ax - 1)], [0, 1], shape=(n_ax, n_ax)).tolil()
+        d1[-1, -1] = 0  # zero row at the far border
+        d = sp.kron(sp.identity(h), d1) if axis == 1 else sp.kron(d1, sp.identity(w))
+        grad = (d @ t_hat.ravel()).reshape(h, w)
+        a = 0.15 / (np.abs(gaussian_filter(grad, 2.0, mode="nearest")) + 1e-3) / (np.abs(grad) + 1e-3)
+        lap = lap + d.T @ sp.diags(a.ravel()) @ d
+    ref = spsolve((sp.identity(h * w) + lap).tocsc(), t_hat.ravel()).reshape(h, w)
+    np.testing.assert_allclose(t, ref, rtol=1e-5, atol=1e-7)
+    order = baselines.grid_nested_dissection(h, w)
+    assert sorted(order.tolist()) == list(range(h * w))
+
+
 def test_lime_gamma_one_is_identity():
     img = dim_textured_image()
     np.testing.assert_allclose(baselines.lime(img, gamma=1.0, space="linear"), img, rtol=1e-6)
