@@ -24,6 +24,8 @@ BENCHES = [
     "bench_relight",
     "bench_relight_pipeline",
     "bench_pipeline",
+    "bench_batch",
+    "bench_viewer",
 ]
 
 

@@ -329,8 +329,11 @@ class IntrinsicConfig:
         0.423 / 0.303 -> 0.342 / 0.323 / 0.284, two_lights seed 0 0.394 ->
         0.352; MPI Sintel albedo MSE (half size) 0.0455 -> 0.0373.
     guide_residual_sigma : float
-        ``sigma`` of that low-pass, as a fraction of the width (0.01 / 0.04:
-        seed 0 0.42 / 0.33, Sintel 0.0357 / 0.0324, with 3 segments).
+        ``sigma`` of that low-pass, as a fraction of the width, at least 6 px
+        (texture finer than sigma is what the low-pass keeps out of ``S``; on
+        a 64-px-wide plane with 4-px blocks 2 % of the width let it in).
+        0.01 / 0.04: seed 0 0.42 / 0.33, Sintel 0.0357 / 0.0324, with 3
+        segments.
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -1061,7 +1064,7 @@ def decompose(
             # taken for shading: g += beta G_sigma * (i - g - h - level_k) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
             res_ = (res_ - _segment_levels(res_, w_iw, lab)).reshape(h, w)
-            sig = cfg.guide_residual_sigma * w
+            sig = max(cfg.guide_residual_sigma * w, 6.0)  # texture must lie above sigma: at least 6 px
             wgt = w_iw.reshape(h, w)
             u = ndimage.gaussian_filter(res_ * wgt, sig, mode="nearest") / np.maximum(
                 ndimage.gaussian_filter(wgt, sig, mode="nearest"), 1e-12)

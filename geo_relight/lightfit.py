@@ -16,6 +16,7 @@ irradiance environment maps. SIGGRAPH.
 from __future__ import annotations
 
 import logging
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -160,10 +161,10 @@ _ROOM_LIGHT_MIN_PIXELS = 500
 
 
 def _with_geometry(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Pixels of ``mask`` with a surface (:func:`geo_relight.io.surface_mask`) and a (unit) normal."""
-    from .io import surface_mask
+    """Pixels of ``mask`` with a surface (:func:`geo_relight.geometry.valid_depth`) and a (unit) normal."""
+    from .geometry import valid_depth
 
-    return np.asarray(mask, bool) & surface_mask(depth) & (np.linalg.norm(normals, axis=2) > 0.5)
+    return np.asarray(mask, bool) & valid_depth(depth) & (np.linalg.norm(normals, axis=2) > 0.5)
 
 
 def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,
@@ -419,7 +420,14 @@ def estimate_room_light(
     eps = 1e-3 * max(float(np.percentile(blur @ LUMA_WEIGHTS, 99)), 1e-12)
     chrom = ((blur[..., :2] + eps) / (blur.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)
     flat_geo = geo.ravel()
-    _, lab = kmeans2(chrom[flat_geo], int(clusters), minit="++", seed=np.random.default_rng(seed))
+    pts_c = chrom[flat_geo]
+    # a gray or one-coloured image has fewer distinct chromaticities than clusters: k-means++ would divide
+    # by zero and leave clusters empty (warnings for the user, nothing wrong with the labels)
+    k_c = max(1, min(int(clusters), len(np.unique(np.round(pts_c, 4), axis=0))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
+        _, lab = kmeans2(pts_c, k_c, minit="++", seed=np.random.default_rng(seed))
     seg_full = np.full(h * w, -1)
     seg_full[flat_geo] = lab
 

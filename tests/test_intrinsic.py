@@ -43,6 +43,10 @@ def _rays(h, w):
 #: geometry C_B is trustworthy, so its waiver of the intensity similarity is switched on (cb_waive),
 #: and the CG tolerance is tightened so that solver stopping does not blur the comparisons.
 EXACT = IntrinsicConfig(lle_reg=1e-3, gamma_s=4.0, cb_waive=1.0, tol=1e-5)
+#: The sphere-wall scene's distant light casts no shadow (its shading is ``0.2 + max(0, -n . l)`` everywhere),
+#: so the fit's directional light, whose shadows are ray cast through the depth mesh, is the wrong model there:
+#: it darkens the wall behind the sphere (reflectance si-MSE / input 0.57 with it, 0.23 without; 40x52).
+NO_SHADOW_SCENE = replace(EXACT, room_light_kinds=("point",))
 
 
 def sphere_wall_scene(h=60, w=80, noise=0.0, seed=0):
@@ -151,7 +155,7 @@ def test_invalid_depth_pixels_get_values():
     mask2 = mask & ~hole
     depth2 = np.where(mask2, depth, 0).astype(np.float32)
     n2 = np.where(mask2[..., None], n, 0).astype(np.float32)
-    res = decompose(rgb, depth2, mask2, n2, k, EXACT)
+    res = decompose(rgb, depth2, mask2, n2, k, NO_SHADOW_SCENE)
     assert res.lle_fraction == pytest.approx(mask2.mean())
     assert np.all(np.isfinite(res.reflectance[hole])) and np.all(res.shading[hole] > 0)
     assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
@@ -181,7 +185,7 @@ def test_structure_image_accepted():
     rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
     gray = rgb @ np.array([0.299, 0.587, 0.114], np.float32)  # an (H, W) structure layer
     for structure in (rgb, gray):
-        res = decompose(rgb, depth, mask, n, k, EXACT, structure=structure)
+        res = decompose(rgb, depth, mask, n, k, NO_SHADOW_SCENE, structure=structure)
         assert np.all(np.isfinite(res.reflectance))
         assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
 

@@ -115,14 +115,16 @@ def test_no_surface_depth_is_missing(tmp_path):
     # a renderer's sky (MPI Sintel stores 1e11): no surface, so no valid pixel and no warning flood
     z = np.full((6, 8), 2.0, np.float32)
     z[:2] = 1e11
-    z[2, 0] = io.NO_SURFACE_DEPTH
-    z[2, 1] = 0.99 * io.NO_SURFACE_DEPTH
+    z[2, 0] = io.NO_SURFACE_M
+    z[2, 1] = 0.99 * io.NO_SURFACE_M
     np.save(tmp_path / "sky.npy", z)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         d, m = io.read_depth(tmp_path / "sky.npy")
     assert not m[:2].any() and not m[2, 0] and m[2, 1] and m[3:].all()
-    assert np.all(d[~m] == 0) and np.array_equal(io.surface_mask(z), m)
+    from geo_relight.geometry import valid_depth
+
+    assert np.all(d[~m] == 0) and np.array_equal(valid_depth(z), m)
 
 
 def test_exr_rgb_round_trip(tmp_path):
@@ -143,8 +145,13 @@ def test_depth_errors(tmp_path):
     with pytest.raises(ValueError, match="not found"):
         io.read_depth(tmp_path / "none.png")
     cv2.imwrite(str(tmp_path / "c.png"), np.zeros((4, 4, 3), np.uint8))
-    with pytest.raises(ValueError, match="must be 16-bit"):
+    with pytest.raises(ValueError, match="8-bit depth is almost always a visualisation"):
         io.read_depth(tmp_path / "c.png")
+    with pytest.raises(ValueError, match="one channel"):  # read as units when a scale is given: still one channel
+        io.read_depth(tmp_path / "c.png", depth_scale=10)
+    cv2.imwrite(str(tmp_path / "f.tiff"), np.zeros((4, 4), np.float32))
+    with pytest.raises(ValueError, match="must be 16-bit"):
+        io.read_depth(tmp_path / "f.tiff", depth_format="png16")
     with pytest.raises(ValueError, match="depth_format must be one of"):
         io.read_depth(tmp_path / "c.png", depth_format="kinect")
     with pytest.raises(ValueError, match="depth_scale must be a positive"):
