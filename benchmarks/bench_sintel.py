@@ -84,7 +84,14 @@ def run(out_dir: Path) -> str:
     import open3d  # noqa: F401 - warm-up, not timed
 
     load0 = os.getloadavg()[0]
-    per = {k: [] for k in ("image", "constant", "retinex15", "retinex5", "ours")}
+    from dataclasses import replace
+
+    from geo_relight.scene import PipelineConfig
+
+    from .bench_intrinsic import SHADOW_CONFIG
+
+    shadow_cfg = replace(PipelineConfig(), intrinsic=SHADOW_CONFIG)
+    per = {k: [] for k in ("image", "constant", "retinex15", "retinex5", "ours", "ours_shadow")}
     rows, pics, times = [], [], []
     for fr in frames:
         albedo, shading = fr.truth()
@@ -102,19 +109,23 @@ def run(out_dir: Path) -> str:
         times.append((fr.name, t_intr, t_all))
         est_r, est_s = encode(sc.reflectance), encode(sc.shading * sc.shadow)
         per["ours"].append(scores(est_r, est_s, albedo, shading))
-        rows.append([fr.name] + [f"{per[k][-1][0]:.4f}" for k in ("image", "constant", "retinex15", "ours")]
-                    + [f"{float(np.mean(sc.shadow < 0.7)):.3f}"])
+        sc2, _, _ = ours(fr, shadow_cfg)
+        per["ours_shadow"].append(scores(encode(sc2.reflectance), encode(sc2.shading * sc2.shadow), albedo, shading))
+        rows.append([fr.name] + [f"{per[k][-1][0]:.4f}" for k in ("image", "constant", "retinex15", "ours",
+                                                                   "ours_shadow")]
+                    + [f"{float(np.mean(sc.shadow < 0.7)):.3f}", f"{float(np.mean(sc2.shadow < 0.7)):.3f}"])
         name = f"sintel_{fr.name}.png"
         tiles = [_tile(img8), _tile(est_r), _tile(encode(sc.shading)), _tile(sc.shadow, gray=True),
-                 _tile(albedo), _tile(shading)]
-        top = np.concatenate(tiles[:3], axis=1)
-        bot = np.concatenate(tiles[3:], axis=1)
-        cv2.imwrite(str(out_dir / name), np.concatenate([top, bot], axis=0)[..., ::-1])
+                 _tile(albedo), _tile(shading), _tile(encode(sc2.reflectance)), _tile(sc2.shadow, gray=True),
+                 _tile(encode(sc2.shading))]
+        grid = [np.concatenate(tiles[i : i + 3], axis=1) for i in (0, 3, 6)]
+        cv2.imwrite(str(out_dir / name), np.concatenate(grid, axis=0)[..., ::-1])
         pics.append((fr.name, name))
     means = {k: np.mean(v, axis=0) for k, v in per.items()}
     labels = {"image": "the image itself (shading constant)", "constant": "constant albedo (shading = luma)",
               "retinex15": "Retinex, sigma 15 px", "retinex5": "Retinex, sigma 5 px",
-              "ours": "ours (`scene.run_pipeline`, defaults)"}
+              "ours": "ours (`scene.run_pipeline`, defaults)",
+              "ours_shadow": "ours, `bench_intrinsic.SHADOW_CONFIG` (cast shadows into H)"}
     mrows = [[labels[k]] + [f"{float(v):.4f}" for v in means[k]] for k in per]
     ok = means["ours"][0] <= CONSTANT_ALBEDO_MSE
     lines = [
@@ -134,13 +145,15 @@ def run(out_dir: Path) -> str:
         "",
         "Albedo MSE per frame, and the share of pixels with H < 0.7 (cast shadows in `shadow.npy`):",
         "",
-        table(["frame", "image", "constant", "Retinex 15", "ours", "ours H < 0.7"], rows),
+        table(["frame", "image", "constant", "Retinex 15", "ours", "ours, shadow cfg", "ours H < 0.7",
+               "shadow cfg H < 0.7"], rows),
         "",
         "Time (s; the intrinsic stage, then the whole pipeline with refinement): "
         + ", ".join(f"{n}: {a:.1f} / {b:.1f}" for n, a, b in times)
         + f"; load average at start {load0:.1f} (the 2 cores are shared, so wall time is inflated).",
         "",
-        "Pictures (rows: input, our R, our S / our H, true albedo, true shading):",
+        "Pictures (rows: input, our R, our S / our H, true albedo, true shading / with the shadow"
+        " configuration: R, H, S):",
         "",
     ]
     lines += [f"![{n}]({p})" for n, p in pics]
