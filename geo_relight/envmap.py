@@ -93,6 +93,7 @@ __all__ = [
     "Exposure",
     "Gamma",
     "EnvMap",
+    "AddPointLight",
     "Edit",
     "parse_edits",
     "cube_directions",
@@ -179,7 +180,25 @@ class EnvMap:
     type: ClassVar[str] = "envmap"
 
 
-Edit = Union[AddLight, RemoveLight, Exposure, Gamma, EnvMap]  # noqa: UP007 - a runtime alias
+@dataclass(frozen=True)
+class AddPointLight:
+    """Add a positional spherical light: inverse-square falloff, the cosine term, cast shadows.
+
+    ``position`` is the centre in metres, camera frame; a surface 1 m away,
+    facing the light and unoccluded, receives irradiance ``intensity * E_bar
+    * color``, ``E_bar`` the mean fitted irradiance over the valid pixels;
+    ``radius_m`` (metres, >= 0) softens its shadows. The distant environment
+    (and its export) is unchanged.
+    """
+
+    position: tuple[float, float, float]
+    intensity: float
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    radius_m: float = 0.05
+    type: ClassVar[str] = "add_point_light"
+
+
+Edit = Union[AddLight, RemoveLight, Exposure, Gamma, EnvMap, AddPointLight]  # noqa: UP007 - a runtime alias
 
 _SCHEMA: dict[str, tuple[type, tuple[str, ...], tuple[str, ...]]] = {
     # type: (class, required fields, optional fields)
@@ -188,6 +207,7 @@ _SCHEMA: dict[str, tuple[type, tuple[str, ...], tuple[str, ...]]] = {
     "exposure": (Exposure, ("gain",), ()),
     "gamma": (Gamma, ("gamma",), ()),
     "envmap": (EnvMap, ("path",), ()),
+    "add_point_light": (AddPointLight, ("position", "intensity"), ("color", "radius_m")),
 }
 _EDIT_CLASSES = tuple(v[0] for v in _SCHEMA.values())
 
@@ -235,6 +255,18 @@ def _validate(raw: dict, base_dir: Path | None) -> Edit:
         if min(color) < 0.0:
             raise ValueError(f"color components must be >= 0, got {list(color)}")
         return AddLight(direction, r, k, color)
+    if kind == "add_point_light":
+        pos = _vec3(raw["position"], "position")
+        k = _number(raw["intensity"], "intensity")
+        if k < 0.0:
+            raise ValueError(f"intensity must be >= 0 (multiples of the mean irradiance at 1 m), got {k:g}")
+        color = _vec3(raw.get("color", (1.0, 1.0, 1.0)), "color")
+        if min(color) < 0.0:
+            raise ValueError(f"color components must be >= 0, got {list(color)}")
+        radius = _number(raw.get("radius_m", 0.05), "radius_m")
+        if radius < 0.0:
+            raise ValueError(f"radius_m must be >= 0 metres, got {radius:g}")
+        return AddPointLight(pos, k, color, radius)
     if kind == "exposure":
         g = _number(raw["gain"], "gain")
         if g <= 0.0:
@@ -278,7 +310,8 @@ def parse_edits(obj_or_path, *, base_dir=None) -> list[Edit]:
         ``"edit 2 (add_light): missing field 'radius_deg' ..."``: the index is
         the position in the list counting from 0, then the operation's type.
         Raised for unknown types or fields, missing fields, a zero direction,
-        ``radius_deg`` outside (0, 180], a negative intensity or color,
+        ``radius_deg`` outside (0, 180], a negative intensity, color or
+        ``radius_m``,
         ``gain``/``gamma`` <= 0, non-numeric or non-finite values.
 
     Notes
@@ -293,7 +326,13 @@ def parse_edits(obj_or_path, *, base_dir=None) -> list[Edit]:
     * ``{"type": "exposure", "gain": g}`` -- environment and shading ``*= g``;
     * ``{"type": "gamma", "gamma": g}`` -- ``S -> S_ref (S/S_ref)^g``;
     * ``{"type": "envmap", "path": "edited.png"}`` -- the environment becomes
-      the re-imported edited export (:func:`import_envmap`).
+      the re-imported edited export (:func:`import_envmap`);
+    * ``{"type": "add_point_light", "position": [x, y, z], "intensity": k,
+      "color": [r, g, b], "radius_m": 0.05}`` -- a spherical light at
+      ``position`` (metres, camera frame): irradiance ``k E_bar color cos / d^2``
+      (``E_bar`` the mean fitted irradiance over the valid pixels), shadowed
+      by the depth mesh, soft through ``radius_m`` (default 0.05 m); the
+      distant environment is unchanged.
     """
     if isinstance(obj_or_path, (str, os.PathLike)):
         path = Path(obj_or_path)

@@ -66,213 +66,60 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 
 from geo_relight import denoise as _dn
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
-from geo_relight.geometry import fill_nearest
+from geo_relight.lighting import (
+    Lighting,
+    LightingConfig,
+    LocalLighting,
+    _check_normals_mask,
+    estimate_lighting,
+    estimate_local_lighting,
+    fill_normals,
+)
+from geo_relight.render import MODELS, LightingState, Samples, Shading, compile_edits, render_shading
 from geo_relight.visibility import ShadowCache, cap_samples
 from geo_relight.visibility import cap_visibility as light_visibility
 
 __all__ = [
     "DEFAULT_MODEL",
     "DEFAULT_CAST_SHADOWS",
+    "DEFAULT_MODE",
     "MODELS",
+    "MODES",
     "LightingConfig",
     "Lighting",
+    "LocalLighting",
     "estimate_lighting",
+    "estimate_local_lighting",
     "fill_normals",
     "cap_samples",
     "light_visibility",
+    "LightingState",
+    "Samples",
+    "Shading",
+    "compile_edits",
+    "render_shading",
     "Relighter",
 ]
 
 log = logging.getLogger(__name__)
 
-MODELS = ("additive", "paper")
 #: Default relighting model, chosen by the ground-truth benchmark (see the module docstring).
 DEFAULT_MODEL = "additive"
-_Y00 = 0.5 / math.sqrt(math.pi)
-_MU_TABLE = np.linspace(-1.0, 1.0, 8193)  # cos(normal, light) samples of the exact cap irradiance
-
-
-def _lookup_table(table: np.ndarray, mu: np.ndarray) -> np.ndarray:
-    """Nearest sample of a table on :data:`_MU_TABLE` (step 2.4e-4 in cos), float32; 20x np.interp's speed."""
-    half = np.float32((len(_MU_TABLE) - 1) / 2)
-    i = (mu * half + (half + np.float32(0.5))).astype(np.int32)
-    np.clip(i, 0, len(_MU_TABLE) - 1, out=i)
-    return table.astype(np.float32)[i]
-
+#: Lighting the edits apply to: the one global SH, or the per-segment SH blended per pixel.
+MODES = ("global", "local")
+#: Default of ``Relighter(default_mode=...)`` and ``relight --mode``: global until local measures better
+#: (docs/notes/local_lighting.md).
+DEFAULT_MODE = "global"
 
 #: Default of ``Relighter(cast_shadows=...)`` when depth and intrinsics are given: on, because it
 #: raised si-PSNR for both models and both decompositions on the benchmark (module docstring).
 DEFAULT_CAST_SHADOWS = True
-
-
-@dataclass(frozen=True)
-class LightingConfig:
-    """Parameters of the lighting estimation (Bao et al. 2022, eqs. 23-28).
-
-    Attributes
-    ----------
-    order : int
-        SH band limit of the fit (eq. 24: ``N = (order+1)^2`` basis functions).
-        Default 2 (nine coefficients, the environment's order). Bands above 2
-        are fitted but cannot become radiance (``A_3 = 0``): their part of the
-        shading stays in the lighting detail ``L``.
-    robust : bool
-        Huber-reweighted least squares for eq. 26 (instead of the plain
-        normal equations, eq. 27) so shadows, highlights and bad normals do not
-        drag the lighting.
-    n_iter : int
-        IRLS iterations when ``robust``.
-    huber_k : float
-        Huber threshold in units of the robust residual scale (1.4826 MAD).
-    detail_eps : float
-        The ``epsilon`` of eq. 28 relative to the mean SH shading over valid
-        pixels: ``L = S / max(A h, eps)``, ``eps = detail_eps * mean(A h)``.
-        A floor (rather than the paper's offset) leaves well-fitted pixels
-        unbiased (``L = S / SH``) while dim or badly fitted pixels
-        (``SH <= eps``, including negative extrapolated SH) get
-        ``L <= S / eps``.
-    detail_max : float
-        Upper clip of ``L`` (dimensionless), a second guard against pixels
-        whose shading the SH does not explain at all.
-    """
-
-    order: int = 2
-    robust: bool = True
-    n_iter: int = 8
-    huber_k: float = 1.345
-    detail_eps: float = 0.05
-    detail_max: float = 10.0
-
-    def __post_init__(self):
-        if int(self.order) != self.order or self.order < 0:
-            raise ValueError(f"order must be an integer >= 0, got {self.order!r}")
-        if int(self.n_iter) != self.n_iter or self.n_iter < 1:
-            raise ValueError(f"n_iter must be an integer >= 1, got {self.n_iter!r}")
-        for name in ("huber_k", "detail_eps", "detail_max"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-
-
-class Lighting(NamedTuple):
-    """Result of :func:`estimate_lighting`.
-
-    Attributes
-    ----------
-    irradiance : ((order+1)**2,) float64
-        Gray irradiance coefficients ``h = E_lm`` (eqs. 26-27).
-    detail : (H, W) float32
-        Lighting-detail map ``L = S / max(SH, eps)`` (eq. 28), clipped to
-        ``[0, detail_max]``.
-    sh_image : (H, W) float32
-        SH lighting map ``SH = A h`` (eq. 24) of bands <= 2, not clipped.
-    """
-
-    irradiance: np.ndarray
-    detail: np.ndarray
-    sh_image: np.ndarray
-
-
-def _check_normals_mask(normals, mask, shape):
-    n = np.asarray(normals, dtype=np.float32)
-    if n.shape != tuple(shape) + (3,):
-        raise ValueError(f"normals must have shape {tuple(shape) + (3,)}, got {n.shape}")
-    m = np.asarray(mask)
-    if m.shape != tuple(shape):
-        raise ValueError(f"mask must have shape {tuple(shape)}, got {m.shape}")
-    valid = m.astype(bool) & (np.linalg.norm(n, axis=-1) > 0.5) & np.all(np.isfinite(n), axis=-1)
-    return n, valid
-
-
-def fill_normals(normals: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Give every invalid pixel the normal of its nearest valid pixel.
-
-    Parameters
-    ----------
-    normals : (H, W, 3) float
-    valid : (H, W) bool
-
-    Returns
-    -------
-    filled : (H, W, 3) float32
-        Equal to ``normals`` where valid. This is how pixels without depth are
-        relit: with the edit's irradiance at the nearest valid surface, so
-        edits stay continuous across depth holes.
-    """
-    v = np.asarray(valid, dtype=bool)
-    if not v.any():
-        raise ValueError("no valid normal to fill from (mask is empty)")
-    return fill_nearest(v, np.asarray(normals, dtype=np.float32))[0]
-
-
-def estimate_lighting(
-    shading: np.ndarray,
-    normals: np.ndarray,
-    mask: np.ndarray,
-    config: LightingConfig = LightingConfig(),  # noqa: B008 - frozen, immutable default
-) -> Lighting:
-    """Fit SH lighting to a shading image and split off the lighting detail (eqs. 23-28).
-
-    Parameters
-    ----------
-    shading : (H, W) float
-        Gray shading (irradiance) ``S`` from the intrinsic decomposition.
-    normals : (H, W, 3) float
-        Unit normals of the (refined) depth, camera frame, zero where invalid.
-    mask : (H, W) bool
-        Valid pixels (depth present). Only valid pixels with a normal enter the
-        fit.
-    config : LightingConfig
-
-    Returns
-    -------
-    Lighting
-        ``irradiance`` h, ``detail`` L and ``sh_image`` SH.
-
-    Notes
-    -----
-    With ``A`` the SH basis at the valid pixels' normals (eq. 25),
-    ``h = argmin_h ||S - A h||`` (eq. 26; eq. 27 is the unweighted solution,
-    here Huber-IRLS when ``config.robust``), ``SH = A h`` (eq. 24, bands <= 2)
-    and ``L = S / max(SH, eps)`` (eq. 28 with ``eps`` as a floor, see
-    :class:`LightingConfig`). Pixels outside the mask use the nearest valid
-    normal (:func:`fill_normals`), so ``L`` and ``SH`` are defined everywhere
-    and ``S = L * SH`` wherever ``SH >= eps`` and ``L`` is not clipped.
-
-    References
-    ----------
-    Bao et al. 2022, §3.3; Ramamoorthi & Hanrahan 2001.
-    """
-    s = np.asarray(shading, dtype=np.float32)
-    if s.ndim != 2:
-        raise ValueError(f"shading must be a gray (H, W) image, got shape {s.shape}")
-    n, valid = _check_normals_mask(normals, mask, s.shape)
-    valid &= np.isfinite(s)
-    h = _sh.fit_sh(s, n, valid, order=config.order, robust=config.robust, n_iter=config.n_iter,
-                   huber_k=config.huber_k)
-    k = min(9, h.shape[0])
-    filled = fill_normals(n, valid)
-    sh_img = (_sh.sh_basis(filled, _sh.order_of(k)) @ h[:k]).astype(np.float32)
-    mean_sh = float(np.mean(sh_img[valid]))
-    if mean_sh <= 0:
-        raise ValueError(
-            f"the fitted SH shading has mean {mean_sh:.3g} <= 0 over the valid pixels: "
-            "is the shading all zero or the normals flipped (they must face the camera)?"
-        )
-    eps = config.detail_eps * mean_sh
-    s_f = np.where(np.isfinite(s), s, 0.0)
-    detail = np.clip(s_f / np.maximum(sh_img, eps), 0.0, config.detail_max).astype(np.float32)
-    log.debug("lighting: order %d, eps %.3g, detail range [%.3g, %.3g]", config.order, eps,
-              float(detail.min()), float(detail.max()))
-    return Lighting(np.asarray(h, dtype=np.float64), detail, sh_img)
 
 
 class Relighter:
@@ -395,6 +242,8 @@ class Relighter:
         shadow_samples: int = 32,
         shadow_max_distance: float = 2.0,
         denoise: float = _dn.DEFAULT_STRENGTH,
+        local: LocalLighting | None = None,
+        default_mode: str | None = None,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -443,6 +292,19 @@ class Relighter:
         )
         if not self.envmap_exposure > 0:
             raise ValueError(f"envmap_exposure must be > 0, got {envmap_exposure!r}")
+        self._valid_flat = valid.reshape(-1)
+        # E_bar, the unit of add_point_light intensities: the mean fitted irradiance over the valid pixels
+        e_img = e[:9].astype(np.float32) @ self._basis_t
+        self.mean_irradiance = float(np.mean(e_img[self._valid_flat])) if valid.any() else 0.0
+        if local is not None and not isinstance(local, LocalLighting):
+            raise TypeError(f"local must be a geo_relight.lighting.LocalLighting, got {type(local).__name__}")
+        if local is not None and local.detail.shape != shape:
+            raise ValueError(f"local lighting is for {local.detail.shape}, the image is {shape}")
+        self.local = local
+        self.default_mode = DEFAULT_MODE if default_mode is None else default_mode
+        if self.default_mode not in MODES:
+            raise ValueError(f"default_mode must be one of {MODES}, got {default_mode!r}")
+        self._samples: dict = {}
         self._init_shadows(depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance)
 
     def _init_shadows(self, depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance):
@@ -506,25 +368,6 @@ class Relighter:
             raise ValueError("this Relighter has no depth: pass depth= and intrinsics= to cast shadows")
         return self.shadows.cap(direction, float(radius_deg)).reshape(self.shape)
 
-    # ---- the edit machine -----------------------------------------------------------------------
-
-    def _delta_env(self, op, env: np.ndarray, index: int) -> np.ndarray | None:
-        """Radiance change (9, 3) of an environment edit, or None for a non-environment edit."""
-        if isinstance(op, _env.AddLight):
-            m = max(float(np.mean(env[0])) * _Y00, 0.0)
-            w = _env.cap_sh(op.direction, op.radius_deg, order=2)
-            return (op.intensity * m) * w[:, None] * np.asarray(op.color)[None, :]
-        if isinstance(op, _env.RemoveLight):
-            return -_env.cap_product_sh(env, op.direction, op.radius_deg)
-        if isinstance(op, _env.EnvMap):
-            try:
-                new = _env.import_envmap(op.path, exposure=self.envmap_exposure, method=self.envmap_method,
-                                         order=2, reference=self.environment0)
-            except ValueError as exc:
-                raise ValueError(f"edit {index} (envmap): {exc}") from None
-            return new - env
-        return None
-
     def reflectance(self, denoise: bool | None = None) -> np.ndarray:
         """The ``R * shadow`` that :meth:`render` multiplies the shading with (read-only).
 
@@ -548,140 +391,126 @@ class Relighter:
             self._rh_dn.setflags(write=False)
         return self._rh_dn
 
-    def _run(self, edits, base_dir, model: str | None, image: bool, shadows: bool | None = None,
-             denoise: bool | None = None):
-        model = self.default_model if model is None else model
-        if model not in MODELS:
-            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-        shadows = self.cast_shadows if shadows is None else bool(shadows)
-        if shadows and self._depth is None:
-            raise ValueError("cast_shadows=True needs a Relighter built with depth= and intrinsics=")
-        shadows = shadows and image
-        ops = _env.parse_edits(edits, base_dir=base_dir)
-        env = self.environment0.copy()
-        s = None  # (H, W, C) shading, C = 1 while gray; materialised on the first edit that needs it
-        pending = np.zeros((9, 3))  # radiance change not yet shaded
-        lights: list[list] = []  # add_light caps shaded one by one: [direction, radius, (3,) radiance scale]
-        dirty = False
+    # ---- edits as data ---------------------------------------------------------------------------
 
-        def flush(s):
-            nonlocal pending, dirty, lights
-            if not dirty:
-                return s
-            gray = col = None  # irradiance change, (H W,) gray and (H W, 3) colored parts
-            if np.any(pending):
-                de = self._bands[:, None] * pending
-                if np.allclose(de, de[:, :1], rtol=0, atol=1e-12 * np.abs(de).max()):
-                    gray = de[:, 0].astype(np.float32) @ self._basis_t  # gray edit: one channel
-                else:
-                    col = (de.T.astype(np.float32) @ self._basis_t).T  # fresh, writable (H W, 3) view
-                if model == "paper":
-                    gray = None if gray is None else gray * self._detail_flat
-                    col = None if col is None else col * self._detail_flat[:, None]
-            nx, ny, nz = self._normals_t
-            for d, radius, scale in lights:
-                if self.exact_lights:
-                    mu = nx * np.float32(d[0])
-                    mu += ny * np.float32(d[1])
-                    mu += nz * np.float32(d[2])
-                    e = _lookup_table(_env.cap_irradiance(_MU_TABLE, radius), mu)
-                else:  # band-2 irradiance of the unit cap (only reached with shadows)
-                    e = (self._bands * _env.cap_sh(d, radius, order=2)).astype(np.float32) @ self._basis_t
-                if shadows:
-                    e *= self.visibility(d, radius).reshape(-1)
-                if model == "paper":
-                    e *= self._detail_flat  # before the colour broadcast: one channel of work
-                if np.all(scale == scale[0]):
-                    e *= np.float32(scale[0])
-                    gray = e if gray is None else gray + e
-                else:
-                    c = e[:, None] * scale.astype(np.float32)[None, :]
-                    col = c if col is None else col + c
-            if gray is None and col is None:  # nothing changed the shading
-                pending, lights, dirty = np.zeros((9, 3)), [], False
-                return s
-            base = self._s0_flat[:, None] if s is None else s.reshape(-1, s.shape[-1])
-            if gray is not None:
-                base = base + gray[:, None]
-            if col is not None:  # col is a fresh (H W, 3) array: accumulate into it
-                base = np.add(col, base, out=col) if base.shape[-1] in (1, 3) else base + col
-            s = base.reshape(self.shape + (base.shape[-1],))
-            pending = np.zeros((9, 3))
-            lights = []
-            dirty = False
-            return s
+    def _check_mode(self, mode: str | None) -> str:
+        mode = self.default_mode if mode is None else mode
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode == "local" and self.local is None:
+            raise ValueError("mode='local' needs a Relighter built with local= (a geo_relight.lighting.LocalLighting; "
+                             "decompose with segments)")
+        return mode
 
-        for i, op in enumerate(ops):
-            dl = self._delta_env(op, env, i)
-            if dl is not None:
-                env = env + dl
-                if (self.exact_lights or shadows) and isinstance(op, _env.AddLight):
-                    scale = dl[0] / (_env.cap_sh(op.direction, op.radius_deg, order=0)[0] or 1.0)
-                    lights.append([op.direction, op.radius_deg, scale])
-                else:
-                    pending += dl
-                dirty = True
-                continue
-            if isinstance(op, _env.Exposure):
-                env = env * op.gain
-                pending *= op.gain
-                for light in lights:
-                    light[2] = light[2] * op.gain
-                if image:
-                    s = (self._s0[..., None] if s is None else s) * np.float32(op.gain)
-            elif isinstance(op, _env.Gamma) and image:
-                s = flush(s)
-                if s is None:
-                    s = self._s0[..., None].copy()
-                gray = s.mean(axis=-1)
-                s_ref = float(np.percentile(gray[self.valid], 99)) if self.valid.any() else 0.0
-                if s_ref > 0:
-                    s = (s_ref * np.power(np.maximum(s, 0.0) / s_ref, op.gamma)).astype(np.float32)
-                else:
-                    log.warning("edit %d (gamma): shading has no positive value; gamma skipped", i)
-        if not image:
-            return env
-        s = flush(s)
-        rh = self.reflectance(denoise)
-        if s is None:
-            return (rh * np.maximum(self._s0, 0.0)[..., None]).astype(np.float32, copy=False)
-        np.maximum(s, 0.0, out=s)  # s is a fresh array here
-        return (rh * s).astype(np.float32, copy=False)
-
-    # ---- public API -------------------------------------------------------------------------------
-
-    def render(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None,
-               denoise: bool | None = None) -> np.ndarray:
-        """Relight the image after ``edits`` (global mode, eq. 30).
+    def lighting_state(self, edits, *, base_dir=None, mode: str | None = None) -> LightingState:
+        """Compile ``edits`` into the :class:`geo_relight.render.LightingState` that :meth:`render` draws.
 
         Parameters
         ----------
         edits : list of dict / Edit, or path of an edits JSON
+        base_dir : path-like, optional
+            Folder for relative ``envmap`` paths.
+        mode : {'global', 'local'}, optional
+            ``'local'``: the edits apply on top of every segment's lighting
+            (``local_environments`` of :func:`geo_relight.render.compile_edits`).
+            Default ``self.default_mode``.
+        """
+        if isinstance(edits, LightingState):
+            return edits
+        mode = self._check_mode(mode)
+        return compile_edits(
+            edits, self.environment0, base_dir=base_dir, envmap_exposure=self.envmap_exposure,
+            envmap_method=self.envmap_method, mean_irradiance=self.mean_irradiance,
+            local_environments=self.local.environments if mode == "local" else None)
+
+    def samples(self, mode: str | None = None) -> Samples:
+        """The image's pixels as :class:`geo_relight.render.Samples` (normals filled, base shading, detail).
+
+        ``mode='local'`` gives the local detail and the segments' membership
+        weights. Positions come from the depth (hole-filled) when the
+        Relighter has one; without depth, point lights cannot be rendered.
+        """
+        mode = self._check_mode(mode)
+        got = self._samples.get(mode)
+        if got is None:
+            pts = None if self.shadows is None else self.shadows.points
+            if mode == "local":
+                got = Samples(self._normals_t, self._basis_t, self._s0_flat, self.local.detail.reshape(-1), pts,
+                              self.local.weights, self._valid_flat)
+            else:
+                got = Samples(self._normals_t, self._basis_t, self._s0_flat, self._detail_flat, pts, None,
+                              self._valid_flat)
+            self._samples[mode] = got
+        return got
+
+    def shade(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None,
+              mode: str | None = None) -> Shading:
+        """The edited shading at every pixel (what :meth:`render` multiplies the reflectance with).
+
+        Returns
+        -------
+        geo_relight.render.Shading
+            ``shading`` (H W, C) float32, C = 1 or 3, not clipped, and the
+            gamma references (pass them to a render of other samples, e.g.
+            points of this frame, to reproduce the image's gamma curve).
+        """
+        model = self.default_model if model is None else model
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        shadows = self.cast_shadows if cast_shadows is None else bool(cast_shadows)
+        if shadows and self._depth is None:
+            raise ValueError("cast_shadows=True needs a Relighter built with depth= and intrinsics=")
+        state = self.lighting_state(edits, base_dir=base_dir, mode=mode)
+        mode = "local" if state.n_lightings > 1 else self._check_mode(mode)
+        samples = self.samples(mode)
+        if samples.points is None and any(lt.kind == "point" for lt in state.lights):
+            raise ValueError("add_point_light needs a Relighter built with depth= and intrinsics= "
+                             "(the positions the light falls off with)")
+        return render_shading(state, samples, model=model, visibility=self.shadows if shadows else None,
+                              exact_lights=self.exact_lights)
+
+    # ---- public API -------------------------------------------------------------------------------
+
+    def render(self, edits, *, model: str | None = None, base_dir=None, cast_shadows: bool | None = None,
+               denoise: bool | None = None, mode: str | None = None) -> np.ndarray:
+        """Relight the image after ``edits`` (eq. 30; global or local lighting).
+
+        Parameters
+        ----------
+        edits : list of dict / Edit, path of an edits JSON, or LightingState
             See :func:`geo_relight.envmap.parse_edits`; ``[]`` gives the input
-            back (``R * S * shadow``; denoised unless ``denoise=False``).
+            back (``R * S * shadow``; denoised unless ``denoise=False``). A
+            :class:`geo_relight.render.LightingState` of :meth:`lighting_state`
+            is rendered as it is (compile once, render many).
         model : {'additive', 'paper'}, optional
             Default ``self.default_model``.
         base_dir : path-like, optional
             Folder for relative ``envmap`` paths (default: the edits file's
             folder when a path is given).
         cast_shadows : bool, optional
-            Shadow ``add_light`` edits by the depth mesh (see
-            :meth:`visibility`); default ``self.cast_shadows``. ``True``
-            needs a Relighter built with ``depth`` and ``intrinsics``.
+            Shadow ``add_light`` and ``add_point_light`` edits by the depth
+            mesh (see :meth:`visibility`); default ``self.cast_shadows``.
+            ``True`` needs a Relighter built with ``depth`` and ``intrinsics``.
         denoise : bool, optional
             Render with the denoised reflectance (:meth:`reflectance`);
             default ``self.denoise > 0``.
+        mode : {'global', 'local'}, optional
+            ``'local'`` relights with the per-segment lighting (``local=``);
+            default ``self.default_mode``.
 
         Returns
         -------
         image : (H, W, 3) float32
             Linear RGB.
         """
-        return self._run(edits, base_dir, model, image=True, shadows=cast_shadows, denoise=denoise)
+        s = self.shade(edits, model=model, base_dir=base_dir, cast_shadows=cast_shadows, mode=mode).shading
+        np.maximum(s, 0.0, out=s)  # a fresh array
+        rh = self.reflectance(denoise)
+        return (rh * s.reshape(self.shape + (s.shape[-1],))).astype(np.float32, copy=False)
 
     def environment(self, edits, base_dir=None) -> np.ndarray:
-        """Radiance SH (9, 3) of the environment after ``edits`` (camera frame).
+        """Radiance SH (9, 3) of the (global) environment after ``edits`` (camera frame).
 
-        ``gamma`` edits act on the shading only and leave it unchanged.
+        ``gamma`` and ``add_point_light`` edits leave it unchanged.
         """
-        return self._run(edits, base_dir, None, image=False)
+        return self.lighting_state(edits, base_dir=base_dir, mode="global").environment

@@ -57,6 +57,7 @@ __all__ = [
     "point_irradiance",
     "point_light_terms",
     "ShadowCache",
+    "PointsVisibility",
 ]
 
 #: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
@@ -489,6 +490,77 @@ class ShadowCache:
         if vis is None:
             rc, pts = self.caster(distant=False)
             vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
+
+    def __call__(self, light) -> np.ndarray:
+        """(H W,) float32 visibility of a light at every pixel (a provider for ``render_shading``).
+
+        ``light`` is a :class:`geo_relight.render.CapLight` (``direction``,
+        ``radius_deg``: :meth:`cap`) or :class:`geo_relight.render.PointLight`
+        (``position``, ``radius_m``: :meth:`point`); its colour and intensity
+        play no part, so they never cost a ray.
+        """
+        if getattr(light, "kind", None) == "point":
+            return self.point(light.position, light.radius_m)
+        return self.cap(light.direction, light.radius_deg)
+
+    def for_points(self, points: np.ndarray, normals: np.ndarray) -> PointsVisibility:
+        """A visibility provider for arbitrary surface points (a cloud, mesh vertices) of this frame.
+
+        Parameters
+        ----------
+        points : (P, 3) float
+            Metres, camera frame.
+        normals : (P, 3) float
+            Unit normals (their cosine weights the cap samples; rays start
+            ``SHADOW_OFFSET z`` along them).
+
+        Returns
+        -------
+        PointsVisibility
+            ``provider(light) -> (P,) float32``, traced against this cache's
+            casters (built once, shared with the pixels) and cached per
+            light geometry, like the pixels' visibilities.
+        """
+        return PointsVisibility(self, points, normals)
+
+
+class PointsVisibility:
+    """Visibility of lights at arbitrary points through a :class:`ShadowCache`'s casters.
+
+    See :meth:`ShadowCache.for_points`.
+    """
+
+    def __init__(self, cache: ShadowCache, points, normals):
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+        if p.shape != n.shape:
+            raise ValueError(f"points and normals must both be (P, 3), got {p.shape} and {n.shape}")
+        self.cache, self.points, self.normals = cache, p, n
+        self._cache: dict = {}
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def __call__(self, light) -> np.ndarray:
+        c = self.cache
+        if getattr(light, "kind", None) == "point":
+            pos = np.asarray(light.position, dtype=np.float64).reshape(3)
+            key = ("point", tuple(np.round(pos, 9)), float(light.radius_m))
+        else:
+            pos = _unit(light.direction)
+            key = ("cap", tuple(np.round(pos, 12)), float(light.radius_deg))
+        vis = self._cache.get(key)
+        if vis is None:
+            if key[0] == "point":
+                rc, _ = c.caster(distant=False)
+                vis = point_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.point_samples_n)
+            else:
+                rc, _ = c.caster(distant=True)
+                vis = cap_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.cap_samples_n,
+                                     max_distance=c.max_distance)
             vis.setflags(write=False)
             self._cache[key] = vis
         return vis
