@@ -44,7 +44,7 @@ def _vec3(text: str) -> list[float]:
 
 
 #: Options whose value is a comma-separated vector: "-1,0,0" is their value, not an option.
-VECTOR_OPTIONS = ("--add-light", "--remove-light", "--color")
+VECTOR_OPTIONS = ("--add-light", "--remove-light", "--color", "--add-point-light")
 _VECTOR = re.compile(r"^[-+]?[\d.]+(?:[eE][-+]?\d+)?(?:,[-+]?[\d.]+(?:[eE][-+]?\d+)?)*$")
 
 
@@ -120,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--normal-max-nn", type=int, default=30, help="normal estimation neighbour count")
     d.add_argument(
+        "--segments", default="auto", metavar="auto|none|LABELS.png",
+        help="local scene blocks for --mode local: 'auto' (Open3D RANSAC planes + region growing of the cloud; "
+        "the paper's Mask R-CNN replaced by geometry, no model weights), 'none', or an integer label PNG "
+        "(e.g. NYU labels; 0 = unlabelled) of the image's size (default auto)",
+    )
+    d.add_argument(
         "--out", required=True,
         help="bundle folder to write; may replace only an earlier bundle (a folder with scene.json) or an empty folder",
     )
@@ -143,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument(
         "--remove-light", type=_vec3, metavar="X,Y,Z", help="remove the lighting around this direction"
     )
+    src.add_argument(
+        "--add-point-light", type=_vec3, metavar="X,Y,Z",
+        help="add a point light at this camera-frame position in metres (inverse-square falloff, cast shadows)",
+    )
     src.add_argument("--env", metavar="EDITED", help="an edited envmap export (PNG cross/faces or EXR)")
     src.add_argument("--gamma", type=float, help="shading gamma S_ref (S/S_ref)^g")
     src.add_argument("--exposure", type=float, help="environment gain")
@@ -153,11 +163,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--intensity",
         type=float,
         default=4.0,
-        help="added radiance in units of the mean radiance (default 4)",
+        help="add-light: added radiance in units of the mean radiance; add-point-light: irradiance 1 m away, "
+        "facing the light, in units of the mean fitted irradiance (default 4)",
+    )
+    r.add_argument(
+        "--radius-m", type=float, default=0.05,
+        help="add-point-light: radius of the light in metres, which softens its shadows (default 0.05)",
     )
     r.add_argument("--color", type=_vec3, default=None, metavar="R,G,B", help="light color (default 1,1,1)")
     r.add_argument(
         "--model", choices=("paper", "additive"), default=None, help="relighting model (default: additive)"
+    )
+    r.add_argument(
+        "--mode", choices=("global", "local"), default=None,
+        help="relight the one global SH lighting, or every segment's local SH (needs a bundle with segments; "
+        "default global)",
     )
     r.add_argument(
         "--no-denoise", action="store_true",
@@ -195,6 +215,16 @@ def edits_from_args(args) -> list[dict]:
         if args.color is not None:
             op["color"] = args.color
         return [op]
+    if getattr(args, "add_point_light", None) is not None:
+        op = {
+            "type": "add_point_light",
+            "position": args.add_point_light,
+            "intensity": args.intensity,
+            "radius_m": args.radius_m,
+        }
+        if args.color is not None:
+            op["color"] = args.color
+        return [op]
     if args.remove_light is not None:
         if args.radius is None:
             raise ValueError("--remove-light needs --radius (degrees)")
@@ -216,6 +246,8 @@ def _progress(quiet: bool):
 
 
 def _cmd_decompose(args) -> None:
+    from dataclasses import replace
+
     from .geometry import NormalConfig
     from .outputs import check_output_dir
     from .scene import PipelineConfig, Scene, is_bundle
@@ -224,6 +256,13 @@ def _cmd_decompose(args) -> None:
     config = PipelineConfig(normals=NormalConfig(args.normal_radius, args.normal_max_nn))
     if args.no_refine:
         config = PipelineConfig(normals=config.normals, refine=None)
+    labels_path = None
+    if args.segments == "none":
+        config = replace(config, segments=None)
+    elif args.segments != "auto":
+        labels_path = Path(args.segments)
+        if not labels_path.is_file():
+            raise ValueError(f"--segments: label map not found: {labels_path} (or use auto / none)")
     scene = Scene.from_files(
         args.rgb,
         args.depth,
@@ -232,6 +271,7 @@ def _cmd_decompose(args) -> None:
         depth_format=args.depth_format,
         config=config,
         progress=_progress(args.quiet),
+        labels=labels_path,
     )
     out = scene.save(args.out)
     if not args.quiet:
@@ -283,7 +323,8 @@ def _cmd_relight(args) -> None:
         edits, base = args.edits, Path(args.edits).resolve().parent
     else:
         edits, base = edits_from_args(args), Path.cwd()
-    img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None)
+    img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None,
+                        mode=args.mode)
     _write_file(out, lambda t: write_image(t, img), args.overwrite)
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "LocalLighting",
     "estimate_local_lighting",
     "blend_sh_image",
+    "assemble_local_lighting",
 ]
 
 log = logging.getLogger(__name__)
@@ -374,8 +375,6 @@ def estimate_local_lighting(
     where ``SH_loc >= eps``. Without edits, local relighting therefore gives
     the input back, as global relighting does.
     """
-    from .segments import membership_weights
-
     s = np.asarray(shading, dtype=np.float32)
     if s.ndim != 2:
         raise ValueError(f"shading must be a gray (H, W) image, got shape {s.shape}")
@@ -407,7 +406,62 @@ def estimate_local_lighting(
         if float(np.mean(a @ h)) <= 0 or not np.all(np.isfinite(h)):
             continue
         irr[seg], fallback[seg] = h, False
-    weights = membership_weights(lab, points, config.blend_radius_m, fx=fx)
+    log.debug("local lighting: %d segments, %d fall back to the global SH", k, int(fallback.sum()))
+    return assemble_local_lighting(lab, irr, fallback, s, filled, valid, points, hg, config.blend_radius_m,
+                                   lighting_config, fx=fx, basis=basis)
+
+
+def assemble_local_lighting(
+    labels: np.ndarray,
+    irradiance: np.ndarray,
+    fallback: np.ndarray,
+    shading: np.ndarray,
+    normals: np.ndarray,
+    mask: np.ndarray,
+    points: np.ndarray,
+    global_irradiance: np.ndarray,
+    blend_radius_m: float = LocalLightingConfig.blend_radius_m,
+    lighting_config: LightingConfig = LightingConfig(),  # noqa: B008 - frozen, immutable default
+    *,
+    fx: float | None = None,
+    basis: np.ndarray | None = None,
+) -> LocalLighting:
+    """Blend given per-segment SH into a :class:`LocalLighting` (weights, blended shading, local detail).
+
+    What :func:`estimate_local_lighting` does after its fits, and what a
+    bundle does when it reads ``segments.npy`` and ``local_sh.json`` back:
+    the result depends only on its inputs.
+
+    Parameters
+    ----------
+    labels : (H, W) int
+        ``0 .. K-1`` everywhere.
+    irradiance : (K, 9) float
+    fallback : (K,) bool
+    shading : (H, W) float
+    normals : (H, W, 3) float
+        Unit normals (invalid pixels are filled with the nearest valid one).
+    mask : (H, W) bool
+    points : (H, W, 3) float
+        Camera-frame points of the hole-filled depth, metres.
+    global_irradiance : (9,) float
+    blend_radius_m : float
+    lighting_config : LightingConfig
+        ``detail_eps``, ``detail_max``.
+    """
+    from .segments import membership_weights
+
+    s = np.asarray(shading, dtype=np.float32)
+    lab = np.asarray(labels)
+    irr = np.asarray(irradiance, dtype=np.float64)
+    k = int(lab.max()) + 1
+    if irr.shape != (k, 9):
+        raise ValueError(f"irradiance must have shape ({k}, 9) for labels 0..{k - 1}, got {irr.shape}")
+    n, valid = _check_normals_mask(normals, mask, s.shape)
+    valid &= np.isfinite(s)
+    if basis is None:
+        basis = _sh.sh_basis(fill_normals(n, valid).reshape(-1, 3), 2)
+    weights = membership_weights(lab, points, blend_radius_m, fx=fx)
     basis_t = np.ascontiguousarray(basis.T, dtype=np.float32)
     sh_img = blend_sh_image(irr, weights, basis_t).reshape(s.shape).astype(np.float32)
     mean_sh = float(np.mean(sh_img[valid])) if valid.any() else 0.0
@@ -416,5 +470,5 @@ def estimate_local_lighting(
     eps = lighting_config.detail_eps * mean_sh
     detail = np.clip(np.where(np.isfinite(s), s, 0.0) / np.maximum(sh_img, eps), 0.0,
                      lighting_config.detail_max).astype(np.float32)
-    log.debug("local lighting: %d segments, %d fall back to the global SH", k, int(fallback.sum()))
-    return LocalLighting(lab.astype(np.int32), irr, fallback, weights, sh_img, detail, hg)
+    return LocalLighting(lab.astype(np.int32), irr, np.asarray(fallback, bool), weights, sh_img, detail,
+                         np.asarray(global_irradiance, np.float64).reshape(-1)[:9])

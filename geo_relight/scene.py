@@ -17,6 +17,10 @@ project read them):
 ``reflectance.npy``           (H, W, 3) float32 linear
 ``shading.npy``, ``shadow.npy``, ``detail.npy``  (H, W) float32
 ``sh.json``                   fitted irradiance SH (and the radiance it implies)
+``segments.npy``              (H, W) int32 segment labels 0..K-1 (Open3D planes + region growing,
+                              or the user's label map; absent with ``--segments none``)
+``segments.png``              their colours (preview)
+``local_sh.json``             per-segment irradiance SH (local lighting, §3.3), row k = label k
 ``cloud.ply``                 Open3D point cloud, colored, with the refined normals
 ``*.png``                     previews (color, normals, structure, R, S, H, detail, envmap)
 ============================  ======================================================
@@ -57,6 +61,7 @@ ARRAY_NAMES = (
     "shading",
     "shadow",
     "detail",
+    "segments",
 )
 
 
@@ -78,14 +83,32 @@ def _default_lighting():
     return LightingConfig()
 
 
+def _default_segments():
+    from .segments import SegmentConfig
+
+    return SegmentConfig()
+
+
+def _default_local():
+    from .lighting import LocalLightingConfig
+
+    return LocalLightingConfig()
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Every stage's configuration; ``refine=None`` skips depth refinement (paper Fig. 13 ablation)."""
+    """Every stage's configuration; ``refine=None`` skips depth refinement (paper Fig. 13 ablation).
+
+    ``segments=None`` skips the segmentation and the local lighting (global
+    relighting only); ``local`` configures the per-segment SH fit.
+    """
 
     normals: NormalConfig = field(default_factory=NormalConfig)
     refine: object | None = field(default_factory=_default_refine)
     intrinsic: object = field(default_factory=_default_intrinsic)
     lighting: object = field(default_factory=_default_lighting)
+    segments: object | None = field(default_factory=_default_segments)
+    local: object = field(default_factory=_default_local)
 
 
 @dataclass
@@ -110,7 +133,10 @@ class Scene:
     shading: np.ndarray | None = None
     shadow: np.ndarray | None = None
     detail: np.ndarray | None = None
+    segments: np.ndarray | None = None  # (H, W) int32 labels of the local scene blocks
     irradiance: np.ndarray | None = None  # (9,) fitted irradiance SH of the gray shading
+    local_irradiance: np.ndarray | None = None  # (K, 9) per-segment irradiance SH
+    local_fallback: np.ndarray | None = None  # (K,) bool: segments that kept the global SH
     meta: dict = field(default_factory=dict)
 
     # ---- construction ---------------------------------------------------------------------------
@@ -126,14 +152,23 @@ class Scene:
         depth_format: str = "auto",
         config: PipelineConfig | None = None,
         progress: Callable[[str], None] | None = None,
+        labels=None,
     ) -> Scene:
-        """Load a color + depth pair (see :func:`geo_relight.datasets.load_rgbd`) and run the pipeline."""
+        """Load a color + depth pair (see :func:`geo_relight.datasets.load_rgbd`) and run the pipeline.
+
+        ``labels`` (an integer label PNG such as NYU's, or an (H, W) array)
+        replaces the automatic segmentation of the local lighting.
+        """
         from .datasets import load_rgbd
 
         frame = load_rgbd(
             color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format
         )
-        scene = run_pipeline(*frame, config=config, progress=progress)
+        if labels is not None and isinstance(labels, (str, os.PathLike)):
+            from .segments import load_labels
+
+            labels = load_labels(labels, frame[0].shape[:2])
+        scene = run_pipeline(*frame, config=config, progress=progress, labels=labels)
         scene.meta["inputs"] = {
             "color": str(color),
             "depth": str(depth),
@@ -176,7 +211,29 @@ class Scene:
             self.__dict__["_relighter"] = cached
         return cached
 
-    def relight(self, edits, *, model: str | None = None, base_dir=None, denoise: bool | None = None) -> np.ndarray:
+    @property
+    def local_lighting(self):
+        """The :class:`geo_relight.lighting.LocalLighting` of the segments (built once), or None without them."""
+        cached = self.__dict__.get("_local")
+        if cached is None and self.segments is not None and self.local_irradiance is not None:
+            from .geometry import backproject, fill_depth_holes
+            from .lighting import LightingConfig, LocalLightingConfig, assemble_local_lighting
+
+            params = self.meta.get("params", {})
+            lc = params.get("lighting") or {}
+            lcfg = LightingConfig(**{k: v for k, v in lc.items() if k in LightingConfig.__dataclass_fields__})
+            radius = (params.get("local") or {}).get("blend_radius_m", LocalLightingConfig.blend_radius_m)
+            fallback = self.local_fallback if self.local_fallback is not None else \
+                np.zeros(len(self.local_irradiance), bool)
+            points = backproject(fill_depth_holes(self.depth, self.mask), self.intrinsics)
+            cached = assemble_local_lighting(self.segments, self.local_irradiance, fallback, self.shading,
+                                             self.normals, self.mask, points, self.irradiance, radius, lcfg,
+                                             fx=self.intrinsics.fx)
+            self.__dict__["_local"] = cached
+        return cached
+
+    def relight(self, edits, *, model: str | None = None, base_dir=None, denoise: bool | None = None,
+                mode: str | None = None) -> np.ndarray:
         """Render the scene under edited lighting.
 
         Parameters
@@ -195,6 +252,10 @@ class Scene:
             not brighten the photo's noise (default: on, see
             :class:`geo_relight.relight.Relighter`); ``False`` keeps the noise
             and gives the input back exactly for ``[]``.
+        mode : {"global", "local"}, optional
+            ``local``: the edits apply on top of every segment's lighting
+            (needs ``segments``); default
+            :data:`geo_relight.relight.DEFAULT_MODE`.
 
         Returns
         -------
@@ -206,7 +267,14 @@ class Scene:
             kwargs["denoise"] = bool(denoise)
         if base_dir is None and isinstance(edits, (str, os.PathLike)):
             base_dir = Path(edits).resolve().parent
-        return self.relighter.render(edits, base_dir=base_dir, **kwargs)
+        rel = self.relighter
+        if mode == "local" and rel.local is None:
+            local = self.local_lighting
+            if local is None:
+                raise ValueError("this scene has no segments/local lighting: decompose with --segments auto "
+                                 "(or a label map) for --mode local")
+            rel.local = local
+        return rel.render(edits, base_dir=base_dir, mode=mode, **kwargs)
 
     def environment(self, edits=(), *, base_dir=None) -> np.ndarray:
         """Radiance SH (9, 3) of the environment after ``edits`` (camera frame)."""
@@ -273,6 +341,8 @@ class Scene:
                     np.save(tmp / f"{name}.npy", arr)
             if self.irradiance is not None:
                 (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2))
+            if self.local_irradiance is not None and self.segments is not None:
+                (tmp / "local_sh.json").write_text(json.dumps(_local_sh_json(self), indent=2))
             self._write_previews(tmp, io)
             if self.irradiance is not None and self.reflectance is not None:
                 self.export_envmap(tmp / "envmap.png")
@@ -301,6 +371,10 @@ class Scene:
             arr = getattr(self, name)
             if arr is not None:
                 io.write_png8(d / f"{name}.png", _display(arr) if name != "shadow" else np.clip(arr, 0, 1))
+        if self.segments is not None:
+            from .segments import labels_to_rgb
+
+            io.write_png8(d / "segments.png", labels_to_rgb(self.segments), srgb=False)
 
     @classmethod
     def load(cls, directory) -> Scene:
@@ -320,7 +394,13 @@ class Scene:
         irr = None
         if (d / "sh.json").is_file():
             irr = np.asarray(json.loads((d / "sh.json").read_text())["irradiance"], dtype=np.float64)
-        return cls(intrinsics=Intrinsics.from_dict(meta["intrinsics"]), irradiance=irr, meta=meta, **arrays)
+        local = fallback = None
+        if (d / "local_sh.json").is_file():
+            segs = json.loads((d / "local_sh.json").read_text())["segments"]
+            local = np.asarray([sg["irradiance"] for sg in segs], dtype=np.float64).reshape(-1, 9)
+            fallback = np.asarray([bool(sg.get("fallback", False)) for sg in segs], dtype=bool)
+        return cls(intrinsics=Intrinsics.from_dict(meta["intrinsics"]), irradiance=irr, local_irradiance=local,
+                   local_fallback=fallback, meta=meta, **arrays)
 
 
 def is_bundle(path) -> bool:
@@ -343,6 +423,24 @@ def _sh_json(irradiance: np.ndarray) -> dict:
     else:
         out["radiance"] = irradiance_to_radiance(e[:9]).tolist()
     return out
+
+
+def _local_sh_json(scene: Scene) -> dict:
+    lab = scene.segments
+    irr = np.asarray(scene.local_irradiance, dtype=np.float64)
+    fb = scene.local_fallback if scene.local_fallback is not None else np.zeros(len(irr), bool)
+    return {
+        "convention": "real orthonormal SH, index l*l+l+m, camera frame; irradiance E_lm of the gray shading "
+                      "per segment of segments.npy (label k is entry k); fallback: the global SH was kept",
+        "order": 2,
+        "segment_source": (scene.meta.get("segments") or {}).get("source"),
+        "global_irradiance": [float(v) for v in np.asarray(scene.irradiance).reshape(-1)[:9]],
+        "segments": [
+            {"label": k, "pixels": int(np.sum(lab == k)), "fallback": bool(fb[k]),
+             "irradiance": [float(v) for v in irr[k]]}
+            for k in range(len(irr))
+        ],
+    }
 
 
 def _versions() -> dict:
@@ -388,6 +486,7 @@ def run_pipeline(
     *,
     config: PipelineConfig | None = None,
     progress: Callable[[str], None] | None = None,
+    labels: np.ndarray | None = None,
 ) -> Scene:
     """Run geometry, depth refinement (§3.1), intrinsic decomposition (§3.2) and lighting (§3.3).
 
@@ -400,10 +499,23 @@ def run_pipeline(
     config : PipelineConfig
     progress : callable, optional
         Called with a one-line message as each stage starts and ends.
+    labels : (H, W) int, optional
+        A user segmentation (e.g. NYU's labels; :func:`geo_relight.segments.load_labels`)
+        in place of the automatic one (``config.segments``) for the local
+        lighting.
 
     Returns
     -------
     Scene
+
+    Notes
+    -----
+    The lighting stage fits the global SH, then (unless ``config.segments``
+    is None and no ``labels`` are given) segments the refined cloud
+    (:func:`geo_relight.segments.segment_scene`: Open3D RANSAC planes and
+    region growing; the paper uses Mask R-CNN, we use geometry because it
+    needs no model weights and follows the 3-D structure) and fits one SH per
+    segment (:func:`geo_relight.lighting.estimate_local_lighting`).
     """
     from .geometry import estimate_normals
     from .intrinsic import decompose
@@ -451,8 +563,34 @@ def run_pipeline(
         depth_ref, normals = depth.copy(), normals_raw
     with stage("intrinsic"):
         ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure)
+    segments = local = None
+    seg_meta: dict = {}
     with stage("lighting"):
         li = estimate_lighting(ir.shading, normals, mask, config.lighting)
+        if labels is not None or config.segments is not None:
+            from .geometry import backproject, fill_depth_holes
+            from .lighting import estimate_local_lighting
+            from .segments import relabel, segment_scene
+
+            t0 = time.perf_counter()
+            if labels is not None:
+                lab = np.asarray(labels)
+                if lab.shape != depth.shape or lab.dtype.kind not in "iu":
+                    raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
+                segments = relabel(lab)
+                seg_meta = {"source": "user"}
+            else:
+                seg = segment_scene(depth_ref, mask, normals, intrinsics, config.segments)
+                segments = seg.labels
+                seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
+            seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
+            seg_meta["count"] = int(segments.max()) + 1
+            t0 = time.perf_counter()
+            points = backproject(fill_depth_holes(depth_ref, mask), intrinsics)
+            local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
+                                            config.local, config.lighting, fx=intrinsics.fx)
+            seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)
+            seg_meta["fallback"] = int(local.fallback.sum())
     meta = {
         "geo_relight": __version__,
         "params": {
@@ -460,6 +598,8 @@ def run_pipeline(
             "refine": _config_dict(config.refine),
             "intrinsic": _config_dict(config.intrinsic),
             "lighting": _config_dict(config.lighting),
+            "segments": _config_dict(config.segments) if labels is None else None,
+            "local": _config_dict(config.local) if segments is not None else None,
         },
         "timings_s": timings,
         "reconstruction_error": float(ir.reconstruction_error),
@@ -471,10 +611,11 @@ def run_pipeline(
             "segments": int(ir.room_light.segments),
         },
         "size": [int(depth.shape[1]), int(depth.shape[0])],
+        "segments": seg_meta or None,
         "valid_fraction": float(mask.mean()),
         "versions": _versions(),
     }
-    return Scene(
+    scene = Scene(
         rgb=rgb,
         depth_raw=depth,
         depth=depth_ref,
@@ -487,6 +628,12 @@ def run_pipeline(
         shading=np.asarray(ir.shading, dtype=np.float32),
         shadow=np.asarray(ir.shadow, dtype=np.float32),
         detail=np.asarray(li.detail, dtype=np.float32),
+        segments=segments,
         irradiance=np.asarray(li.irradiance, dtype=np.float64),
+        local_irradiance=None if local is None else local.irradiance,
+        local_fallback=None if local is None else local.fallback,
         meta=meta,
     )
+    if local is not None:
+        scene.__dict__["_local"] = local
+    return scene

@@ -10,10 +10,11 @@ that lighting varies over (a wall, the floor, a table, each object).
    (``PointCloud.segment_plane``); a pixel joins a plane when it lies within
    ``plane_threshold`` of it and its normal is within ``plane_normal_deg``;
    each plane's pixels are split into connected image components.
-2. The rest is clustered with Open3D DBSCAN (``cluster_dbscan``) on a voxel
-   grid of the remaining points (uniform in 3-D, so far objects are not
-   thinner than near ones), and every remaining pixel takes the cluster of
-   its nearest voxel.
+2. The rest is grown into regions over the pixel grid, cut where normals
+   turn by more than ``region_normal_deg`` (creases) or the depth jumps
+   (``rest='region'``, the default); or clustered with Open3D DBSCAN
+   (``cluster_dbscan``) on a voxel grid of the remaining points
+   (``rest='dbscan'``; touching objects merge).
 3. Segments smaller than ``min_segment_share`` of the valid pixels are
    dropped; every pixel without a segment (dropped, DBSCAN noise, no depth)
    takes the label of its nearest labelled pixel, so the label image covers
@@ -77,6 +78,14 @@ class SegmentConfig:
     ransac_iterations : int
         Iterations per plane (all run: ``probability=1``, which makes the
         seeded result independent of thread timing).
+    rest : {'region', 'dbscan'}
+        How the points off the planes are grouped: ``'region'`` grows
+        regions over the pixel grid, cut at creases (normals more than
+        ``region_normal_deg`` apart) and depth jumps (``region_max_jump``
+        relative); ``'dbscan'`` clusters their positions with Open3D
+        ``cluster_dbscan`` (objects that touch merge).
+    region_normal_deg, region_max_jump : float
+        The cuts of ``'region'``.
     cluster_eps : float
         DBSCAN neighbourhood, metres.
     cluster_min_points : int
@@ -100,6 +109,9 @@ class SegmentConfig:
     voxel: float = 0.03
     min_segment_share: float = 0.004
     max_points: int = 20000
+    rest: str = "region"
+    region_normal_deg: float = 12.0
+    region_max_jump: float = 0.03
 
     def __post_init__(self):
         for name in ("plane_threshold", "cluster_eps", "voxel"):
@@ -116,6 +128,8 @@ class SegmentConfig:
             v = getattr(self, name)
             if int(v) != v or v < (0 if name == "max_planes" else 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.rest not in ("region", "dbscan"):
+            raise ValueError(f"rest must be 'region' or 'dbscan', got {self.rest!r}")
 
 
 class Segmentation(NamedTuple):
@@ -202,6 +216,30 @@ def _points(depth, mask, intrinsics):
     return backproject(fill_depth_holes(depth, mask), intrinsics)
 
 
+def _region_grow(region: np.ndarray, depth: np.ndarray, normals: np.ndarray, config: SegmentConfig) -> np.ndarray:
+    """Connected components of ``region`` whose 4-neighbour links are cut at creases and depth jumps.
+
+    Region growing on the pixel grid of the cloud: a link joins two pixels
+    whose normals are within ``region_normal_deg`` and whose depths differ by
+    less than ``region_max_jump`` relative; OpenCV labels the components.
+    By hand because Open3D has no region growing on normals; the link test
+    is two comparisons per pixel.
+    """
+    import cv2
+
+    cos_t = np.float32(math.cos(math.radians(config.region_normal_deg)))
+    keep = region.copy()
+    # a pixel whose right or lower neighbour is across a crease or a jump becomes a border pixel
+    for dy, dx in ((0, 1), (1, 0)):
+        a = (slice(0, depth.shape[0] - dy), slice(0, depth.shape[1] - dx))
+        b = (slice(dy, None), slice(dx, None))
+        cut = (np.sum(normals[a] * normals[b], axis=-1) < cos_t) | (
+            np.abs(depth[a] - depth[b]) > config.region_max_jump * np.maximum(depth[a], depth[b]))
+        keep[a] &= ~cut
+    _, comp = cv2.connectedComponents(keep.astype(np.uint8), connectivity=4)
+    return comp
+
+
 def segment_scene(
     depth: np.ndarray,
     mask: np.ndarray,
@@ -279,7 +317,15 @@ def segment_scene(
         drop |= labels.reshape(-1)[remaining] >= 0
         remaining = remaining[~drop]
     rest = valid & (labels < 0)
-    if rest.sum() >= min_px:
+    if rest.sum() >= min_px and config.rest == "region":
+        comp = _region_grow(rest, z, n, config)
+        for c in range(1, int(comp.max()) + 1):
+            sel = comp == c
+            if sel.sum() >= min_px:
+                labels[sel] = len(kinds)
+                kinds.append("region")
+                planes.append(np.full(4, np.nan))
+    elif rest.sum() >= min_px:
         rp = pts[rest].astype(np.float64)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rp))
         vox = cloud.voxel_down_sample(config.voxel)

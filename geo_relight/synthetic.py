@@ -58,7 +58,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-EDIT_TYPES = ("add_light", "exposure", "gamma")
+EDIT_TYPES = ("add_light", "exposure", "gamma", "add_point_light")
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 Y00 = 0.5 / math.sqrt(math.pi)
 _EPS = 4e-3  # ray origin offset along the normal, metres (sphere facets are < 1 mm off the true surface)
@@ -778,6 +778,45 @@ def _added_irradiance(scene, op, cache, n_samples):
     return (k * scene.mean_radiance) * acc.reshape(scene.shading.shape)[..., None] * color
 
 
+def _added_point_irradiance(scene, op, cache, n_disk):
+    """``dE(p) = k E_bar color max(0, n.(c - p)) / |c - p|^3 V(p)``, V soft over the light's disk, all meshes."""
+    from geo_relight.visibility import disk_samples
+
+    c = _vector(op, "position")
+    k = _number(op, "intensity", lo=0.0)
+    color = _vector(op, "color", (1.0, 1.0, 1.0))
+    if np.any(color < 0):
+        raise ValueError(f"'color' must be non-negative, got {color.tolist()}")
+    radius = _number(op, "radius_m", lo=0.0) if "radius_m" in op else 0.05
+    if k == 0 or not color.any():
+        return np.zeros(scene.shading.shape + (3,))
+    if "rc_all" not in cache:
+        cache["rc_all"] = build_raycasting_scene(scene)  # the light is inside the room: every mesh occludes it
+    e_bar = float(np.mean(scene.shading[scene.mask])) if scene.mask.any() else float(np.mean(scene.shading))
+    p = scene.points.reshape(-1, 3).astype(np.float64)
+    n = scene.normals.reshape(-1, 3).astype(np.float64)
+    to = c[None] - p
+    d2 = np.maximum(np.sum(to * to, axis=1), 1e-12)
+    g = np.maximum(np.sum(n * to, axis=1), 0.0) / (d2 * np.sqrt(d2))
+    lit = np.flatnonzero(g > 0)
+    vis = np.zeros(p.shape[0])
+    if lit.size:
+        o = (p[lit] + _EPS * n[lit]).astype(np.float32)
+        axis = (c[None] - o) / np.linalg.norm(c[None] - o, axis=1, keepdims=True)
+        t1, t2 = _tangent_frame(axis)
+        disk = disk_samples(int(n_disk)) * radius if radius > 0 else np.zeros((1, 2))
+        acc = np.zeros(lit.size)
+        for j in range(0, len(disk), 8):
+            dk = disk[j : j + 8]
+            targets = c[None, None] + dk[None, :, :1] * t1[:, None] + dk[None, :, 1:] * t2[:, None]
+            rays = np.empty((lit.size, len(dk), 6), np.float32)
+            rays[..., :3] = o[:, None]
+            rays[..., 3:] = targets - o[:, None]
+            acc += (~cache["rc_all"].test_occlusions(rays, tnear=0.0, tfar=1.0 - 1e-4).numpy()).sum(axis=1)
+        vis[lit] = acc / len(disk)
+    return (k * e_bar) * (g * vis).reshape(scene.shading.shape)[..., None] * color
+
+
 def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 128) -> np.ndarray:
     """Ground-truth relit image of a synthetic scene after lighting edits.
 
@@ -792,6 +831,13 @@ def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 1
           a distant cap light of angular radius ``r`` around ``direction`` (camera frame,
           scene to light) with its edge softened linearly over 2 degrees; ``m`` is
           :func:`mean_radiance`; ``V`` is ray-traced against the furniture only.
+        * ``{"type": "add_point_light", "position": [x, y, z], "intensity": k, "color": [r, g, b],
+          "radius_m": r_m}`` adds ``dE(p) = k E_bar color max(0, n.(c - p)) / |c - p|^3 V(p)``, a
+          spherical light of centre ``c`` (metres, camera frame): ``E_bar`` is the mean true
+          (gray) irradiance over ``scene.mask``, so a surface 1 m away facing the light receives
+          ``k E_bar``; ``V`` is the fraction of ``n_samples // 2`` points of the light's disk
+          (radius ``r_m``, default 0.05 m, facing ``p``) that ``p`` sees, ray-traced against every
+          mesh of the scene (the light is inside the room).
         * ``{"type": "exposure", "gain": g}``: ``S <- g S``.
         * ``{"type": "gamma", "gamma": g}``: ``S <- S_ref (S / S_ref)^g``, ``S_ref`` the
           99th percentile of the true shading over ``scene.mask``.
@@ -833,6 +879,8 @@ def render_relit(scene: SyntheticScene, edits: list[dict], *, n_samples: int = 1
                 raise ValueError(f"expected a dict, got {type(op).__name__}")
             if kind == "add_light":
                 s = s + _added_irradiance(scene, op, cache, int(n_samples))
+            elif kind == "add_point_light":
+                s = s + _added_point_irradiance(scene, op, cache, max(1, int(n_samples) // 2))
             elif kind == "exposure":
                 s = s * _number(op, "gain", lo=0.0)
             elif kind == "gamma":
