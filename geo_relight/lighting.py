@@ -216,7 +216,8 @@ class LocalLightingConfig:
     ----------
     ridge : float
         ``mu`` of the prior toward the global SH, per pixel of the segment:
-        ``h_k = argmin sum_p w_p (S_p - B_p h)^2 + mu n_k ||h - h_g||^2``. A
+        ``h_k = argmin sum_p w_p (S_p - B_p h)^2 + mu (sum_p w_p) ||h - h_g||^2``
+        (``w_p`` the Huber weights, 1 without ``robust``). A
         segment whose normals span few directions (a plane determines only
         ``B(n_0) h``) keeps the global SH in the directions it cannot see.
     min_share : float
@@ -303,14 +304,14 @@ class LocalLighting:
 
 
 def _ridge_fit(a: np.ndarray, s: np.ndarray, prior: np.ndarray, mu: float, config: LocalLightingConfig):
-    """``argmin sum w (s - a h)^2 + mu n ||h - prior||^2`` with Huber IRLS weights (9 x 9 normal equations)."""
-    n = a.shape[0]
-    w = np.ones(n)
+    """``argmin sum w (s - a h)^2 + mu sum(w) ||h - prior||^2`` with Huber IRLS weights (9 x 9 normal equations)."""
+    w = np.ones(a.shape[0])
     h = prior.copy()
     for _ in range(config.n_iter if config.robust else 1):
         aw = a * w[:, None]
-        lhs = aw.T @ a + mu * n * np.eye(a.shape[1])
-        rhs = aw.T @ s + mu * n * prior
+        lam = mu * float(w.sum())  # the prior weighs like mu of each (Huber-weighted) pixel
+        lhs = aw.T @ a + lam * np.eye(a.shape[1])
+        rhs = aw.T @ s + lam * prior
         h = np.linalg.solve(lhs, rhs)
         if not config.robust:
             break
@@ -367,7 +368,7 @@ def estimate_local_lighting(
     Notes
     -----
     Segment ``k`` with valid pixels ``P_k`` (``n_k`` of them):
-    ``h_k = argmin_h sum_{p in P_k} w_p (S_p - B_p h)^2 + mu n_k ||h - h_g||^2``
+    ``h_k = argmin_h sum_{p in P_k} w_p (S_p - B_p h)^2 + mu (sum_p w_p) ||h - h_g||^2``
     (eqs. 26-27 with a ridge toward the global SH, Huber weights ``w``).
     The blended shading ``SH_loc(p) = sum_k w_k(p) B_p h_k`` uses the
     smooth 3-D membership weights, and the detail map is recomputed against

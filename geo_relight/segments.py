@@ -71,6 +71,11 @@ class SegmentConfig:
     plane_normal_deg : float
         A pixel joins a plane only if its normal is within this angle of the
         plane's (so a box edge touching the floor plane stays with the box).
+    plane_flat_deg : float
+        A plane's connected component is kept only if the median angle
+        between its pixels' normals and the plane's is below this: a patch
+        of a curved surface that touches the plane (a sphere's cap) fans out
+        to ``plane_normal_deg`` and is left to the region growing.
     max_planes : int
         Planes peeled off at most.
     min_plane_share : float
@@ -101,6 +106,7 @@ class SegmentConfig:
 
     plane_threshold: float = 0.03
     plane_normal_deg: float = 30.0
+    plane_flat_deg: float = 8.0
     max_planes: int = 10
     min_plane_share: float = 0.03
     ransac_iterations: int = 200
@@ -118,6 +124,8 @@ class SegmentConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number of metres, got {v!r}")
+        if not 0 < self.plane_flat_deg <= self.plane_normal_deg:
+            raise ValueError(f"plane_flat_deg must be in (0, plane_normal_deg], got {self.plane_flat_deg!r}")
         if not 0 < self.plane_normal_deg <= 90:
             raise ValueError(f"plane_normal_deg must be in (0, 90] degrees, got {self.plane_normal_deg!r}")
         for name in ("min_plane_share", "min_segment_share"):
@@ -291,6 +299,7 @@ def segment_scene(
     sub = rng.choice(flat_valid, min(flat_valid.size, config.max_points), replace=False)
     remaining = sub
     cos_max = math.cos(math.radians(config.plane_normal_deg))
+    cos_flat = math.cos(math.radians(config.plane_flat_deg))
     pts_f = pts.reshape(-1, 3)
     for _ in range(int(config.max_planes)):
         if remaining.size < max(3, config.min_plane_share * sub.size):
@@ -308,7 +317,9 @@ def segment_scene(
         n_cc, cc = cv2.connectedComponents(on.astype(np.uint8), connectivity=8)
         for c in range(1, n_cc):
             comp = cc == c
-            if comp.sum() >= min_px:
+            # a flat patch of a curved surface (the cap of a sphere within the inlier distance of a tangent
+            # plane) has normals fanning out to the acceptance angle; a real plane's agree up to noise
+            if comp.sum() >= min_px and np.median(n[comp] @ nrm) > cos_flat:
                 labels[comp] = len(kinds)
                 kinds.append("plane")
                 planes.append(np.r_[nrm, d])
