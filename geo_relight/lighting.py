@@ -232,7 +232,7 @@ class LocalLightingConfig:
 
     ridge: float = 0.05
     min_share: float = 0.004
-    blend_radius_m: float = 0.15
+    blend_radius_m: float = 0.3
     robust: bool = True
     n_iter: int = 6
     huber_k: float = 1.345

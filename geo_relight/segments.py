@@ -91,6 +91,12 @@ class SegmentConfig:
         ``cluster_dbscan`` (objects that touch merge).
     region_normal_deg, region_max_jump : float
         The cuts of ``'region'``.
+    max_extent_m : float or None
+        Segments wider than this (metres, from their two principal spreads)
+        are split into 3-D blocks of about this size by k-means of their
+        points (OpenCV ``kmeans``), so a wall lit by a lamp at one end gets
+        several local lightings; None keeps whole surfaces (the paper's
+        object segments).
     cluster_eps : float
         DBSCAN neighbourhood, metres.
     cluster_min_points : int
@@ -116,6 +122,7 @@ class SegmentConfig:
     min_segment_share: float = 0.004
     max_points: int = 20000
     rest: str = "region"
+    max_extent_m: float | None = 0.7
     region_normal_deg: float = 12.0
     region_max_jump: float = 0.03
 
@@ -136,6 +143,8 @@ class SegmentConfig:
             v = getattr(self, name)
             if int(v) != v or v < (0 if name == "max_planes" else 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.max_extent_m is not None and not (math.isfinite(self.max_extent_m) and self.max_extent_m > 0):
+            raise ValueError(f"max_extent_m must be a positive number of metres or None, got {self.max_extent_m!r}")
         if self.rest not in ("region", "dbscan"):
             raise ValueError(f"rest must be 'region' or 'dbscan', got {self.rest!r}")
 
@@ -248,6 +257,40 @@ def _region_grow(region: np.ndarray, depth: np.ndarray, normals: np.ndarray, con
     return comp
 
 
+def _split_large(labels, kinds, planes, pts, max_extent, min_px):
+    """Split segments wider than ``max_extent`` metres into 3-D blocks (k-means of their points, OpenCV)."""
+    import cv2
+
+    out = labels.copy()
+    kinds, planes = list(kinds), list(planes)
+    rng = np.random.default_rng(0)
+    for seg in range(len(kinds)):
+        sel = labels == seg
+        p = pts[sel].astype(np.float32)
+        if p.shape[0] < 2 * min_px:
+            continue
+        # side lengths of the segment's extent from its two largest principal spreads (a uniform rectangle
+        # of side a has variance a^2 / 12)
+        ev = np.sort(np.linalg.eigvalsh(np.cov(p.T)))[::-1]
+        sides = np.sqrt(12.0 * np.maximum(ev[:2], 0.0))
+        k = int(np.prod(np.maximum(1, np.ceil(sides / max_extent))))
+        k = min(k, 16, p.shape[0] // min_px)
+        if k < 2:
+            continue
+        sub = p[rng.choice(p.shape[0], min(p.shape[0], 5000), replace=False)]
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
+        cv2.setRNGSeed(0)
+        _, _, centres = cv2.kmeans(sub, k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+        part = np.argmin(((p[:, None, :] - centres[None]) ** 2).sum(-1), axis=1)
+        idx = np.flatnonzero(sel.reshape(-1))
+        flat = out.reshape(-1)
+        for j in range(1, k):
+            flat[idx[part == j]] = len(kinds)
+            kinds.append(kinds[seg])
+            planes.append(planes[seg])
+    return out, kinds, planes
+
+
 def segment_scene(
     depth: np.ndarray,
     mask: np.ndarray,
@@ -355,6 +398,8 @@ def segment_scene(
                     labels[comp] = len(kinds)
                     kinds.append("cluster")
                     planes.append(np.full(4, np.nan))
+    if config.max_extent_m is not None:
+        labels, kinds, planes = _split_large(labels, kinds, planes, pts, config.max_extent_m, min_px)
     # drop what is still too small (a plane component cannot be, a cluster was checked) and renumber
     out = relabel(labels, keep=valid)
     if not kinds:

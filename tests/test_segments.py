@@ -70,7 +70,7 @@ def test_two_spheres_are_separated_and_each_gets_its_own_sh_back():
     loc_d = lighting.estimate_local_lighting(s, n, mask, lab, pts, glob.irradiance, fx=intr.fx)
     err_g = np.sqrt(np.mean((glob.sh_image - s) ** 2))
     err_l = np.sqrt(np.mean((loc_d.sh_image - s) ** 2))
-    assert err_l < 0.6 * err_g
+    assert err_l < 0.7 * err_g  # the spheres, 0.2 m apart, blend with each other over the default 0.3 m
     assert set(loc_d.to_json()) >= {"segments", "global_irradiance", "order"}
 
 
@@ -106,8 +106,10 @@ def test_a_single_segment_scene_works_and_local_equals_global():
     n = np.zeros((H, W, 3), np.float32)
     n[..., 2] = -1.0
     mask = np.ones((H, W), bool)
-    seg = segments.segment_scene(depth, mask, n, intr)
+    seg = segments.segment_scene(depth, mask, n, intr, segments.SegmentConfig(max_extent_m=None))
     assert seg.labels.max() == 0 and seg.kinds == ("plane",)
+    tiles = segments.segment_scene(depth, mask, n, intr)  # the 3.2 x 2.4 m plane in blocks of <= 0.7 m
+    assert tiles.labels.max() + 1 == 16 and set(tiles.kinds) == {"plane"}  # 5 x 4 blocks, capped at 16
     s = np.full((H, W), 0.5, np.float32)
     glob = lighting.estimate_lighting(s, n, mask)
     loc = lighting.estimate_local_lighting(s, n, mask, seg.labels, backproject(depth, intr), glob.irradiance)
@@ -127,7 +129,7 @@ def test_local_mode_removes_each_segments_own_light():
     lab = np.where(which < 0, 0, which + 1).astype(np.int32)
     glob = lighting.estimate_lighting(s, n, mask)
     loc = lighting.estimate_local_lighting(s, n, mask, lab, backproject(depth, intr), glob.irradiance,
-                                           lighting.LocalLightingConfig(ridge=1e-8), fx=intr.fx)
+                                           lighting.LocalLightingConfig(ridge=1e-8, blend_radius_m=0.1), fx=intr.fx)
     r = np.full((H, W, 3), 0.5, np.float32)
     rel = relight.Relighter(r, s, glob.detail, n, mask, glob.irradiance, local=loc, denoise=0.0)
     remove_all = [{"type": "remove_light", "direction": [0, 0, -1], "radius_deg": 180}]
