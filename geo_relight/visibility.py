@@ -431,10 +431,15 @@ class ShadowCache:
         Disk samples per soft point light (:func:`point_visibility`).
     drop_shell : bool
         Remove the room shell from the distant-light caster.
+    point_step : int
+        Soft point lights are traced on every ``point_step``-th pixel first
+        and refined with all disk samples only where that coarse visibility
+        is not uniform or a depth edge is near (:meth:`point`); 1 traces
+        every pixel.
     """
 
     def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
-                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP):
+                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4):
         self.depth = np.asarray(depth, dtype=np.float32)
         self.valid = np.asarray(valid, dtype=bool)
         self.shape = self.depth.shape
@@ -445,6 +450,9 @@ class ShadowCache:
         self.point_samples_n = int(point_samples_n)
         self.drop_shell = bool(drop_shell)
         self.max_jump = float(max_jump)
+        if int(point_step) != point_step or point_step < 1:
+            raise ValueError(f"point_step must be an integer >= 1 (pixels), got {point_step!r}")
+        self.point_step = int(point_step)
         self._casters: dict = {}
         self._cache: dict = {}
 
@@ -489,9 +497,54 @@ class ShadowCache:
         vis = self._cache.get(key)
         if vis is None:
             rc, pts = self.caster(distant=False)
-            vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
+            if self.point_step > 1 and radius_m > 0:
+                vis = self._adaptive_point(rc, pts, c, float(radius_m))
+            else:
+                vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
             vis.setflags(write=False)
             self._cache[key] = vis
+        return vis
+
+    def _adaptive_point(self, rc, pts, c, radius_m) -> np.ndarray:
+        """Soft point visibility traced on every ``point_step``-th pixel, refined where it is not uniform.
+
+        A pixel takes the coarse value when the coarse samples of its 3 x 3
+        block neighbourhood all agree (fully lit or in umbra) and no depth
+        edge is near; every other pixel (penumbrae, silhouettes, surfaces
+        smaller than the grid) is traced with all ``point_samples_n`` disk
+        samples, so the result equals :func:`point_visibility` wherever the
+        light's visibility changes within a few pixels.
+        """
+        import cv2
+
+        h, w = self.shape
+        st = int(self.point_step)
+        n = self.normals
+        facing = (np.sum(n * (c[None].astype(np.float32) - pts), axis=1) > 0).reshape(h, w)
+        grid = np.zeros((h, w), bool)
+        grid[st // 2 :: st, st // 2 :: st] = True
+        vis = np.zeros(h * w, np.float32)
+        g = (grid & facing).reshape(-1)
+        vis[g] = point_visibility(rc, pts[g], n[g], c, radius_m, n_samples=self.point_samples_n)
+        coarse = vis.reshape(h, w)[st // 2 :: st, st // 2 :: st]
+        cfac = facing[st // 2 :: st, st // 2 :: st]
+        big = np.float32(2.0)
+        lo = cv2.erode(np.where(cfac, coarse, big).astype(np.float32), np.ones((3, 3), np.uint8))
+        hi = cv2.dilate(np.where(cfac, coarse, -big).astype(np.float32), np.ones((3, 3), np.uint8))
+        uniform = (hi - lo < 1e-6) & (hi >= lo)  # the facing coarse neighbours agree (and there is one)
+        # pixel (y, x) belongs to the block of the coarse sample (st // 2 + st i, st // 2 + st j), i = y // st
+        iy = np.minimum(np.arange(h) // st, coarse.shape[0] - 1)
+        ix = np.minimum(np.arange(w) // st, coarse.shape[1] - 1)
+        z = np.ascontiguousarray(pts[:, 2].reshape(h, w), dtype=np.float32)
+        win = np.ones((2 * st + 1, 2 * st + 1), np.uint8)
+        edge = cv2.dilate(z, win) - cv2.erode(z, win) > np.float32(self.max_jump) * cv2.erode(z, win)
+        ok = uniform[np.ix_(iy, ix)] & ~edge & facing
+        vis_full = vis.reshape(h, w)  # a view: writes go to vis
+        vis_full[ok & ~grid] = np.clip(lo, 0.0, 1.0)[np.ix_(iy, ix)][ok & ~grid]
+        refine = facing & ~ok
+        r = refine.reshape(-1) & ~g
+        if r.any():
+            vis[r] = point_visibility(rc, pts[r], n[r], c, radius_m, n_samples=self.point_samples_n)
         return vis
 
     def __call__(self, light) -> np.ndarray:

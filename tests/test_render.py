@@ -239,3 +239,19 @@ def test_render_relit_point_light_errors():
     with pytest.raises(ValueError, match="edits\\[0\\].*'radius_m'"):
         synthetic.render_relit(scene, [{"type": "add_point_light", "position": [0, 0, 1], "intensity": 1,
                                         "radius_m": -1}])
+
+
+def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
+    from geo_relight.visibility import ShadowCache
+
+    _, depth, intr = floor(box=True)
+    n = np.zeros((H, W, 3), np.float32)
+    n[..., 2] = -1.0
+    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    fast, full = ShadowCache(*args, point_step=4), ShadowCache(*args, point_step=1)
+    for c, r in (([0.35, 0.0, 1.0], 0.05), ([0.1, -0.3, 0.8], 0.15)):
+        a, b = fast.point(c, r), full.point(c, r)
+        assert np.mean(np.abs(a - b) > 1e-6) < 0.002  # the same rays wherever the coarse pass saw a change
+        assert 0.05 < b.mean() < 0.99  # there is a shadow to get right
+    with pytest.raises(ValueError, match="point_step"):
+        ShadowCache(*args, point_step=0)
