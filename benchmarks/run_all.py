@@ -22,6 +22,7 @@ BENCHES = [
     "bench_intrinsic",
     "bench_relight",
     "bench_relight_pipeline",
+    "bench_local",
     "bench_pipeline",
 ]
 
