@@ -113,7 +113,7 @@ def bench_rooms(decomposition: str, seeds, size, families=FAMILIES, out_dir: Pat
             rel_whole = relight.Relighter(d.reflectance, d.shading, d.detail, d.normals, d.mask, d.irradiance,
                                           shadow=d.shadow, local=whole)
             scores: dict = {}
-            for name, e in ADD_LIGHTS.items():
+            for e in ADD_LIGHTS.values():
                 gt = synthetic.render_relit(scene, [e])
                 for model in relight.MODELS:
                     for mode in relight.MODES:
@@ -147,10 +147,13 @@ def bench_rooms(decomposition: str, seeds, size, families=FAMILIES, out_dir: Pat
                 gt = synthetic.render_relit(scene, [e])
                 gain = 1.0 / max(float(np.percentile(gt, 99)), 1e-6)
                 sg = 1.0 / max(float(np.percentile(d.shading[m], 99)), 1e-6)
-                gray = lambda a: np.repeat(np.clip(a * sg, 0, 1)[..., None], 3, 2) / gain  # noqa: E731
+
+                def gray(a, sg=sg, gain=gain):
+                    return np.repeat(np.clip(a * sg, 0, 1)[..., None], 3, 2) / gain
+
                 pics = [scene.rgb, segments.labels_to_rgb(loc.labels) / gain, gray(d.shading), gray(g.sh_image),
-                        gray(loc.sh_image), rel.render([e], model="paper"), rel.render([e], model="paper", mode="local"),
-                        rel.render([e]), gt]
+                        gray(loc.sh_image), rel.render([e], model="paper"),
+                        rel.render([e], model="paper", mode="local"), rel.render([e]), gt]
                 rows = [np.concatenate(pics[:5], 1), np.concatenate(pics[5:] + [np.zeros_like(gt)], 1)]
                 write_png8(out_dir / f"local_{decomposition}_{fam}.png", np.concatenate(rows, 0) * gain)
     return {fam: {k: float(np.mean(v)) for k, v in r.items()} for fam, r in res.items()}

@@ -1,14 +1,22 @@
-"""Lighting estimation and global relighting with SH lighting (Bao et al. 2022, §3.3).
+"""Relighting an image with SH lighting: global and local mode (Bao et al. 2022, §3.3).
 
-Lighting estimation (eqs. 23-28): the gray shading ``S`` is fitted with SH
+Lighting estimation (eqs. 23-28) lives in :mod:`geo_relight.lighting` (its
+names are re-exported here): the gray shading ``S`` is fitted with SH
 irradiance on the (refined) normals, ``S(p) ~ A h`` (eqs. 25-27, robust), and
 the rest is the lighting-detail map ``L = S / SH`` (eq. 28), so that
-``S = L * SH`` (eq. 23).
+``S = L * SH`` (eq. 23); per segment, blended, for local mode.
 
-Global relighting (eq. 30): the environment radiance (``L_lm = E_lm / A_l``,
-the map the user edits) is changed by a list of edits
-(:func:`geo_relight.envmap.parse_edits`), and the image re-rendered at every
-pixel. Two models of how an edit changes the shading:
+Relighting (eq. 30): the environment radiance (``L_lm = E_lm / A_l``, the map
+the user edits) is changed by a list of edits
+(:func:`geo_relight.envmap.parse_edits`), compiled into a lighting state
+(:func:`geo_relight.render.compile_edits`) and rendered at every pixel
+(:func:`geo_relight.render.render_shading`, the one renderer, which also
+renders arbitrary 3-D points). ``mode='global'`` edits the one fitted SH;
+``mode='local'`` applies the edits on top of every segment's SH
+(:class:`geo_relight.lighting.LocalLighting`), and the paper model then uses
+the detail against the blended local lighting. ``add_point_light`` edits add
+positional lights (inverse square, cosine, shadows through the depth mesh).
+Two models of how an edit changes the shading:
 
 ``'paper'``     ``I' = R * L * SH'`` (eq. 30): the lighting detail (local
                 shadows, interreflections, fitting residual) multiplies the
@@ -184,19 +192,25 @@ class Relighter:
         of the image's estimated noise) of the reflectance that
         :meth:`render` uses by default; 0 renders with ``R`` as given.
         Default :data:`geo_relight.denoise.DEFAULT_STRENGTH`.
+    local : geo_relight.lighting.LocalLighting, optional
+        Per-segment SH for ``mode='local'`` (:func:`geo_relight.lighting.estimate_local_lighting`);
+        may be set later as :attr:`local`.
+    default_mode : {'global', 'local'}, optional
+        Mode of :meth:`render` when it gets none (default :data:`DEFAULT_MODE`).
 
     Notes
     -----
-    The state while applying edits in order is the environment radiance
-    ``Lenv`` (9, 3) and the shading ``S`` (H, W, 3). An environment change
-    ``dL`` adds ``dS = D * (B @ (A_l dL))`` with ``B`` the (H W, 9) SH basis at
-    the normals, precomputed here, and ``D = L`` (paper) or 1 (additive):
+    The edits compile into a :class:`geo_relight.render.LightingState`
+    (:meth:`lighting_state`) that :func:`geo_relight.render.render_shading`
+    renders at the pixels (:meth:`samples`); see :mod:`geo_relight.render`
+    for the model. In short, with ``B`` the (H W, 9) SH basis at the normals
+    and ``D = L`` (paper) or 1 (additive):
 
     * ``add_light``: ``dL = k m color w_lm``, ``w_lm`` the soft cap's SH
       (:func:`geo_relight.envmap.cap_sh`), ``m = Lenv_00 Y_00`` (mean of the
       three channels) the current mean radiance; with ``exact_lights`` the
-      shading gains ``k m color E_cap(n . d)`` instead of the band-2
-      ``B @ (A_l dL)`` (the environment still gets ``dL``);
+      shading gains ``D k m color E_cap(n . d)`` instead of the band-2
+      ``D B (A_l dL)`` (the environment still gets ``dL``);
     * ``remove_light``: ``dL = -P(w Lenv)`` (:func:`geo_relight.envmap.cap_product_sh`);
     * ``exposure``: ``Lenv *= g`` and ``S *= g``;
     * ``gamma``: ``S = S_ref (S / S_ref)^g`` per channel, ``S_ref`` the 99th
@@ -204,7 +218,17 @@ class Relighter:
       ``Lenv`` unchanged;
     * ``envmap``: ``dL = import(path) - Lenv``; the import keeps what the PNG
       export clipped from the unedited environment (``reference=``), so an
-      unedited export changes nothing.
+      unedited export changes nothing;
+    * ``add_point_light``: ``D k E_bar color V(p) max(0, n.(c - p)) / |c - p|^3``,
+      ``E_bar`` = :attr:`mean_irradiance` (the mean fitted irradiance over
+      the valid pixels), ``V`` the soft visibility of the light's disk
+      (:meth:`geo_relight.visibility.ShadowCache.point`; the whole depth mesh
+      occludes: the light is inside the room); ``Lenv`` unchanged.
+
+    In local mode (``mode='local'``, needs ``local``) every segment's
+    environment takes the edits (:func:`geo_relight.render.compile_edits`)
+    and a pixel blends the changes with its membership weights; ``D`` is the
+    local detail ``S / SH_loc``.
 
     The output is ``R * max(S, 0) * shadow``, ``R`` denoised by default
     (:meth:`reflectance`). For the paper model
@@ -461,8 +485,7 @@ class Relighter:
         if shadows and self._depth is None:
             raise ValueError("cast_shadows=True needs a Relighter built with depth= and intrinsics=")
         state = self.lighting_state(edits, base_dir=base_dir, mode=mode)
-        mode = "local" if state.n_lightings > 1 else self._check_mode(mode)
-        samples = self.samples(mode)
+        samples = self.samples(state.mode)  # a compiled state carries its mode
         if samples.points is None and any(lt.kind == "point" for lt in state.lights):
             raise ValueError("add_point_light needs a Relighter built with depth= and intrinsics= "
                              "(the positions the light falls off with)")

@@ -198,6 +198,9 @@ class LightingState:
         mode: one per segment; global mode: ``K = 1``, equal to the above).
     steps : tuple of ShadeStep / GammaStep
         In order.
+    mode : {'global', 'local'}
+        ``'local'`` when compiled with ``local_environments`` (render it with
+        samples that carry the matching membership weights).
     """
 
     environment0: np.ndarray
@@ -205,6 +208,7 @@ class LightingState:
     environments0: np.ndarray
     environments: np.ndarray
     steps: tuple = field(default_factory=tuple)
+    mode: str = "global"
 
     @property
     def n_lightings(self) -> int:
@@ -342,7 +346,7 @@ def compile_edits(
         else:  # pragma: no cover - parse_edits knows every type
             raise ValueError(f"edit {i}: unsupported type {type(op).__name__}")
     close()
-    return LightingState(env0, env, envs0, envs, tuple(steps))
+    return LightingState(env0, env, envs0, envs, tuple(steps), "local" if local else "global")
 
 
 # --- the samples ----------------------------------------------------------------------------------
