@@ -56,18 +56,37 @@ def _load():
 def point_lights(scene) -> dict[str, dict]:
     """Four point lights of a synthetic room, placed by a fixed rule from the true geometry.
 
-    ``floor``: 0.5 m above the floor point seen at (W/2, 0.8 H); ``wall``: 0.4 m in front of the
-    surface seen at (W/2, 0.3 H), along its normal; each white at k = 3 and warm at k = 8, radius 5 cm.
+    ``floor``: 0.5 m above the floor pixel nearest to (W/2, 0.8 H); ``wall``: 0.4 m in front of the far-wall
+    pixel nearest to (W/2, 0.3 H), along its normal. A candidate is kept only if the camera sees the light
+    (nothing between them on the true meshes): a light inside a closed box lights nothing a depth mesh can
+    know about (the first version of the rule put one there, see docs/notes/local_lighting.md). Each light
+    is white at k = 3 and warm at k = 8, radius 5 cm.
     """
+    import open3d as o3d
+
     h, w = scene.shading.shape
     rot = scene.cam_to_world[:3, :3]
     up_cam = rot.T @ np.array([0.0, -1.0, 0.0])  # world up (y down in the world) in the camera frame
-    p_floor = scene.points[int(0.8 * h), w // 2].astype(np.float64)
-    p_wall = scene.points[int(0.3 * h), w // 2].astype(np.float64)
-    n_wall = scene.normals[int(0.3 * h), w // 2].astype(np.float64)
-    pos = {"floor": p_floor + 0.5 * up_cam, "wall": p_wall + 0.4 * n_wall}
+    rc = synthetic.build_raycasting_scene(scene)
+    names = np.array([p.name for p in scene.primitives])
+    vv, uu = np.mgrid[0:h, 0:w]
+
+    def place(prim, target, offset):
+        sel = names[scene.geometry_ids] == prim
+        order = np.argsort(((vv - target[0]) ** 2 + (uu - target[1]) ** 2)[sel], kind="stable")
+        pts, nrm = scene.points[sel][order].astype(np.float64), scene.normals[sel][order].astype(np.float64)
+        for j in range(0, len(order), 97):  # every 97th candidate, nearest first
+            c = pts[j] + offset * (up_cam if prim == "floor" else nrm[j])
+            ray = np.r_[np.zeros(3), c].astype(np.float32)[None]
+            if rc.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0] > 1.0 - 1e-4:
+                return c
+        return None
+
+    pos = {"floor": place("floor", (0.8 * h, w / 2), 0.5), "wall": place("wall_far", (0.3 * h, w / 2), 0.4)}
     out = {}
     for name, c in pos.items():
+        if c is None:
+            continue
         out[f"{name} k3"] = {"type": "add_point_light", "position": c.tolist(), "intensity": 3.0, "radius_m": 0.05}
         out[f"{name} k8 warm"] = {"type": "add_point_light", "position": c.tolist(), "intensity": 8.0,
                                   "color": [1.0, 0.8, 0.6], "radius_m": 0.05}

@@ -312,8 +312,12 @@ def test_report(bundle, tmp_path):
 
     import cv2
 
+    no_seg = tmp_path / "no_seg_bundle"  # a bundle decomposed with --segments none
+    shutil.copytree(bundle, no_seg)
+    for f in ("segments.npy", "segments.png", "local_sh.json"):
+        (no_seg / f).unlink(missing_ok=True)
     out = tmp_path / "report.png"
-    assert main(["report", str(bundle), "--out", str(out), "--tile-width", "160"]) == 0
+    assert main(["report", str(no_seg), "--out", str(out), "--tile-width", "160"]) == 0
     sheet = cv2.imread(str(out))[..., ::-1]
     tile_h = 22 + 120  # label bar + 96x72 scaled to 160 wide
     assert sheet.shape == (4 * tile_h, 4 * 160, 3)
@@ -322,14 +326,14 @@ def test_report(bundle, tmp_path):
     relit = sheet[3 * tile_h + 22:, :3 * 160]
     assert relit.std() > 10
     with_seg = tmp_path / "seg_bundle"
-    shutil.copytree(bundle, with_seg)
+    shutil.copytree(no_seg, with_seg)
     labels = np.zeros((72, 96), np.int32)
     labels[:, 48:] = 1
     np.save(with_seg / "segments.npy", labels)
     assert main(["report", str(with_seg), "--out", str(tmp_path / "r2.png"), "--tile-width", "160"]) == 0
     seg_cell = cv2.imread(str(tmp_path / "r2.png"))[2 * tile_h + 22: 3 * tile_h, 3 * 160:]
     assert seg_cell.std() > 10
-    assert main(["report", str(bundle), "--out", str(out)]) == 2  # exists: refused without --overwrite
+    assert main(["report", str(no_seg), "--out", str(out)]) == 2  # exists: refused without --overwrite
 
 
 def test_view_without_display_says_what_to_do(bundle, monkeypatch, capsys):
