@@ -308,7 +308,7 @@ def point_irradiance(points: np.ndarray, normals: np.ndarray, position) -> np.nd
 
 def point_visibility(
     scene, points: np.ndarray, normals: np.ndarray, position, radius_m: float = 0.0, *,
-    n_samples: int = 16, offset: float = SHADOW_OFFSET, only=None,
+    n_samples: int = 16, offset: float = SHADOW_OFFSET, only=None, t_min: float = 0.0,
 ) -> np.ndarray:
     """Fraction of a spherical light's disk that each point sees (soft shadows through ``radius_m``).
 
@@ -330,6 +330,10 @@ def point_visibility(
     only : (P,) bool, optional
         Trace only these points (the others get 0), e.g. those the light
         faces; default: every point with ``n . (c - p) > 0``.
+    t_min : float
+        Occluders nearer than this to the (lifted) origin, metres, are
+        ignored: a noisy depth mesh otherwise shadows itself at grazing
+        angles (the rays start ``t_min`` along their direction).
 
     Returns
     -------
@@ -368,6 +372,11 @@ def point_visibility(
         rays = np.empty((idx.size, len(dk), 6), np.float32)
         rays[..., :3] = o[:, None]
         rays[..., 3:] = targets - o[:, None]  # t = 1 at the light sample
+        if t_min > 0:  # start t_min along the ray, never past 90 % of the way to the light
+            seg = np.linalg.norm(rays[..., 3:], axis=-1, keepdims=True)
+            f = np.minimum(np.float32(t_min) / np.maximum(seg, 1e-12), 0.9)
+            rays[..., :3] += f * rays[..., 3:]
+            rays[..., 3:] *= 1.0 - f
         occ = scene.test_occlusions(rays, tnear=0.0, tfar=1.0 - 1e-3).numpy()
         acc += (~occ).sum(axis=1)
     vis[idx] = acc / np.float32(len(disk))
@@ -431,6 +440,9 @@ class ShadowCache:
         Disk samples per soft point light (:func:`point_visibility`).
     drop_shell : bool
         Remove the room shell from the distant-light caster.
+    point_t_min : float
+        Occluders of point lights nearer than this (metres) along a shadow
+        ray are ignored (:func:`point_visibility`).
     point_step : int
         Soft point lights are traced on every ``point_step``-th pixel first
         and refined with all disk samples only where that coarse visibility
@@ -439,7 +451,8 @@ class ShadowCache:
     """
 
     def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
-                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4):
+                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4,
+                 point_t_min: float = 0.0):
         self.depth = np.asarray(depth, dtype=np.float32)
         self.valid = np.asarray(valid, dtype=bool)
         self.shape = self.depth.shape
@@ -453,6 +466,9 @@ class ShadowCache:
         if int(point_step) != point_step or point_step < 1:
             raise ValueError(f"point_step must be an integer >= 1 (pixels), got {point_step!r}")
         self.point_step = int(point_step)
+        if not (math.isfinite(point_t_min) and point_t_min >= 0):
+            raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
+        self.point_t_min = float(point_t_min)
         self._casters: dict = {}
         self._cache: dict = {}
 
@@ -500,7 +516,8 @@ class ShadowCache:
             if self.point_step > 1 and radius_m > 0:
                 vis = self._adaptive_point(rc, pts, c, float(radius_m))
             else:
-                vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
+                vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n,
+                                       t_min=self.point_t_min)
             vis.setflags(write=False)
             self._cache[key] = vis
         return vis
@@ -525,7 +542,7 @@ class ShadowCache:
         grid[st // 2 :: st, st // 2 :: st] = True
         vis = np.zeros(h * w, np.float32)
         g = (grid & facing).reshape(-1)
-        vis[g] = point_visibility(rc, pts[g], n[g], c, radius_m, n_samples=self.point_samples_n)
+        vis[g] = point_visibility(rc, pts[g], n[g], c, radius_m, n_samples=self.point_samples_n, t_min=self.point_t_min)
         coarse = vis.reshape(h, w)[st // 2 :: st, st // 2 :: st]
         cfac = facing[st // 2 :: st, st // 2 :: st]
         big = np.float32(2.0)
@@ -544,7 +561,8 @@ class ShadowCache:
         refine = facing & ~ok
         r = refine.reshape(-1) & ~g
         if r.any():
-            vis[r] = point_visibility(rc, pts[r], n[r], c, radius_m, n_samples=self.point_samples_n)
+            vis[r] = point_visibility(rc, pts[r], n[r], c, radius_m, n_samples=self.point_samples_n,
+                                      t_min=self.point_t_min)
         return vis
 
     def __call__(self, light) -> np.ndarray:
@@ -609,7 +627,8 @@ class PointsVisibility:
         if vis is None:
             if key[0] == "point":
                 rc, _ = c.caster(distant=False)
-                vis = point_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.point_samples_n)
+                vis = point_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.point_samples_n,
+                                       t_min=c.point_t_min)
             else:
                 rc, _ = c.caster(distant=True)
                 vis = cap_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.cap_samples_n,

@@ -255,3 +255,19 @@ def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
         assert 0.05 < b.mean() < 0.99  # there is a shadow to get right
     with pytest.raises(ValueError, match="point_step"):
         ShadowCache(*args, point_step=0)
+
+
+def test_point_t_min_ignores_near_occluders():
+    from geo_relight.visibility import ShadowCache
+
+    _, depth, intr = floor(box=True)
+    n = np.zeros((H, W, 3), np.float32)
+    n[..., 2] = -1.0
+    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    c = [0.35, 0.0, 1.0]  # the box top is 0.5-0.6 m from the shadowed floor along the shadow rays
+    near = ShadowCache(*args, point_t_min=0.0).point(c, 0.0).reshape(H, W)
+    far = ShadowCache(*args, point_t_min=0.7).point(c, 0.0).reshape(H, W)
+    umbra = (slice(30, 66), slice(50, 62))
+    assert near[umbra].max() == 0 and far[umbra].min() == 1
+    with pytest.raises(ValueError, match="point_t_min"):
+        ShadowCache(*args, point_t_min=-1)
