@@ -38,6 +38,7 @@ __all__ = [
     "estimate_local_lighting",
     "blend_sh_image",
     "assemble_local_lighting",
+    "local_sh_json",
 ]
 
 log = logging.getLogger(__name__)
@@ -288,19 +289,29 @@ class LocalLighting:
         rad = self.irradiance / _sh.lambert_bands(2)[None]
         return np.repeat(rad[:, :, None], 3, axis=2)
 
-    def to_json(self) -> dict:
-        """The ``local_sh.json`` of a bundle."""
-        return {
-            "convention": "real orthonormal SH, index l*l+l+m, camera frame; irradiance E_lm of the gray shading "
-                          "per segment of segments.npy (label k is row k); fallback: the global SH was kept",
-            "order": 2,
-            "global_irradiance": [float(v) for v in self.global_irradiance],
-            "segments": [
-                {"label": k, "pixels": int(np.sum(self.labels == k)), "fallback": bool(self.fallback[k]),
-                 "irradiance": [float(v) for v in self.irradiance[k]]}
-                for k in range(self.n_segments)
-            ],
-        }
+    def to_json(self, source: str | None = None) -> dict:
+        """The ``local_sh.json`` of a bundle (:func:`local_sh_json`)."""
+        return local_sh_json(self.labels, self.irradiance, self.fallback, self.global_irradiance, source)
+
+
+def local_sh_json(labels, irradiance, fallback, global_irradiance, source: str | None = None) -> dict:
+    """The ``local_sh.json`` document: per-segment irradiance SH, row ``k`` for label ``k`` of ``segments.npy``."""
+    lab = np.asarray(labels)
+    irr = np.asarray(irradiance, dtype=np.float64)
+    fb = np.zeros(len(irr), bool) if fallback is None else np.asarray(fallback, bool)
+    counts = np.bincount(lab.reshape(-1), minlength=len(irr))
+    return {
+        "convention": "real orthonormal SH, index l*l+l+m, no Condon-Shortley phase, camera frame; irradiance "
+                      "E_lm of the gray shading per segment of segments.npy (entry k is label k); fallback: the "
+                      "global SH was kept (segment too small or degenerate)",
+        "order": 2,
+        "segment_source": source,
+        "global_irradiance": [float(v) for v in np.asarray(global_irradiance).reshape(-1)[:9]],
+        "segments": [
+            {"label": k, "pixels": int(counts[k]), "fallback": bool(fb[k]), "irradiance": [float(v) for v in irr[k]]}
+            for k in range(len(irr))
+        ],
+    }
 
 
 def _ridge_fit(a: np.ndarray, s: np.ndarray, prior: np.ndarray, mu: float, config: LocalLightingConfig):

@@ -377,7 +377,10 @@ class Samples:
         Positions, metres, camera frame (needed by point lights).
     weights : (P, K) scipy.sparse CSR or ndarray, or None
         Membership weights of the ``K`` lightings (rows sum to 1); None:
-        ``K = 1``.
+        ``K = 1``. For points that are pixels of the frame (a cloud of its
+        valid pixels, mesh vertices), the rows of
+        :attr:`geo_relight.lighting.LocalLighting.weights` at their flat
+        pixel indices.
     valid : (P,) bool
         Samples whose shading defines a gamma edit's reference.
     """
@@ -576,8 +579,6 @@ def render_shading(
     if k > 1 and (samples.weights is None or samples.weights.shape[1] != k):
         got = None if samples.weights is None else samples.weights.shape
         raise ValueError(f"the state has {k} local lightings: samples.weights must have shape (P, {k}), got {got}")
-    if samples.weights is not None and samples.weights.shape[1] != k and k != 1:
-        raise ValueError(f"samples.weights has {samples.weights.shape[1]} lightings, the state {k}")
     n_gamma = sum(isinstance(s, GammaStep) for s in state.steps)
     if gamma_reference is not None and len(gamma_reference) != n_gamma:
         raise ValueError(f"gamma_reference must hold {n_gamma} values (one per gamma edit), got {len(gamma_reference)}")

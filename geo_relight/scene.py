@@ -488,21 +488,10 @@ def _sh_json(irradiance: np.ndarray) -> dict:
 
 
 def _local_sh_json(scene: Scene) -> dict:
-    lab = scene.segments
-    irr = np.asarray(scene.local_irradiance, dtype=np.float64)
-    fb = scene.local_fallback if scene.local_fallback is not None else np.zeros(len(irr), bool)
-    return {
-        "convention": "real orthonormal SH, index l*l+l+m, camera frame; irradiance E_lm of the gray shading "
-                      "per segment of segments.npy (label k is entry k); fallback: the global SH was kept",
-        "order": 2,
-        "segment_source": (scene.meta.get("segments") or {}).get("source"),
-        "global_irradiance": [float(v) for v in np.asarray(scene.irradiance).reshape(-1)[:9]],
-        "segments": [
-            {"label": k, "pixels": int(np.sum(lab == k)), "fallback": bool(fb[k]),
-             "irradiance": [float(v) for v in irr[k]]}
-            for k in range(len(irr))
-        ],
-    }
+    from .lighting import local_sh_json
+
+    return local_sh_json(scene.segments, scene.local_irradiance, scene.local_fallback, scene.irradiance,
+                         (scene.meta.get("segments") or {}).get("source"))
 
 
 def _versions() -> dict:
