@@ -302,13 +302,7 @@ def compile_edits(
     exposure = _env.default_exposure(env0) if envmap_exposure is None else float(envmap_exposure)
     env, envs = env0.copy(), envs0.copy()
     steps: list = []
-    gain, delta, lights = 1.0, np.zeros_like(envs0), []
-
-    def close():
-        nonlocal gain, delta, lights
-        steps.append(ShadeStep(gain, delta, tuple(lights)))
-        gain, delta, lights = 1.0, np.zeros_like(envs0), []
-
+    gain, delta, lights = 1.0, np.zeros_like(envs0), []  # the step being built
     for i, op in enumerate(ops):
         if isinstance(op, _env.AddLight):
             m = max(float(np.mean(env[0])) * _Y00, 0.0)
@@ -340,12 +334,12 @@ def compile_edits(
             env, envs, delta = env * g, envs * g, delta * g
             gain *= g
             lights = [lt.scaled(g) for lt in lights]
-        elif isinstance(op, _env.Gamma):
-            close()
-            steps.append(GammaStep(float(op.gamma)))
+        elif isinstance(op, _env.Gamma):  # closes the step: gamma is not linear
+            steps += [ShadeStep(gain, delta, tuple(lights)), GammaStep(float(op.gamma))]
+            gain, delta, lights = 1.0, np.zeros_like(envs0), []
         else:  # pragma: no cover - parse_edits knows every type
             raise ValueError(f"edit {i}: unsupported type {type(op).__name__}")
-    close()
+    steps.append(ShadeStep(gain, delta, tuple(lights)))
     return LightingState(env0, env, envs0, envs, tuple(steps), "local" if local else "global")
 
 
