@@ -277,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--stride", type=int, default=None,
                    help="draw every N-th pixel's point (default: at most 80000 points; 1: every valid pixel)")
     v.add_argument("--mesh", action="store_true", help="start with the depth mesh instead of the points")
+    v.add_argument("--mode", choices=("global", "local"), default="global",
+                   help="start in global or local (per-segment SH) mode (default global)")
     v.add_argument("--save-edits", default="edits.json", help="where key s writes the edits (default edits.json)")
     v.add_argument("--save-image", default="relit.png", help="where key s writes the relit image (default relit.png)")
     _add_overwrite(v)
@@ -545,7 +547,7 @@ def _cmd_view(args) -> None:
         check_output_file(args.screenshot, overwrite=args.overwrite)
     v = view(args.bundle, edits=args.edits, screenshot=args.screenshot, overwrite=args.overwrite,
              window_size=_size(args.window, "--window"), stride=args.stride, mesh=args.mesh,
-             save_edits=args.save_edits, save_image=args.save_image)
+             save_edits=args.save_edits, save_image=args.save_image, mode=args.mode)
     if args.screenshot:
         print(f"wrote {args.screenshot}", file=sys.stderr)
     if v.status:

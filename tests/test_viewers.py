@@ -279,6 +279,21 @@ def test_cli_view_screenshot(bundle, tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_cli_view_starts_in_local_mode(bundle, scene, tmp_path, capsys):
+    from viewers.relight_view import build_viewer
+
+    out = tmp_path / "local.png"
+    if not build_viewer(bundle, screenshot=True).frames.local_mode()[0]:
+        assert main(["view", str(bundle), "--mode", "local", "--screenshot", str(out)]) == 2
+        assert "local mode is unavailable" in capsys.readouterr().err and not out.exists()
+        return
+    v = build_viewer(bundle, screenshot=True, mode="local")
+    assert v.mode == "local" and v._checkboxes["local"].GetRepresentation().GetState() == 1
+    np.testing.assert_array_equal(v.frame.image, scene.relight(v.state.edits, mode="local"))
+    v.close()
+    assert main(["view", str(bundle), "--mode", "local", "--screenshot", str(out)]) == 0 and out.is_file()
+
+
 def test_compare_normals(bundle, scene, tmp_path, capsys):
     from viewers.compare import angular_difference, build_comparison
 

@@ -110,13 +110,18 @@ class RelightViewer:
 
     def __init__(self, scene, *, edits=(), base_dir=None, config: ViewerConfig | None = None,
                  window_size=(1280, 720), off_screen: bool | None = None, stride: int | None = None, mesh: bool = False,
-                 save_edits="edits.json", save_image="relit.png", overwrite: bool = False, bundle=None):
+                 save_edits="edits.json", save_image="relit.png", overwrite: bool = False, bundle=None,
+                 mode: str = "global"):
         self.frames = Frames(scene, base_dir=base_dir, stride=stride)
+        if mode not in ("global", "local"):
+            raise ValueError(f"mode must be 'global' or 'local', got {mode!r}")
+        if mode == "local" and not self.frames.local_mode()[0]:
+            raise ValueError(f"local mode is unavailable: {self.frames.local_mode()[1]}")
         self.state = EditState(edits, config)
         self.scene = scene
         self.bundle = None if bundle is None else Path(bundle)
         self.raw = False
-        self.mode = "global"
+        self.mode = mode
         self.show_mesh = bool(mesh)
         self.save_edits = Path(save_edits)
         self.save_image = Path(save_image)
