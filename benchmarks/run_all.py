@@ -23,6 +23,7 @@ BENCHES = [
     "bench_sintel",
     "bench_relight",
     "bench_relight_pipeline",
+    "bench_local",
     "bench_pipeline",
     "bench_batch",
     "bench_viewer",

@@ -17,6 +17,10 @@ project read them):
 ``reflectance.npy``           (H, W, 3) float32 linear
 ``shading.npy``, ``shadow.npy``, ``detail.npy``  (H, W) float32
 ``sh.json``                   fitted irradiance SH (and the radiance it implies)
+``segments.npy``              (H, W) int32 segment labels 0..K-1 (Open3D planes + region growing,
+                              or the user's label map; absent with ``--segments none``)
+``segments.png``              their colours (preview)
+``local_sh.json``             per-segment irradiance SH (local lighting, §3.3), row k = label k
 ``cloud.ply``                 Open3D point cloud, colored, with the refined normals
 ``*.png``                     previews (color, normals, structure, R, S, H, detail, envmap)
 ============================  ======================================================
@@ -63,6 +67,7 @@ ARRAY_NAMES = (
     "shading",
     "shadow",
     "detail",
+    "segments",
 )
 
 
@@ -84,14 +89,32 @@ def _default_lighting():
     return LightingConfig()
 
 
+def _default_segments():
+    from .segments import SegmentConfig
+
+    return SegmentConfig()
+
+
+def _default_local():
+    from .lighting import LocalLightingConfig
+
+    return LocalLightingConfig()
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Every stage's configuration; ``refine=None`` skips depth refinement (paper Fig. 13 ablation)."""
+    """Every stage's configuration; ``refine=None`` skips depth refinement (paper Fig. 13 ablation).
+
+    ``segments=None`` skips the segmentation and the local lighting (global
+    relighting only); ``local`` configures the per-segment SH fit.
+    """
 
     normals: NormalConfig = field(default_factory=NormalConfig)
     refine: object | None = field(default_factory=_default_refine)
     intrinsic: object = field(default_factory=_default_intrinsic)
     lighting: object = field(default_factory=_default_lighting)
+    segments: object | None = field(default_factory=_default_segments)
+    local: object = field(default_factory=_default_local)
 
 
 @dataclass
@@ -116,7 +139,10 @@ class Scene:
     shading: np.ndarray | None = None
     shadow: np.ndarray | None = None
     detail: np.ndarray | None = None
+    segments: np.ndarray | None = None  # (H, W) int32 labels of the local scene blocks
     irradiance: np.ndarray | None = None  # (9,) fitted irradiance SH of the gray shading
+    local_irradiance: np.ndarray | None = None  # (K, 9) per-segment irradiance SH
+    local_fallback: np.ndarray | None = None  # (K,) bool: segments that kept the global SH
     meta: dict = field(default_factory=dict)
 
     # ---- construction ---------------------------------------------------------------------------
@@ -132,6 +158,7 @@ class Scene:
         depth_format: str = "auto",
         config: PipelineConfig | None = None,
         progress: Callable[[str], None] | None = None,
+        labels=None,
         **load_options,
     ) -> Scene:
         """Load a color + depth pair and run the pipeline.
@@ -139,13 +166,20 @@ class Scene:
         ``load_options`` go to :func:`geo_relight.datasets.load_rgbd`
         (``depth_upsample``, ``depth_intrinsics``, ``max_width``,
         ``exif_orientation``) and are recorded in ``meta["inputs"]``.
+        ``labels`` (an integer label PNG such as NYU's, or an (H, W) array of
+        the loaded frame's size) replaces the automatic segmentation of the
+        local lighting.
         """
         from .datasets import load_rgbd
 
         frame = load_rgbd(
             color, depth, intrinsics=intrinsics, depth_scale=depth_scale, depth_format=depth_format, **load_options
         )
-        scene = run_pipeline(*frame, config=config, progress=progress)
+        if labels is not None and isinstance(labels, (str, os.PathLike)):
+            from .segments import load_labels
+
+            labels = load_labels(labels, frame[0].shape[:2])
+        scene = run_pipeline(*frame, config=config, progress=progress, labels=labels)
         scene.meta["inputs"] = {
             "color": str(color),
             "depth": str(depth),
@@ -189,7 +223,29 @@ class Scene:
             self.__dict__["_relighter"] = cached
         return cached
 
-    def relight(self, edits, *, model: str | None = None, base_dir=None, denoise: bool | None = None) -> np.ndarray:
+    @property
+    def local_lighting(self):
+        """The :class:`geo_relight.lighting.LocalLighting` of the segments (built once), or None without them."""
+        cached = self.__dict__.get("_local")
+        if cached is None and self.segments is not None and self.local_irradiance is not None:
+            from .geometry import backproject, fill_depth_holes
+            from .lighting import LightingConfig, LocalLightingConfig, assemble_local_lighting
+
+            params = self.meta.get("params", {})
+            lc = params.get("lighting") or {}
+            lcfg = LightingConfig(**{k: v for k, v in lc.items() if k in LightingConfig.__dataclass_fields__})
+            radius = (params.get("local") or {}).get("blend_radius_m", LocalLightingConfig.blend_radius_m)
+            fallback = self.local_fallback if self.local_fallback is not None else \
+                np.zeros(len(self.local_irradiance), bool)
+            points = backproject(fill_depth_holes(self.depth, self.mask), self.intrinsics)
+            cached = assemble_local_lighting(self.segments, self.local_irradiance, fallback, self.shading,
+                                             self.normals, self.mask, points, self.irradiance, radius, lcfg,
+                                             fx=self.intrinsics.fx)
+            self.__dict__["_local"] = cached
+        return cached
+
+    def relight(self, edits, *, model: str | None = None, base_dir=None, denoise: bool | None = None,
+                mode: str | None = None) -> np.ndarray:
         """Render the scene under edited lighting.
 
         Parameters
@@ -208,6 +264,10 @@ class Scene:
             not brighten the photo's noise (default: on, see
             :class:`geo_relight.relight.Relighter`); ``False`` keeps the noise
             and gives the input back exactly for ``[]``.
+        mode : {"global", "local"}, optional
+            ``local``: the edits apply on top of every segment's lighting
+            (needs ``segments``); default
+            :data:`geo_relight.relight.DEFAULT_MODE`.
 
         Returns
         -------
@@ -219,7 +279,14 @@ class Scene:
             kwargs["denoise"] = bool(denoise)
         if base_dir is None and isinstance(edits, (str, os.PathLike)):
             base_dir = Path(edits).resolve().parent
-        return self.relighter.render(edits, base_dir=base_dir, **kwargs)
+        rel = self.relighter
+        if mode == "local" and rel.local is None:
+            local = self.local_lighting
+            if local is None:
+                raise ValueError("this scene has no segments/local lighting: decompose with --segments auto "
+                                 "(or a label map) for --mode local")
+            rel.local = local
+        return rel.render(edits, base_dir=base_dir, mode=mode, **kwargs)
 
     def environment(self, edits=(), *, base_dir=None) -> np.ndarray:
         """Radiance SH (9, 3) of the environment after ``edits`` (camera frame)."""
@@ -287,6 +354,8 @@ class Scene:
                     np.save(tmp / f"{name}.npy", arr)
             if self.irradiance is not None:
                 (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2))
+            if self.local_irradiance is not None and self.segments is not None:
+                (tmp / "local_sh.json").write_text(json.dumps(_local_sh_json(self), indent=2))
             self._write_previews(tmp, io)
             if self.irradiance is not None and self.reflectance is not None:
                 self.export_envmap(tmp / "envmap.png")
@@ -315,6 +384,10 @@ class Scene:
             arr = getattr(self, name)
             if arr is not None:
                 io.write_png8(d / f"{name}.png", _display(arr) if name != "shadow" else np.clip(arr, 0, 1))
+        if self.segments is not None:
+            from .segments import labels_to_rgb
+
+            io.write_png8(d / "segments.png", labels_to_rgb(self.segments), srgb=False)
 
     @classmethod
     def load(cls, directory) -> Scene:
@@ -357,12 +430,15 @@ class Scene:
             if arr is None:
                 continue
             want = hw + (3,) if name in ("rgb", "normals_raw", "normals", "reflectance") else hw
-            kind = "b" if name == "mask" else "f"
+            kind = {"mask": "b", "segments": "i"}.get(name, "f")
             if arr.shape != want or arr.dtype.kind != kind:
                 raise ValueError(
-                    f"bundle {d}: {name}.npy is {arr.dtype} {arr.shape}, expected {'bool' if kind == 'b' else 'float'} "
+                    f"bundle {d}: {name}.npy is {arr.dtype} {arr.shape}, expected "
+                    f"{ {'b': 'bool', 'i': 'int'}.get(kind, 'float')} "
                     f"{want} for the {intrinsics.width}x{intrinsics.height} frame of scene.json"
                 )
+        if arrays.get("segments") is not None and arrays["segments"].min() < 0:
+            raise ValueError(f"bundle {d}: segments.npy must hold labels >= 0")
         irr = None
         if (d / "sh.json").is_file():
             try:
@@ -371,7 +447,22 @@ class Scene:
                 raise ValueError(f"bundle {d}: sh.json is not readable ({type(exc).__name__}: {exc})") from None
             if irr.ndim != 1 or irr.shape[0] < 9 or not np.all(np.isfinite(irr)):
                 raise ValueError(f"bundle {d}: sh.json irradiance must be >= 9 finite numbers, got shape {irr.shape}")
-        return cls(intrinsics=intrinsics, irradiance=irr, meta=meta, **arrays)
+        local = fallback = None
+        if (d / "local_sh.json").is_file():
+            try:
+                segs = json.loads((d / "local_sh.json").read_text())["segments"]
+                local = np.asarray([sg["irradiance"] for sg in segs], dtype=np.float64).reshape(-1, 9)
+                fallback = np.asarray([bool(sg.get("fallback", False)) for sg in segs], dtype=bool)
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"bundle {d}: local_sh.json is not readable ({type(exc).__name__}: {exc})") from None
+            if not np.all(np.isfinite(local)):
+                raise ValueError(f"bundle {d}: local_sh.json irradiance must be finite")
+            seg = arrays.get("segments")
+            if seg is None or int(seg.max()) + 1 != len(local):
+                raise ValueError(f"bundle {d}: local_sh.json has {len(local)} segments but segments.npy "
+                                 f"{'is missing' if seg is None else f'has {int(seg.max()) + 1}'}")
+        return cls(intrinsics=intrinsics, irradiance=irr, local_irradiance=local, local_fallback=fallback, meta=meta,
+                   **arrays)
 
 
 def is_bundle(path) -> bool:
@@ -394,6 +485,13 @@ def _sh_json(irradiance: np.ndarray) -> dict:
     else:
         out["radiance"] = irradiance_to_radiance(e[:9]).tolist()
     return out
+
+
+def _local_sh_json(scene: Scene) -> dict:
+    from .lighting import local_sh_json
+
+    return local_sh_json(scene.segments, scene.local_irradiance, scene.local_fallback, scene.irradiance,
+                         (scene.meta.get("segments") or {}).get("source"))
 
 
 def _versions() -> dict:
@@ -439,6 +537,7 @@ def run_pipeline(
     *,
     config: PipelineConfig | None = None,
     progress: Callable[[str], None] | None = None,
+    labels: np.ndarray | None = None,
 ) -> Scene:
     """Run geometry, depth refinement (§3.1), intrinsic decomposition (§3.2) and lighting (§3.3).
 
@@ -451,10 +550,23 @@ def run_pipeline(
     config : PipelineConfig
     progress : callable, optional
         Called with a one-line message as each stage starts and ends.
+    labels : (H, W) int, optional
+        A user segmentation (e.g. NYU's labels; :func:`geo_relight.segments.load_labels`)
+        in place of the automatic one (``config.segments``) for the local
+        lighting.
 
     Returns
     -------
     Scene
+
+    Notes
+    -----
+    The lighting stage fits the global SH, then (unless ``config.segments``
+    is None and no ``labels`` are given) segments the refined cloud
+    (:func:`geo_relight.segments.segment_scene`: Open3D RANSAC planes and
+    region growing; the paper uses Mask R-CNN, we use geometry because it
+    needs no model weights and follows the 3-D structure) and fits one SH per
+    segment (:func:`geo_relight.lighting.estimate_local_lighting`).
     """
     from .geometry import estimate_normals, valid_depth
     from .intrinsic import decompose
@@ -505,8 +617,34 @@ def run_pipeline(
         depth_ref, normals = depth.copy(), normals_raw
     with stage("intrinsic"):
         ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure)
+    segments = local = None
+    seg_meta: dict = {}
     with stage("lighting"):
         li = estimate_lighting(ir.shading, normals, mask, config.lighting)
+        if labels is not None or config.segments is not None:
+            from .geometry import backproject, fill_depth_holes
+            from .lighting import estimate_local_lighting
+            from .segments import relabel, segment_scene
+
+            t0 = time.perf_counter()
+            if labels is not None:
+                lab = np.asarray(labels)
+                if lab.shape != depth.shape or lab.dtype.kind not in "iu":
+                    raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
+                segments = relabel(lab)
+                seg_meta = {"source": "user"}
+            else:
+                seg = segment_scene(depth_ref, mask, normals, intrinsics, config.segments)
+                segments = seg.labels
+                seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
+            seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
+            seg_meta["count"] = int(segments.max()) + 1
+            t0 = time.perf_counter()
+            points = backproject(fill_depth_holes(depth_ref, mask), intrinsics)
+            local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
+                                            config.local, config.lighting, fx=intrinsics.fx)
+            seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)
+            seg_meta["fallback"] = int(local.fallback.sum())
     meta = {
         "geo_relight": __version__,
         "params": {
@@ -514,6 +652,8 @@ def run_pipeline(
             "refine": _config_dict(config.refine),
             "intrinsic": _config_dict(config.intrinsic),
             "lighting": _config_dict(config.lighting),
+            "segments": _config_dict(config.segments) if labels is None else None,
+            "local": _config_dict(config.local) if segments is not None else None,
         },
         "timings_s": timings,
         "reconstruction_error": float(ir.reconstruction_error),
@@ -528,10 +668,11 @@ def run_pipeline(
                         "aperture": bool(lt.aperture)} for lt in ir.room_light.lights],
         },
         "size": [int(depth.shape[1]), int(depth.shape[0])],
+        "segments": seg_meta or None,
         "valid_fraction": float(mask.mean()),
         "versions": _versions(),
     }
-    return Scene(
+    scene = Scene(
         rgb=rgb,
         depth_raw=depth,
         depth=depth_ref,
@@ -544,6 +685,12 @@ def run_pipeline(
         shading=np.asarray(ir.shading, dtype=np.float32),
         shadow=np.asarray(ir.shadow, dtype=np.float32),
         detail=np.asarray(li.detail, dtype=np.float32),
+        segments=segments,
         irradiance=np.asarray(li.irradiance, dtype=np.float64),
+        local_irradiance=None if local is None else local.irradiance,
+        local_fallback=None if local is None else local.fallback,
         meta=meta,
     )
+    if local is not None:
+        scene.__dict__["_local"] = local
+    return scene

@@ -60,6 +60,7 @@ __all__ = [
     "point_light_terms",
     "directional_light_terms",
     "ShadowCache",
+    "PointsVisibility",
 ]
 
 #: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
@@ -310,7 +311,7 @@ def point_irradiance(points: np.ndarray, normals: np.ndarray, position) -> np.nd
 
 def point_visibility(
     scene, points: np.ndarray, normals: np.ndarray, position, radius_m: float = 0.0, *,
-    n_samples: int = 16, offset: float = SHADOW_OFFSET, only=None,
+    n_samples: int = 16, offset: float = SHADOW_OFFSET, only=None, t_min: float = 0.0,
 ) -> np.ndarray:
     """Fraction of a spherical light's disk that each point sees (soft shadows through ``radius_m``).
 
@@ -332,6 +333,10 @@ def point_visibility(
     only : (P,) bool, optional
         Trace only these points (the others get 0), e.g. those the light
         faces; default: every point with ``n . (c - p) > 0``.
+    t_min : float
+        Occluders nearer than this to the (lifted) origin, metres, are
+        ignored: a noisy depth mesh otherwise shadows itself at grazing
+        angles (the rays start ``t_min`` along their direction).
 
     Returns
     -------
@@ -370,6 +375,11 @@ def point_visibility(
         rays = np.empty((idx.size, len(dk), 6), np.float32)
         rays[..., :3] = o[:, None]
         rays[..., 3:] = targets - o[:, None]  # t = 1 at the light sample
+        if t_min > 0:  # start t_min along the ray, never past 90 % of the way to the light
+            seg = np.linalg.norm(rays[..., 3:], axis=-1, keepdims=True)
+            f = np.minimum(np.float32(t_min) / np.maximum(seg, 1e-12), 0.9)
+            rays[..., :3] += f * rays[..., 3:]
+            rays[..., 3:] *= 1.0 - f
         occ = scene.test_occlusions(rays, tnear=0.0, tfar=1.0 - 1e-3).numpy()
         acc += (~occ).sum(axis=1)
     vis[idx] = acc / np.float32(len(disk))
@@ -476,10 +486,19 @@ class ShadowCache:
         Disk samples per soft point light (:func:`point_visibility`).
     drop_shell : bool
         Remove the room shell from the distant-light caster.
+    point_t_min : float
+        Occluders of point lights nearer than this (metres) along a shadow
+        ray are ignored (:func:`point_visibility`).
+    point_step : int
+        Soft point lights are traced on every ``point_step``-th pixel first
+        and refined with all disk samples only where that coarse visibility
+        is not uniform or a depth edge is near (:meth:`point`); 1 traces
+        every pixel.
     """
 
     def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
-                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP):
+                 point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4,
+                 point_t_min: float = 0.0):
         self.depth = np.asarray(depth, dtype=np.float32)
         self.valid = np.asarray(valid, dtype=bool)
         self.shape = self.depth.shape
@@ -490,6 +509,12 @@ class ShadowCache:
         self.point_samples_n = int(point_samples_n)
         self.drop_shell = bool(drop_shell)
         self.max_jump = float(max_jump)
+        if int(point_step) != point_step or point_step < 1:
+            raise ValueError(f"point_step must be an integer >= 1 (pixels), got {point_step!r}")
+        self.point_step = int(point_step)
+        if not (math.isfinite(point_t_min) and point_t_min >= 0):
+            raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
+        self.point_t_min = float(point_t_min)
         self._casters: dict = {}
         self._cache: dict = {}
 
@@ -534,7 +559,126 @@ class ShadowCache:
         vis = self._cache.get(key)
         if vis is None:
             rc, pts = self.caster(distant=False)
-            vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n)
+            if self.point_step > 1 and radius_m > 0:
+                vis = self._adaptive_point(rc, pts, c, float(radius_m))
+            else:
+                vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n,
+                                       t_min=self.point_t_min)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
+
+    def _adaptive_point(self, rc, pts, c, radius_m) -> np.ndarray:
+        """Soft point visibility traced on every ``point_step``-th pixel, refined where it is not uniform.
+
+        A pixel takes the coarse value when the coarse samples of its 3 x 3
+        block neighbourhood all agree (fully lit or in umbra) and no depth
+        edge is near; every other pixel (penumbrae, silhouettes, surfaces
+        smaller than the grid) is traced with all ``point_samples_n`` disk
+        samples, so the result equals :func:`point_visibility` wherever the
+        light's visibility changes within a few pixels.
+        """
+        import cv2
+
+        h, w = self.shape
+        st = int(self.point_step)
+        n = self.normals
+        facing = (np.sum(n * (c[None].astype(np.float32) - pts), axis=1) > 0).reshape(h, w)
+        grid = np.zeros((h, w), bool)
+        grid[st // 2 :: st, st // 2 :: st] = True
+        vis = np.zeros(h * w, np.float32)
+        g = (grid & facing).reshape(-1)
+        vis[g] = point_visibility(rc, pts[g], n[g], c, radius_m, n_samples=self.point_samples_n, t_min=self.point_t_min)
+        coarse = vis.reshape(h, w)[st // 2 :: st, st // 2 :: st]
+        cfac = facing[st // 2 :: st, st // 2 :: st]
+        big = np.float32(2.0)
+        lo = cv2.erode(np.where(cfac, coarse, big).astype(np.float32), np.ones((3, 3), np.uint8))
+        hi = cv2.dilate(np.where(cfac, coarse, -big).astype(np.float32), np.ones((3, 3), np.uint8))
+        uniform = (hi - lo < 1e-6) & (hi >= lo)  # the facing coarse neighbours agree (and there is one)
+        # pixel (y, x) belongs to the block of the coarse sample (st // 2 + st i, st // 2 + st j), i = y // st
+        iy = np.minimum(np.arange(h) // st, coarse.shape[0] - 1)
+        ix = np.minimum(np.arange(w) // st, coarse.shape[1] - 1)
+        z = np.ascontiguousarray(pts[:, 2].reshape(h, w), dtype=np.float32)
+        win = np.ones((2 * st + 1, 2 * st + 1), np.uint8)
+        edge = cv2.dilate(z, win) - cv2.erode(z, win) > np.float32(self.max_jump) * cv2.erode(z, win)
+        ok = uniform[np.ix_(iy, ix)] & ~edge & facing
+        vis_full = vis.reshape(h, w)  # a view: writes go to vis
+        vis_full[ok & ~grid] = np.clip(lo, 0.0, 1.0)[np.ix_(iy, ix)][ok & ~grid]
+        refine = facing & ~ok
+        r = refine.reshape(-1) & ~g
+        if r.any():
+            vis[r] = point_visibility(rc, pts[r], n[r], c, radius_m, n_samples=self.point_samples_n,
+                                      t_min=self.point_t_min)
+        return vis
+
+    def __call__(self, light) -> np.ndarray:
+        """(H W,) float32 visibility of a light at every pixel (a provider for ``render_shading``).
+
+        ``light`` is a :class:`geo_relight.render.CapLight` (``direction``,
+        ``radius_deg``: :meth:`cap`) or :class:`geo_relight.render.PointLight`
+        (``position``, ``radius_m``: :meth:`point`); its colour and intensity
+        play no part, so they never cost a ray.
+        """
+        if getattr(light, "kind", None) == "point":
+            return self.point(light.position, light.radius_m)
+        return self.cap(light.direction, light.radius_deg)
+
+    def for_points(self, points: np.ndarray, normals: np.ndarray) -> PointsVisibility:
+        """A visibility provider for arbitrary surface points (a cloud, mesh vertices) of this frame.
+
+        Parameters
+        ----------
+        points : (P, 3) float
+            Metres, camera frame.
+        normals : (P, 3) float
+            Unit normals (their cosine weights the cap samples; rays start
+            ``SHADOW_OFFSET z`` along them).
+
+        Returns
+        -------
+        PointsVisibility
+            ``provider(light) -> (P,) float32``, traced against this cache's
+            casters (built once, shared with the pixels) and cached per
+            light geometry, like the pixels' visibilities.
+        """
+        return PointsVisibility(self, points, normals)
+
+
+class PointsVisibility:
+    """Visibility of lights at arbitrary points through a :class:`ShadowCache`'s casters.
+
+    See :meth:`ShadowCache.for_points`.
+    """
+
+    def __init__(self, cache: ShadowCache, points, normals):
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+        if p.shape != n.shape:
+            raise ValueError(f"points and normals must both be (P, 3), got {p.shape} and {n.shape}")
+        self.cache, self.points, self.normals = cache, p, n
+        self._cache: dict = {}
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def __call__(self, light) -> np.ndarray:
+        c = self.cache
+        if getattr(light, "kind", None) == "point":
+            pos = np.asarray(light.position, dtype=np.float64).reshape(3)
+            key = ("point", tuple(np.round(pos, 9)), float(light.radius_m))
+        else:
+            pos = _unit(light.direction)
+            key = ("cap", tuple(np.round(pos, 12)), float(light.radius_deg))
+        vis = self._cache.get(key)
+        if vis is None:
+            if key[0] == "point":
+                rc, _ = c.caster(distant=False)
+                vis = point_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.point_samples_n,
+                                       t_min=c.point_t_min)
+            else:
+                rc, _ = c.caster(distant=True)
+                vis = cap_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.cap_samples_n,
+                                     max_distance=c.max_distance)
             vis.setflags(write=False)
             self._cache[key] = vis
         return vis

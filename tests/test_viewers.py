@@ -279,6 +279,21 @@ def test_cli_view_screenshot(bundle, tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_cli_view_starts_in_local_mode(bundle, scene, tmp_path, capsys):
+    from viewers.relight_view import build_viewer
+
+    out = tmp_path / "local.png"
+    if not build_viewer(bundle, screenshot=True).frames.local_mode()[0]:
+        assert main(["view", str(bundle), "--mode", "local", "--screenshot", str(out)]) == 2
+        assert "local mode is unavailable" in capsys.readouterr().err and not out.exists()
+        return
+    v = build_viewer(bundle, screenshot=True, mode="local")
+    assert v.mode == "local" and v._checkboxes["local"].GetRepresentation().GetState() == 1
+    np.testing.assert_array_equal(v.frame.image, scene.relight(v.state.edits, mode="local"))
+    v.close()
+    assert main(["view", str(bundle), "--mode", "local", "--screenshot", str(out)]) == 0 and out.is_file()
+
+
 def test_compare_normals(bundle, scene, tmp_path, capsys):
     from viewers.compare import angular_difference, build_comparison
 
@@ -312,8 +327,12 @@ def test_report(bundle, tmp_path):
 
     import cv2
 
+    no_seg = tmp_path / "no_seg_bundle"  # a bundle decomposed with --segments none
+    shutil.copytree(bundle, no_seg)
+    for f in ("segments.npy", "segments.png", "local_sh.json"):
+        (no_seg / f).unlink(missing_ok=True)
     out = tmp_path / "report.png"
-    assert main(["report", str(bundle), "--out", str(out), "--tile-width", "160"]) == 0
+    assert main(["report", str(no_seg), "--out", str(out), "--tile-width", "160"]) == 0
     sheet = cv2.imread(str(out))[..., ::-1]
     tile_h = 22 + 120  # label bar + 96x72 scaled to 160 wide
     assert sheet.shape == (4 * tile_h, 4 * 160, 3)
@@ -322,14 +341,14 @@ def test_report(bundle, tmp_path):
     relit = sheet[3 * tile_h + 22:, :3 * 160]
     assert relit.std() > 10
     with_seg = tmp_path / "seg_bundle"
-    shutil.copytree(bundle, with_seg)
+    shutil.copytree(no_seg, with_seg)
     labels = np.zeros((72, 96), np.int32)
     labels[:, 48:] = 1
     np.save(with_seg / "segments.npy", labels)
     assert main(["report", str(with_seg), "--out", str(tmp_path / "r2.png"), "--tile-width", "160"]) == 0
     seg_cell = cv2.imread(str(tmp_path / "r2.png"))[2 * tile_h + 22: 3 * tile_h, 3 * 160:]
     assert seg_cell.std() > 10
-    assert main(["report", str(bundle), "--out", str(out)]) == 2  # exists: refused without --overwrite
+    assert main(["report", str(no_seg), "--out", str(out)]) == 2  # exists: refused without --overwrite
 
 
 def test_view_without_display_says_what_to_do(bundle, monkeypatch, capsys):
