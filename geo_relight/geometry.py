@@ -287,15 +287,20 @@ def side_window_planes(depth: np.ndarray, valid: np.ndarray, radius: int, *, min
     return out, np.stack([gu_best, gv_best], -1), best
 
 
-def _side_window_fits(z: np.ndarray, m: np.ndarray, radius, min_count: int, centre_preference: float):
+def _side_window_fits(z: np.ndarray, m: np.ndarray, radius, min_count: int, centre_preference: float, post=None):
     """Yield ``(ok, residual, disparity at the pixel, d/du, d/dv)`` of each window's plane (see side_window_planes).
 
     ``residual`` is the mean squared disparity residual, the centred
     window's divided by ``centre_preference``; ``ok`` marks pixels where the
     window has ``min_count`` valid pixels, a well-conditioned fit and a
-    positive disparity at the pixel.
+    positive disparity at the pixel. ``post``, if given, maps that tuple to
+    what is yielded instead. The windows are fitted (and ``post`` run) on the
+    library's thread pool, a few at a time (:func:`geo_relight.threads.imap`),
+    and yielded in order, so the results equal one thread's.
     """
     import cv2
+
+    from .threads import imap
 
     r = int(radius)
     if r < 1:
@@ -306,9 +311,9 @@ def _side_window_fits(z: np.ndarray, m: np.ndarray, radius, min_count: int, cent
     u = np.broadcast_to(np.arange(w, dtype=np.float64), (h, w))
     v = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))
     chans = [wgt, disp, u * wgt, v * wgt, u * u * wgt, u * v * wgt, v * v * wgt, u * disp, v * disp, disp * disp]
-    for i, (x0, x1, y0, y1) in enumerate(_SIDE_WINDOWS):
-        if i == 0 and not centre_preference > 0:
-            continue
+
+    def fit(i):
+        x0, x1, y0, y1 = _SIDE_WINDOWS[i]
         ksize, anchor = ((x1 - x0) * r + 1, (y1 - y0) * r + 1), (-x0 * r, -y0 * r)
         s0, sd, su, sv, suu, suv, svv, sud, svd, sdd = (
             cv2.boxFilter(c, cv2.CV_64F, ksize, anchor=anchor, normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -330,7 +335,10 @@ def _side_window_fits(z: np.ndarray, m: np.ndarray, radius, min_count: int, cent
         if i == 0:
             res = res / centre_preference
         val = md + gu * (u - mu) + gv * (v - mv)
-        yield ok & (val > 0), res, val, gu, gv
+        out = (ok & (val > 0), res, val, gu, gv)
+        return out if post is None else post(*out)
+
+    yield from imap(fit, [i for i in range(len(_SIDE_WINDOWS)) if i > 0 or centre_preference > 0])
 
 
 #: Largest ``blend`` power of :func:`side_window_normals` (beyond it the weights overflow; 10 is an argmin already).
@@ -417,9 +425,13 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
         z = np.where(m, np.asarray(depth, dtype=np.float64), 0.0)
         acc = np.zeros((h, w, 3))
         # residuals are (1/m)^2 of disparity; the floor (1e-10 rms against disparities ~0.1-3 /m) keeps r^-p finite
-        for ok, res, val, gu, gv in _side_window_fits(z, m, radius, min_count, CENTRE_PREFERENCE):
+
+        def weighted(ok, res, val, gu, gv):  # runs on the pool with the window's fit
             wt = np.where(ok, (np.maximum(res, 0.0) + 1e-20) ** -float(blend), 0.0)
-            acc += wt[..., None] * np.where(ok[..., None], plane_normal(np.where(ok, val, 1.0), gu, gv), 0.0)
+            return wt[..., None] * np.where(ok[..., None], plane_normal(np.where(ok, val, 1.0), gu, gv), 0.0)
+
+        for contrib in _side_window_fits(z, m, radius, min_count, CENTRE_PREFERENCE, post=weighted):
+            acc += contrib
         norm = np.linalg.norm(acc, axis=-1, keepdims=True)
         fitted = m & (norm[..., 0] > 0)
         n = acc / np.maximum(norm, 1e-300)

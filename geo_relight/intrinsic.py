@@ -581,11 +581,16 @@ def lle_weights(
     own[~has_own, -1] = True  # query not returned: drop the farthest instead
     nbr = idx[~own].reshape(m, k)
 
-    z = n[nbr] - n[:, None, :]  # (m, k, 3)
-    gram = np.matmul(z, z.transpose(0, 2, 1))
-    tr = np.trace(gram, axis1=1, axis2=2)
-    gram[:, np.arange(k), np.arange(k)] += (reg * tr + reg + 1e-12)[:, None]
-    w = np.linalg.solve(gram, np.ones((m, k, 1)))[..., 0]
+    w = np.empty((m, k))
+
+    def part(sl):  # rows are independent: chunks on the thread pool, identical to one batch, less memory
+        z = n[nbr[sl]] - n[sl, None, :]  # (m, k, 3)
+        gram = np.matmul(z, z.transpose(0, 2, 1))
+        tr = np.trace(gram, axis1=1, axis2=2)
+        gram[:, np.arange(k), np.arange(k)] += (reg * tr + reg + 1e-12)[:, None]
+        w[sl] = np.linalg.solve(gram, np.ones((gram.shape[0], k, 1)))[..., 0]
+
+    solvers.in_parallel(part, solvers.row_slices(m, max(solvers.n_threads(), -(-m // 65536))))
     w /= w.sum(axis=1, keepdims=True)
     rows = np.repeat(np.arange(m), k)
     return sp.csr_matrix((w.ravel(), (rows, nbr.ravel())), shape=(m, m))
@@ -992,6 +997,7 @@ def decompose(
     ridge = 1e-6
     l_r = _laplacian(ra, rb, w_rs, n)
     l_s = (m_s.T @ sp.diags(1.0 - cbf) @ m_s).tocsr()
+    del m_s, wn, avg  # memory: only l_s is needed from here on
     if m_nl is not None:
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
@@ -1006,14 +1012,11 @@ def decompose(
     a_hh = (
         dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
     ).tocsr()
-    # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel
-    unit = [sp.csr_matrix(([1.0], ([j], [j])), shape=(3, 3)) for j in range(3)]
-    off = sp.csr_matrix(np.ones((3, 3)) - np.eye(3))
-    big = (
-        sp.kron(a_rr, unit[0]) + sp.kron(a_ss, unit[1]) + sp.kron(a_hh, unit[2]) + sp.kron(dw, off)
-    ).tocsr()
+    # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
+    # the same matrix as sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I), with less memory
+    big = solvers.interleave3((a_rr, a_ss, a_hh), w_iw)
     if w_sh is not None and cfg.sh_init == "solve":
-        big_plain = (big - sp.kron(sp.diags(w_sh), unit[1])).tocsr()
+        big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw)
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
     # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
     # to the image content, not to the overall exposure.
@@ -1028,6 +1031,7 @@ def decompose(
     # chroma system: (w_iw + lambda_c) I + lambda_s L_R, three right-hand sides
     a_chi = (sp.diags(w_iw + cfg.lambda_c) + cfg.lambda_s * l_r).tocsr()
     rhs_chi = (w_iw + cfg.lambda_c)[:, None] * kappa.reshape(n, 3)
+    del a_rr, a_ss, a_hh, l_r, l_h  # memory: in big, blocks and a_chi now
     timings["assemble"] = time.perf_counter() - t2
 
     # --- shading guide: eq. 17 on s - g instead of s (one right-hand-side term) --
@@ -1079,7 +1083,9 @@ def decompose(
     timings["guide"] = time.perf_counter() - t_g
 
     t3 = time.perf_counter()
+    del l_s
     solve = solvers.two_grid_solver(big, blocks, (h, w))
+    del big  # memory: the solver holds its float32 copy
     if w_sh is None:
         x0 = None
         if shading_guide is not None:  # warm start at the guide: s = g, rho = i - g - h, h = h^ (or 0)

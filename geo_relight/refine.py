@@ -407,11 +407,22 @@ def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.nd
         diag = a.diagonal()
     m = sp.diags((1.0 / np.maximum(diag, 1e-12)).astype(dtype)).tocsr()
     if sp.issparse(a):
-        a = a.astype(dtype)
+        a = _threaded(a.astype(dtype))
     x, info = spla.cg(a, b.astype(dtype), x0=np.asarray(x0, dtype), rtol=rtol, maxiter=maxiter, M=m)
     if info > 0:
         log.debug("CG stopped at maxiter=%d before rtol=%g", maxiter, rtol)
     return x
+
+
+def _threaded(a: sp.csr_matrix):
+    """``a`` as a LinearOperator whose product runs on row blocks in the thread pool (bit-identical to ``a @ x``)."""
+    from .solvers import RowSplitMatrix, n_threads
+
+    parts = n_threads()
+    if parts == 1:
+        return a
+    rs = RowSplitMatrix(sp.csr_matrix(a), parts)
+    return spla.LinearOperator(a.shape, matvec=rs.__matmul__, dtype=a.dtype)
 
 
 # --- RTV (Xu et al. 2012) --------------------------------------------------------------------------
@@ -761,7 +772,8 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     dw = np.where(v, hh**2, 1e-3).ravel()
     b = np.where(v, hh * s, 1e-3).ravel()
     lam = config.lambda_rho
-    op = spla.LinearOperator((h * w, h * w), matvec=lambda x: dw * x + lam * (rt @ (r @ x)), dtype=np.float64)
+    r_op, rt_op = _threaded(r), _threaded(rt)
+    op = spla.LinearOperator((h * w, h * w), matvec=lambda x: dw * x + lam * (rt_op @ (r_op @ x)), dtype=np.float64)
     diag = dw + lam * np.asarray(r.multiply(r).sum(axis=0)).ravel()
     if x0 is None:
         x0 = np.where(v, s / np.where(np.abs(hh) > 1e-6, hh, 1.0), 1.0)
@@ -915,7 +927,8 @@ def _normal_config(cfg: RefineConfig):
 
 
 def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
-                 config: RefineConfig = RefineConfig(), *, structure: np.ndarray | None = None) -> RefineResult:
+                 config: RefineConfig = RefineConfig(), *, structure: np.ndarray | None = None,
+                 normals_raw: np.ndarray | None = None) -> RefineResult:
     """Texture-free shading-based depth refinement (Bao et al. 2022 §3.1).
 
     Parameters
@@ -932,6 +945,11 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     structure : (H, W) float, optional
         A structure image already computed by :func:`rtv_smooth` from
         ``luminance(rgb) / RefineResult.intensity_scale`` (skips step 1).
+    normals_raw : (H, W, 3) float, optional
+        The Open3D normals of the input depth already computed with the
+        same search (:func:`geo_relight.geometry.estimate_normals` with
+        ``normal_radius`` / ``normal_max_nn``), e.g. the pipeline's
+        ``normals_raw``; skips recomputing them (step 3).
 
     Returns
     -------
@@ -1038,7 +1056,12 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     # 2. holes and units
     t = time.perf_counter()
     ncfg = _normal_config(config)
-    normals_raw = estimate_normals(d_in, valid, intrinsics, ncfg)
+    if normals_raw is None:
+        normals_raw = estimate_normals(d_in, valid, intrinsics, ncfg)
+    else:
+        normals_raw = np.asarray(normals_raw, dtype=np.float32)
+        if normals_raw.shape != (h, w, 3):
+            raise ValueError(f"normals_raw must have shape {(h, w, 3)}, got {normals_raw.shape}")
     z_fill = fill_depth_holes(np.where(valid, d_in, 0), valid).astype(np.float64) * 1000.0
     z_fill = _prefilter(z_fill, valid, config)
     timings["fill"] = time.perf_counter() - t

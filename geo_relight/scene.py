@@ -609,7 +609,7 @@ def run_pipeline(
             refine=replace(config.refine, normal_radius=config.normals.radius, normal_max_nn=config.normals.max_nn),
         )
         with stage("refine"):
-            res = refine_depth(rgb, depth, mask, intrinsics, config.refine)
+            res = refine_depth(rgb, depth, mask, intrinsics, config.refine, normals_raw=normals_raw)
             depth_ref = np.where(mask, res.depth, 0.0).astype(np.float32)
             normals = np.where(mask[..., None], res.normals, 0.0).astype(np.float32)
             structure = np.asarray(res.structure, dtype=np.float32)

@@ -252,15 +252,20 @@ def fit_sh(
     w = np.ones(a.shape[0])
     coeffs = None
     for _ in range(n_iter if robust else 1):
-        sw = np.sqrt(w)
-        aw, bw = a * sw[:, None], b * (sw if b.ndim == 1 else sw[:, None])
+        # normal equations (k x k): ~10x cheaper than an SVD of the (P, k) system; the SVD only
+        # where the Gram matrix is too ill-conditioned for them (normals spanning a narrow cone)
+        aw = a * w[:, None]
+        gram = aw.T @ a
+        rhs = aw.T @ b
         if ridge > 0:
-            gram = aw.T @ aw
             reg = np.full(k, ridge * np.trace(gram) / k)
             reg[0] = 0.0  # the constant band stays free
-            coeffs = np.linalg.solve(gram + np.diag(reg), aw.T @ bw)
+            coeffs = np.linalg.solve(gram + np.diag(reg), rhs)
+        elif np.linalg.cond(gram) < 1e8:
+            coeffs = np.linalg.solve(gram, rhs)
         else:
-            coeffs, *_ = np.linalg.lstsq(aw, bw, rcond=None)
+            sw = np.sqrt(w)
+            coeffs, *_ = np.linalg.lstsq(a * sw[:, None], b * (sw if b.ndim == 1 else sw[:, None]), rcond=None)
         if not robust:
             break
         r = b - a @ coeffs

@@ -15,15 +15,12 @@ aggregation was slower on these systems (measurements in
 from __future__ import annotations
 
 import logging
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
-__all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "two_grid_solver",
+__all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "interleave3", "two_grid_solver",
            "two_grid_solve"]
 
 log = logging.getLogger("geo_relight.intrinsic")
@@ -43,8 +40,7 @@ def cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 
 
 _COARSE_PIXELS = 20000.0
-_POOL: ThreadPoolExecutor | None = None
-_POOL_LOCK = threading.Lock()
+_CHUNK = 1 << 21  # entries per piece of interleave3
 
 
 def n_threads() -> int:
@@ -54,23 +50,11 @@ def n_threads() -> int:
     return _library_threads(cap=4)
 
 
-def pool() -> ThreadPoolExecutor:
-    """The process-wide thread pool (``n_threads()`` workers, created on first use)."""
-    global _POOL
-    with _POOL_LOCK:  # decompose may run on several threads at once (e.g. a threaded Dask scheduler)
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=n_threads(), thread_name_prefix="geo_relight-intrinsic")
-        return _POOL
+def pool():
+    """The process-wide thread pool (:func:`geo_relight.threads.pool`)."""
+    from .threads import pool as _pool
 
-
-def _forget_pool() -> None:
-    # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
-    global _POOL, _POOL_LOCK
-    _POOL, _POOL_LOCK = None, threading.Lock()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
+    return _pool()
 
 
 def row_slices(n_rows: int, parts: int) -> list[slice]:
@@ -79,11 +63,10 @@ def row_slices(n_rows: int, parts: int) -> list[slice]:
 
 
 def in_parallel(fn, items) -> None:
-    """Run ``fn(item)`` for every item, the first on this thread, the rest on the pool."""
-    futures = [pool().submit(fn, it) for it in items[1:]]
-    fn(items[0])
-    for fut in futures:
-        fut.result()
+    """Run ``fn(item)`` for every item, the first on this thread, the rest on the pool (:mod:`geo_relight.threads`)."""
+    from .threads import in_parallel as _in_parallel
+
+    _in_parallel(fn, items)
 
 
 class RowSplitMatrix:
@@ -95,9 +78,11 @@ class RowSplitMatrix:
     computed exactly as before.
     """
 
-    def __init__(self, a: sp.csr_matrix, parts: int):
-        self.shape, self.dtype = a.shape, a.dtype
-        self._parts = [(sl, a[sl]) for sl in row_slices(a.shape[0], parts)]
+    def __init__(self, a: sp.csr_matrix, parts: int, dtype=None):
+        dtype = a.dtype if dtype is None else np.dtype(dtype)
+        self.shape, self.dtype = a.shape, dtype
+        # each row block cast on its own: never a second whole copy of the matrix
+        self._parts = [(sl, a[sl].astype(dtype, copy=False)) for sl in row_slices(a.shape[0], parts)]
 
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
         out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype))
@@ -108,6 +93,58 @@ class RowSplitMatrix:
 
         in_parallel(part, self._parts)
         return out
+
+
+def interleave3(mats, coupling: np.ndarray) -> sp.csr_matrix:
+    """The (3n, 3n) CSR matrix with ``mats[j]`` on unknowns ``3 p + j`` and ``coupling`` between a pixel's three.
+
+    Entry ``(3 p + i, 3 q + i)`` is ``mats[i][p, q]``, entry ``(3 p + i, 3 p + j)``
+    for ``i != j`` is ``coupling[p]``: the matrix
+    ``sum_j kron(mats[j], e_j e_j^T) + kron(diag(coupling), 1 1^T - I)`` entry
+    for entry, written straight into its CSR arrays (rows sorted), one block
+    at a time. The Kronecker products and their sums held several copies of
+    the matrix at once (the intrinsic stage's peak memory at 640x480).
+    """
+    mats = [sp.csr_matrix(m_) for m_ in mats]
+    n = mats[0].shape[0]
+    c = np.asarray(coupling, dtype=np.float64)
+    if len(mats) != 3 or any(m_.shape != (n, n) for m_ in mats) or c.shape != (n,):
+        raise ValueError("interleave3 needs three (n, n) matrices and an (n,) coupling")
+    for m_ in mats:
+        if not m_.has_canonical_format:
+            m_.sum_duplicates()
+    pix = np.arange(n, dtype=np.int64)
+    rl = np.stack([np.diff(m_.indptr) for m_ in mats], 1)  # (n, 3)
+    indptr = np.zeros(3 * n + 1, dtype=np.int64)
+    np.cumsum((rl + 2).ravel(), out=indptr[1:])
+    nnz = int(indptr[-1])
+    idx = np.int32 if nnz < 2**31 and 3 * n < 2**31 else np.int64
+    indices = np.empty(nnz, dtype=idx)
+    data = np.empty(nnz, dtype=np.float64)
+    for j, m_ in enumerate(mats):
+        lower = np.zeros(n, dtype=np.int64)  # entries left of the pixel's own 3x3 block
+        has_diag = np.zeros(n, dtype=bool)
+        step = max(1, _CHUNK // max(1, int(rl[:, j].mean())))  # ~2M entries at a time: bounded temporaries
+        for r0 in range(0, n, step):
+            r1 = min(n, r0 + step)
+            e0, e1 = int(m_.indptr[r0]), int(m_.indptr[r1])
+            row = np.repeat(pix[r0:r1], rl[r0:r1, j])
+            col = m_.indices[e0:e1].astype(np.int64)
+            lower[r0:r1] = np.bincount(row[col < row] - r0, minlength=r1 - r0)
+            has_diag[r0:r1] = np.bincount(row[col == row] - r0, minlength=r1 - r0) > 0
+            # slot of an entry: its rank in the row, shifted past the couplings that sort before it
+            dest = (indptr[3 * row + j] + (np.arange(e0, e1) - m_.indptr[row])
+                    + np.where(col > row, 2, np.where(col == row, j, 0)))
+            indices[dest] = 3 * col + j
+            data[dest] = m_.data[e0:e1]
+        for i in range(3):
+            if i != j:
+                slot = indptr[3 * pix + j] + lower + (i if i < j else i - 1 + has_diag)
+                indices[slot] = 3 * pix + i
+                data[slot] = c
+    out = sp.csr_matrix((data, indices, indptr.astype(idx)), shape=(3 * n, 3 * n))
+    out.has_sorted_indices = True
+    return out
 
 
 def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
@@ -133,13 +170,14 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
     p = sp.csr_matrix((np.ones(3 * n), (np.arange(3 * n), col)), shape=(3 * n, 3 * hc * wcn))
     pt = p.T.tocsr()
-    ac = (pt @ big @ p).tocsc()  # assembled in float64
+    ac = (pt @ (big @ p)).tocsc()  # assembled in float64; big @ p first: ~f^2 fewer nonzeros than pt @ big
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    log.debug("two-grid: coarse %d unknowns, %d nonzeros, LU %d + %d", ac.shape[0], ac.nnz, lu.L.nnz, lu.U.nnz)
     binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
     # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5); the
     # assembly and the coarse factorisation stay in float64.
     threads = n_threads()
-    big = RowSplitMatrix(big.astype(np.float32), threads)
+    big = RowSplitMatrix(big, threads, np.float32)
     p = p.astype(np.float32)
     pt = pt.astype(np.float32)
     pixel_slices = row_slices(n, threads)

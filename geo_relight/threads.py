@@ -5,13 +5,23 @@ this process may run on (``os.sched_getaffinity``, which respects taskset,
 cgroups' cpusets and Dask's worker pinning). Batch runs with several workers
 per machine set it per worker so that workers times threads does not exceed
 the cores.
+
+:func:`pool` is the process-wide thread pool of that size (recreated after
+``fork``); :func:`in_parallel` and :func:`imap` spread independent pieces of
+one step over it (NumPy, SciPy's sparse kernels, OpenCV and Open3D release
+the GIL in their C loops). Called from a pool thread they run serially, so a
+task on the pool (the intrinsic stage's light fit) can use them without
+waiting on its own pool.
 """
 
 from __future__ import annotations
 
 import os
+import threading
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["ENV", "available_cpus", "n_threads"]
+__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap"]
 
 #: Environment variable that caps the library's threads.
 ENV = "GEO_RELIGHT_THREADS"
@@ -44,3 +54,73 @@ def n_threads(cap: int | None = None) -> int:
     else:
         n = available_cpus()
     return max(1, min(n, cap) if cap else n)
+
+
+_PREFIX = "geo_relight-worker"
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def pool() -> ThreadPoolExecutor:
+    """The process-wide thread pool (:func:`n_threads` workers, created on first use)."""
+    global _POOL
+    with _POOL_LOCK:  # the pipeline may run on several threads at once (e.g. a threaded Dask scheduler)
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=n_threads(), thread_name_prefix=_PREFIX)
+        return _POOL
+
+
+def _forget_pool() -> None:
+    # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _serial() -> bool:
+    return n_threads() == 1 or threading.current_thread().name.startswith(_PREFIX)
+
+
+def in_parallel(fn, items) -> None:
+    """Run ``fn(item)`` for every item, the first on this thread, the rest on the pool; re-raises errors."""
+    items = list(items)
+    if not items:
+        return
+    if _serial():
+        for it in items:
+            fn(it)
+        return
+    futures = [pool().submit(fn, it) for it in items[1:]]
+    try:
+        fn(items[0])
+    finally:
+        for fut in futures:
+            fut.result()
+
+
+def imap(fn, items, ahead: int | None = None):
+    """``fn(item)`` for every item, yielded in order, up to ``ahead`` (default: the threads) computed at once.
+
+    For steps whose pieces are large arrays (one per side window, say):
+    memory holds at most ``ahead + 1`` results, unlike a full ``map``.
+    """
+    items = list(items)
+    if _serial():
+        for it in items:
+            yield fn(it)
+        return
+    ahead = n_threads() if ahead is None else max(1, int(ahead))
+    queue: deque = deque()
+    nxt = 0
+    try:
+        while nxt < len(items) or queue:
+            while nxt < len(items) and len(queue) < ahead:
+                queue.append(pool().submit(fn, items[nxt]))
+                nxt += 1
+            yield queue.popleft().result()
+    finally:
+        for fut in queue:
+            fut.cancel()

@@ -549,3 +549,30 @@ def test_new_config_fields_are_checked():
                      ({"guide_residual_sigma": -0.1}, "guide_residual_sigma")):
         with pytest.raises(ValueError, match=name):
             IntrinsicConfig(**kw)
+
+
+@pytest.mark.parametrize("chunk", [1 << 21, 7])
+def test_interleave3_equals_kron_form(monkeypatch, chunk):
+    """The interleaved gray matrix, built directly, is entry for entry the Kronecker form it replaced."""
+    from geo_relight import solvers
+
+    monkeypatch.setattr(solvers, "_CHUNK", chunk)
+    rng = np.random.default_rng(3)
+    n = 300
+    mats = []
+    for _ in range(3):
+        a = sp.random(n, n, density=0.03, format="csr", random_state=rng)
+        a = (a + a.T + sp.identity(n)).tolil()
+        a[5, 5] = 0.0  # a row without its diagonal entry
+        a = a.tocsr()
+        a.eliminate_zeros()
+        mats.append(a)
+    c = rng.random(n) + 0.1
+    unit = [sp.csr_matrix(([1.0], ([j], [j])), shape=(3, 3)) for j in range(3)]
+    ref = (sum(sp.kron(m, u) for m, u in zip(mats, unit, strict=True))
+           + sp.kron(sp.diags(c), sp.csr_matrix(np.ones((3, 3)) - np.eye(3)))).tocsr()
+    ref.sort_indices()
+    got = solvers.interleave3(mats, c)
+    np.testing.assert_array_equal(got.indptr, ref.indptr)
+    np.testing.assert_array_equal(got.indices, ref.indices)
+    np.testing.assert_array_equal(got.data, ref.data)

@@ -1,0 +1,227 @@
+"""Speed and memory (issue 19): the whole ``decompose`` CLI per stage, by size and by content; relight; LIME.
+
+Every figure is a wall-clock time of a separate ``python -m geo_relight`` process on this machine, which other
+jobs share (the host load is printed with each table; compare figures within one run only):
+
+* ``decompose`` on synthetic rooms (``synthetic.make_room_scene``) at 320x240, 640x480 (median of the
+  evaluation seeds) and 1280x960, on the MPI Sintel frames and on the registered real frames. Per stage:
+  seconds (``scene.json`` ``timings_s``; segmentation is part of ``lighting``), seconds per megapixel relative
+  to the 640x480 room, and the peak resident memory (RSS sampled every 10 ms from ``/proc`` while the stage
+  runs; ``start`` is imports and decoding, ``save`` writing the bundle).
+* the 640x480 room on one thread (``GEO_RELIGHT_THREADS=1``) against all cores;
+* ``relight`` processes on a saved 640x480 bundle and ``enhance --method lime`` at 640x480.
+
+Targets (issue 19): decompose <= 10 s median at 640x480; every stage of every frame <= 1.3x the per-pixel
+time of the 640x480 room, <= 1.2x at 1280x960; peak RSS <= 1 GB at 640x480, <= 3 GB at 1280x960; one relight
+process <= 1.5 s for a new light, <= 1 s with its visibility cached; LIME <= 0.5 s.
+
+Run: ``python -m benchmarks.run_all --only bench_speed --out /tmp/bench_speed`` (about 10 minutes on 2 cores);
+``BENCH_SPEED_QUICK=1`` runs the synthetic sizes, one Sintel and one real frame only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import EVAL_SEEDS, table
+
+STAGES = ("start", "geometry", "refine", "intrinsic", "lighting", "save")
+_STAGE_LINE = re.compile(r"\]\s+(\w+) (\.\.\.|done)")
+
+
+def _load() -> str:
+    try:
+        return " / ".join(f"{v:.1f}" for v in os.getloadavg())
+    except OSError:
+        return "?"
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        pass
+    return 0.0
+
+
+def run_cli(args: list[str], env: dict | None = None) -> dict:
+    """Run ``python -m geo_relight ARGS``; wall seconds, exit code, peak RSS (MB) overall and per stage.
+
+    Stages are read from the progress lines on stderr (``decompose`` without ``--quiet``); RSS is sampled
+    from ``/proc/<pid>/status`` every 10 ms.
+    """
+    full_env = dict(os.environ)
+    full_env.update(env or {})
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "geo_relight", *args], stderr=subprocess.PIPE, text=True,
+                            env=full_env)
+    stage = ["start"]
+    peaks = {s: 0.0 for s in STAGES}
+    lines: list[str] = []
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            m = _STAGE_LINE.search(line)
+            if m:
+                stage[0] = m.group(1) if m.group(2) == "..." else "save"
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    while proc.poll() is None:
+        r = _rss_mb(proc.pid)
+        s = stage[0] if stage[0] in peaks else "save"
+        peaks[s] = max(peaks[s], r)
+        time.sleep(0.01)
+    wall = time.perf_counter() - t0
+    reader.join(timeout=5)
+    return {"wall": wall, "rc": proc.returncode, "peak_mb": max(peaks.values()), "stage_peak_mb": peaks,
+            "stderr": "".join(lines)}
+
+
+def decompose(name: str, color, depth, extra: list[str], out: Path, env=None) -> dict:
+    bundle = out / "bundles" / name
+    res = run_cli(["decompose", str(color), str(depth), *extra, "--out", str(bundle)], env=env)
+    res["name"] = name
+    if res["rc"] == 0:
+        meta = json.loads((bundle / "scene.json").read_text())
+        res["timings"] = meta["timings_s"]
+        res["size"] = tuple(meta["size"])
+        res["bundle"] = bundle
+    return res
+
+
+def _jobs(out: Path, quick: bool):
+    from geo_relight import synthetic
+    from geo_relight.datasets import SINTEL_INTRINSICS, shared_frames, sintel_frames
+
+    synth = []
+    for w, h, seeds in ((320, 240, EVAL_SEEDS[:1]), (640, 480, EVAL_SEEDS), (1280, 960, EVAL_SEEDS[:1])):
+        for seed in seeds:
+            p = synthetic.save_scene(synthetic.make_room_scene(seed=seed, width=w, height=h),
+                                     out / "inputs" / f"room{seed}_{w}x{h}")
+            synth.append((f"room seed {seed} {w}x{h}", p["color"], p["depth"], ["--intrinsics", str(p["intrinsics"])]))
+    content = []
+    fx, fy, cx, cy = SINTEL_INTRINSICS
+    for f in sintel_frames()[: 1 if quick else None]:
+        content.append((f"sintel {f.name}", f.image_path, f.depth_path,
+                        ["--intrinsics", f"{fx},{fy},{cx},{cy}", "--depth-format", "npy"]))
+    for f in shared_frames()[: 1 if quick else None]:
+        fx, fy, cx, cy = f.intrinsics
+        extra = ["--intrinsics", f"{fx},{fy},{cx},{cy}", "--depth-format", f.depth_format]
+        if f.depth_scale is not None:
+            extra += ["--depth-scale", str(f.depth_scale)]
+        content.append((f.name, f.rgb_path, f.depth_path, extra))
+    return synth, content
+
+
+def _per_mpix(res: dict) -> dict:
+    w, h = res["size"]
+    mp = w * h / 1e6
+    return {s: res["timings"].get(s, 0.0) / mp for s in ("geometry", "refine", "intrinsic", "lighting")}
+
+
+def _relight_rows(bundle: Path, out: Path) -> list[list]:
+    edits = {
+        "new cap light": [{"type": "add_light", "direction": [0, -1, 0.3], "radius_deg": 30, "intensity": 6}],
+        "new point light": [{"type": "add_point_light", "position": [0.3, -0.8, 2.0], "intensity": 3}],
+        "gamma": [{"type": "gamma", "gamma": 0.6}],
+        "exposure": [{"type": "exposure", "gain": 1.5}],
+    }
+    rows = []
+    for i, (name, ops) in enumerate(edits.items()):
+        ef = out / f"edits_{i}.json"
+        ef.write_text(json.dumps(ops))
+        for run in ("first", "again"):
+            res = run_cli(["relight", str(bundle), "--edits", str(ef), "--out", str(out / f"relit_{i}_{run}.png"),
+                           "--overwrite"])
+            rows.append([name, run, round(res["wall"], 2), round(res["peak_mb"]), res["rc"]])
+    return rows
+
+
+def _lime_rows(color: Path, out: Path) -> list[list]:
+    rows = []
+    for run in range(3):
+        res = run_cli(["enhance", str(color), "--method", "lime", "--out", str(out / f"lime_{run}.png"),
+                       "--overwrite"])
+        rows.append(["enhance --method lime (whole process)", run, round(res["wall"], 2), res["rc"]])
+    from geo_relight import baselines, io
+
+    rgb = io.read_color(color)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        baselines.lime(rgb)
+        times.append(time.perf_counter() - t0)
+    rows.append(["baselines.lime (in process, median of 3)", "-", round(float(np.median(times)), 3), 0])
+    return rows
+
+
+def run(out_dir: Path) -> str:
+    out = Path(out_dir) / "speed"
+    out.mkdir(parents=True, exist_ok=True)
+    quick = bool(os.environ.get("BENCH_SPEED_QUICK"))
+    load0 = _load()
+    synth, content = _jobs(out, quick)
+    results = [decompose(n, c, d, e, out) for n, c, d, e in synth]
+    one = next(r for r in synth if "640x480" in r[0])
+    single = decompose(one[0] + ", 1 thread", one[1], one[2], one[3], out, env={"GEO_RELIGHT_THREADS": "1"})
+    results += [decompose(n, c, d, e, out) for n, c, d, e in content]
+    load1 = _load()
+
+    ok = [r for r in results if r["rc"] == 0]
+    ref = [r for r in ok if r["size"] == (640, 480) and r["name"].startswith("room")]
+    ref_pp = {s: float(np.median([_per_mpix(r)[s] for r in ref])) for s in ("geometry", "refine", "intrinsic",
+                                                                              "lighting")} if ref else {}
+    rows = []
+    for r in results + [single]:
+        if r["rc"] != 0:
+            rows.append([r["name"], "FAILED", *[""] * 11])
+            continue
+        pp = _per_mpix(r)
+        t = r["timings"]
+        ratio = max(pp[s] / ref_pp[s] for s in pp if ref_pp.get(s)) if ref_pp else float("nan")
+        worst = max(pp, key=lambda s: pp[s] / ref_pp[s] if ref_pp.get(s) else 0) if ref_pp else ""
+        sp = r["stage_peak_mb"]
+        rows.append([r["name"], f"{r['size'][0]}x{r['size'][1]}", round(r["wall"], 2),
+                     *[round(t.get(s, 0.0), 2) for s in ("geometry", "refine", "intrinsic", "lighting")],
+                     f"{ratio:.2f} ({worst})", round(r["peak_mb"]),
+                     *[round(sp[s]) for s in ("geometry", "refine", "intrinsic", "lighting")]])
+    med640 = float(np.median([r["wall"] for r in ref])) if ref else float("nan")
+    lines = [
+        "## Speed and memory (issue 19)",
+        "",
+        f"Host load (1/5/15 min) {load0} before the decompose runs, {load1} after; "
+        f"{os.cpu_count()} cores. Times are wall-clock seconds of separate processes.",
+        "",
+        f"**Whole `decompose` CLI at 640x480, median of {len(ref)} rooms: {med640:.2f} s** (target <= 10 s). "
+        "Per-pixel ratio: the worst stage's seconds per pixel over the 640x480 rooms' median "
+        "(targets: <= 1.3 for any frame, <= 1.2 at 1280x960).",
+        "",
+        table(["frame", "size", "CLI s", "geometry s", "refine s", "intrinsic s", "lighting s",
+               "worst per-pixel ratio", "peak RSS MB", "RSS geometry", "RSS refine", "RSS intrinsic",
+               "RSS lighting"], rows),
+        "",
+    ]
+    bundle = ref[0]["bundle"] if ref else None
+    if bundle is not None:
+        lines += ["### `relight` processes on a saved 640x480 bundle", "",
+                  f"Host load {_load()}. `first`: the first process for these edits; `again`: the same command "
+                  "once more (what a bundle's caches can save).", "",
+                  table(["edits", "run", "process s", "peak RSS MB", "exit"], _relight_rows(bundle, out)), ""]
+        lines += ["### LIME at 640x480", "", f"Host load {_load()}.", "",
+                  table(["what", "run", "s", "exit"], _lime_rows(Path(one[1]), out)), ""]
+    (out / "speed.json").write_text(json.dumps([{k: v for k, v in r.items() if k not in ("stderr", "bundle")}
+                                                for r in results + [single]], indent=1, default=str))
+    return "\n".join(lines)
