@@ -997,13 +997,18 @@ def decompose(
     ridge = 1e-6
     l_r = _laplacian(ra, rb, w_rs, n)
     l_s = (m_s.T @ sp.diags(1.0 - cbf) @ m_s).tocsr()
-    del m_s, wn, avg  # memory: only l_s is needed from here on
+    del wn, avg
+
+    def apply_ls(v):  # l_s @ v through its factors (l_s itself is freed once in a_ss)
+        out = m_s.T @ ((1.0 - cbf) * (m_s @ v))
+        return out if m_nl is None else out + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ (m_nl @ v))
     if m_nl is not None:
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
     dw = sp.diags(w_iw)
     a_rr = (dw + cfg.lambda_s * l_r + cfg.lambda_a * sp.diags(w_iw)).tocsr()  # + the absolute prior on rho
     a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
+    del l_s  # memory: in a_ss
     w_sh = None
     if cfg.lambda_sh > 0 and measured.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
         # global geometric shading prior: lambda_sh (1 - C_B) (s - log SH(n))^2 on pixels with normals
@@ -1014,9 +1019,10 @@ def decompose(
     ).tocsr()
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
     # the same matrix as sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I), with less memory
-    big = solvers.interleave3((a_rr, a_ss, a_hh), w_iw)
+    # (values in float32: the solver iterates in float32; the 3x3 blocks below keep float64 diagonals)
+    big = solvers.interleave3((a_rr, a_ss, a_hh), w_iw, dtype=np.float32)
     if w_sh is not None and cfg.sh_init == "solve":
-        big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw)
+        big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw, dtype=np.float32)
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
     # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
     # to the image content, not to the overall exposure.
@@ -1074,7 +1080,7 @@ def decompose(
                 ndimage.gaussian_filter(wgt, sig, mode="nearest"), 1e-12)
             g_log = g_log + cfg.guide_residual * u.ravel()
             g_log = g_log - g_log.mean()
-        rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * (l_s @ g_log)
+        rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * apply_ls(g_log)
     if cfg.lambda_a > 0:
         # absolute reflectance prior: rho drawn toward one level per chromaticity segment of the light fit,
         # the segment's mean of i - g - h (without a fit: one level for the image)
@@ -1083,7 +1089,6 @@ def decompose(
     timings["guide"] = time.perf_counter() - t_g
 
     t3 = time.perf_counter()
-    del l_s
     solve = solvers.two_grid_solver(big, blocks, (h, w))
     del big  # memory: the solver holds its float32 copy
     if w_sh is None:

@@ -40,6 +40,7 @@ def cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 
 
 _COARSE_PIXELS = 20000.0
+_COARSE_SINGLE = True  # the coarse LU in float32: half the memory, same iterations (a preconditioner)
 _CHUNK = 1 << 21  # entries per piece of interleave3
 
 
@@ -81,8 +82,7 @@ class RowSplitMatrix:
     def __init__(self, a: sp.csr_matrix, parts: int, dtype=None):
         dtype = a.dtype if dtype is None else np.dtype(dtype)
         self.shape, self.dtype = a.shape, dtype
-        # each row block cast on its own: never a second whole copy of the matrix
-        self._parts = [(sl, a[sl].astype(dtype, copy=False)) for sl in row_slices(a.shape[0], parts)]
+        self._parts = [(sl, _row_block(a, sl, dtype)) for sl in row_slices(a.shape[0], parts)]
 
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
         out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype))
@@ -95,7 +95,17 @@ class RowSplitMatrix:
         return out
 
 
-def interleave3(mats, coupling: np.ndarray) -> sp.csr_matrix:
+def _row_block(a: sp.csr_matrix, sl: slice, dtype) -> sp.csr_matrix:
+    """Rows ``sl`` of a CSR matrix: views of its arrays when the dtype matches (no copy), else a cast copy."""
+    s, e = int(a.indptr[sl.start]), int(a.indptr[sl.stop])
+    data = a.data[s:e] if a.data.dtype == dtype else a.data[s:e].astype(dtype)
+    block = sp.csr_matrix((data, a.indices[s:e], a.indptr[sl.start:sl.stop + 1] - s),
+                          shape=(sl.stop - sl.start, a.shape[1]), copy=False)
+    block.has_sorted_indices = a.has_sorted_indices
+    return block
+
+
+def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
     """The (3n, 3n) CSR matrix with ``mats[j]`` on unknowns ``3 p + j`` and ``coupling`` between a pixel's three.
 
     Entry ``(3 p + i, 3 q + i)`` is ``mats[i][p, q]``, entry ``(3 p + i, 3 p + j)``
@@ -104,6 +114,8 @@ def interleave3(mats, coupling: np.ndarray) -> sp.csr_matrix:
     for entry, written straight into its CSR arrays (rows sorted), one block
     at a time. The Kronecker products and their sums held several copies of
     the matrix at once (the intrinsic stage's peak memory at 640x480).
+    ``dtype`` is that of the values (``float32`` for a matrix only iterated
+    with, as :func:`two_grid_solver` does).
     """
     mats = [sp.csr_matrix(m_) for m_ in mats]
     n = mats[0].shape[0]
@@ -120,7 +132,7 @@ def interleave3(mats, coupling: np.ndarray) -> sp.csr_matrix:
     nnz = int(indptr[-1])
     idx = np.int32 if nnz < 2**31 and 3 * n < 2**31 else np.int64
     indices = np.empty(nnz, dtype=idx)
-    data = np.empty(nnz, dtype=np.float64)
+    data = np.empty(nnz, dtype=dtype)
     for j, m_ in enumerate(mats):
         lower = np.zeros(n, dtype=np.int64)  # entries left of the pixel's own 3x3 block
         has_diag = np.zeros(n, dtype=bool)
@@ -168,14 +180,17 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     hc, wcn = -(-h // f), -(-w // f)
     agg_idx = ((np.arange(h)[:, None] // f) * wcn + (np.arange(w)[None, :] // f)).ravel()
     col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
-    p = sp.csr_matrix((np.ones(3 * n), (np.arange(3 * n), col)), shape=(3 * n, 3 * hc * wcn))
+    lu_dtype = np.float32 if _COARSE_SINGLE else np.float64
+    p = sp.csr_matrix((np.ones(3 * n, dtype=lu_dtype), (np.arange(3 * n), col)), shape=(3 * n, 3 * hc * wcn))
     pt = p.T.tocsr()
-    ac = (pt @ (big @ p)).tocsc()  # assembled in float64; big @ p first: ~f^2 fewer nonzeros than pt @ big
+    # Galerkin operator in the LU's precision; big @ p first: ~f^2 fewer nonzeros than pt @ big
+    ac = (pt @ (big.astype(lu_dtype, copy=False) @ p)).tocsc()
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     log.debug("two-grid: coarse %d unknowns, %d nonzeros, LU %d + %d", ac.shape[0], ac.nnz, lu.L.nnz, lu.U.nnz)
     binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
-    # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5); the
-    # assembly and the coarse factorisation stay in float64.
+    # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5), and so does the
+    # coarse factorisation (a preconditioner: same iteration counts, half the memory); a float32
+    # ``big`` (interleave3(..., dtype=float32)) is iterated in place, its row blocks are views.
     threads = n_threads()
     big = RowSplitMatrix(big, threads, np.float32)
     p = p.astype(np.float32)
@@ -193,7 +208,7 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
 
     def cycle(r):
         x = smooth(r)
-        x += p @ lu.solve((pt @ (r - big @ x)).astype(np.float64)).astype(np.float32)
+        x += p @ lu.solve((pt @ (r - big @ x)).astype(lu_dtype)).astype(np.float32)
         x += smooth(r - big @ x)
         return x
 
@@ -203,7 +218,7 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
         rhs = np.asarray(rhs, dtype=np.float32)
         if x0 is None:
-            x0 = p @ lu.solve((pt @ rhs).astype(np.float64)).astype(np.float32)
+            x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32)
         return cg(a_op, rhs, np.asarray(x0, dtype=np.float32), m, tol, maxiter, what).astype(np.float64)
 
     return solve
