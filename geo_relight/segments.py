@@ -456,8 +456,8 @@ def membership_weights(labels: np.ndarray, points: np.ndarray, radius_m: float, 
         raise ValueError("labels must be >= 0 at every pixel (use relabel)")
     h, w = lab.shape
     k = int(lab.max()) + 1
-    zmin = float(np.min(p[..., 2][p[..., 2] > 0])) if np.any(p[..., 2] > 0) else 1.0
-    pad = max(h, w) if fx is None else int(math.ceil(radius_m * fx / max(zmin, 0.2))) + 1
+    z = p[..., 2]
+    zmin = float(np.min(z[z > 0])) if np.any(z > 0) else 1.0
     rows, cols, vals = [], [], []
     flat_idx = np.arange(h * w).reshape(h, w)
     r2 = np.float32(radius_m * radius_m)
@@ -466,6 +466,12 @@ def membership_weights(labels: np.ndarray, points: np.ndarray, radius_m: float, 
         ys, xs = np.nonzero(seg)
         if ys.size == 0:
             continue
+        # image-space reach of the radius: a pixel within r of the segment is at depth > (its nearest depth) - r,
+        # so r fx / that bounds its pixel distance (a bound per segment: one near segment no longer makes
+        # every segment's search span the image, as one bound from the frame's nearest depth did)
+        zs = z[seg]
+        zs = float(zs[zs > 0].min()) if np.any(zs > 0) else zmin
+        pad = max(h, w) if fx is None else int(math.ceil(radius_m * fx / max(zs - radius_m, zmin, 0.2))) + 1
         y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
         x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
         crop = seg[y0:y1, x0:x1]
