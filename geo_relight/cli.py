@@ -4,7 +4,7 @@ Subcommands
 -----------
 ``decompose RGB DEPTH --out DIR``   run the pipeline, write a scene bundle
 ``envmap DIR --out FILE``           export the (edited) environment map
-``relight DIR ... --out OUT``       render the scene under edited lighting
+``relight DIR ... --out OUT``       render the scene under edited lighting (image, relit cloud or mesh)
 ``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
 ``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
 ``view DIR``                        the pyvista relighting viewer (``--screenshot OUT.png``: off-screen)
@@ -82,6 +82,31 @@ def _check_image_out(path: str, overwrite: bool) -> Path:
     if out.suffix.lower() not in (".png", ".npy", ".exr"):
         raise ValueError(f"output {out}: extension must be .png, .npy or .exr, got {out.suffix.lower() or 'none'!r}")
     return check_output_file(out, overwrite=overwrite)
+
+
+_IMAGE_EXTENSIONS = (".png", ".npy", ".exr")
+_SPATIAL_EXTENSIONS = (".ply", ".glb", ".obj")
+
+
+def _check_relight_outs(paths: list[str], overwrite: bool) -> list[Path]:
+    """Every ``relight --out``: a known extension, writable, no two the same file (checked before the work)."""
+    import os
+
+    from .outputs import check_output_file
+
+    outs, seen = [], {}
+    for path in paths:
+        out = Path(path)
+        ext = out.suffix.lower()
+        if ext not in _IMAGE_EXTENSIONS + _SPATIAL_EXTENSIONS:
+            raise ValueError(f"output {out}: extension must be .png, .npy or .exr (image), .ply (cloud, or mesh "
+                             f"with --mesh), .glb or .obj (mesh), got {ext or 'none'!r}")
+        key = os.path.abspath(out)
+        if key in seen:
+            raise ValueError(f"--out {out} is given twice")
+        seen[key] = out
+        outs.append(check_output_file(out, overwrite=overwrite))
+    return outs
 
 
 def _positive_int(text: str) -> int:
@@ -216,7 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-denoise", action="store_true",
         help="keep the photo's sensor noise (default: render with an NL-means-denoised reflectance)",
     )
-    r.add_argument("--out", required=True, help="output .png (8-bit sRGB) or .npy/.exr (linear float32)")
+    r.add_argument(
+        "--out", required=True, action="append", metavar="OUT",
+        help="output .png (8-bit sRGB) or .npy/.exr (linear float32) image; .ply: the relit point cloud (valid "
+        "pixels, refined normals, sRGB colours); .glb or .obj (or .ply with --mesh): the relit depth mesh "
+        "(trimesh). Repeat --out to write several outputs of one render (they agree pixel for point)",
+    )
+    r.add_argument("--mesh", action="store_true", help="a .ply --out is the depth mesh, not the point cloud")
     _add_overwrite(r)
 
     n = sub.add_parser("enhance", help="LIME / gamma low-light enhancement baselines")
@@ -417,7 +448,7 @@ def _cmd_relight(args) -> None:
     from .io import write_image
     from .scene import Scene
 
-    out = _check_image_out(args.out, args.overwrite)
+    outs = _check_relight_outs(args.out, args.overwrite)
     scene = Scene.load(args.bundle)
     if args.edits:
         edits, base = args.edits, Path(args.edits).resolve().parent
@@ -425,7 +456,13 @@ def _cmd_relight(args) -> None:
         edits, base = edits_from_args(args), Path.cwd()
     img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None,
                         mode=args.mode)
-    _write_file(out, lambda t: write_image(t, img), args.overwrite)
+    for out in outs:  # one render, every output from it: the 3-D files take the image's pixels
+        if out.suffix.lower() in _IMAGE_EXTENSIONS:
+            _write_file(out, lambda t: write_image(t, img), args.overwrite)
+        else:
+            from .points import write_relit
+
+            _write_file(out, lambda t: write_relit(t, scene, img, mesh=args.mesh), args.overwrite)
 
 
 def _cmd_enhance(args) -> None:

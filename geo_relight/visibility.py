@@ -27,6 +27,11 @@ over ``K`` points of a Fibonacci disk facing ``p`` (``e1, e2`` orthogonal to
 penumbrae whose width grows with ``r_m`` and with the occluder's distance.
 The unshadowed irradiance (inverse square and cosine) is :func:`point_irradiance`.
 
+The occluder of a point cloud or a mesh that did not come from one depth
+image (:class:`GeometryShadows`) is the geometry itself: a mesh's triangles,
+or for a cloud one small square splat per point (:func:`splat_caster`), its
+half-size the distance to the point's 4th nearest neighbour.
+
 Why by hand: Open3D ray casts rays (``RaycastingScene.test_occlusions``) but
 has no notion of area lights or soft cap quadrature; the sampling and the
 weights are ours, every ray goes to Open3D.
@@ -58,6 +63,9 @@ __all__ = [
     "point_light_terms",
     "ShadowCache",
     "PointsVisibility",
+    "splat_radii",
+    "splat_caster",
+    "GeometryShadows",
 ]
 
 #: Ray origins are lifted off the surface along the normal by this fraction of the depth (metres per metre).
@@ -633,6 +641,241 @@ class PointsVisibility:
                 rc, _ = c.caster(distant=True)
                 vis = cap_visibility(rc, self.points, self.normals, pos, key[2], n_samples=c.cap_samples_n,
                                      max_distance=c.max_distance)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
+
+
+# --- clouds and meshes as their own occluders -------------------------------------------------------
+
+#: Neighbour whose distance sets a splat's half-size (:func:`splat_radii`): the 4th nearest, so that a
+#: cloud sampled more coarsely in one direction (a depth image's points on a slanted surface) has no gaps.
+SPLAT_K = 4
+
+
+def splat_radii(points: np.ndarray, *, k: int = SPLAT_K, max_factor: float = 3.0) -> np.ndarray:
+    """Half-size of each point's square splat: the distance to its ``k``-th nearest neighbour.
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Metres.
+    k : int
+        Neighbour rank (Open3D ``NearestNeighborSearch.knn_search``), >= 1.
+    max_factor : float
+        Radii are clipped to this many times their median, so isolated
+        outliers do not become large occluders.
+
+    Returns
+    -------
+    radii : (P,) float32
+        Metres.
+    """
+    import open3d as o3d
+
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+    if int(k) != k or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k!r}")
+    if p.shape[0] <= k:
+        raise ValueError(f"points must hold more than k = {k} points, got {p.shape[0]}")
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(p))
+    nns.knn_index()
+    _, d2 = nns.knn_search(o3d.core.Tensor(p), int(k) + 1)  # the first neighbour is the point itself
+    r = np.sqrt(np.maximum(d2.numpy()[:, -1], 0.0)).astype(np.float32)
+    return np.minimum(r, np.float32(max_factor) * np.float32(np.median(r)))
+
+
+def splat_caster(points: np.ndarray, normals: np.ndarray, radii: np.ndarray, *, keep: np.ndarray | None = None):
+    """Ray-casting scene of a point cloud: one square of half-size ``radii`` per point, in its tangent plane.
+
+    Parameters
+    ----------
+    points, normals : (P, 3) float
+        Metres; unit normals.
+    radii : (P,) float
+        Half-sizes, metres (:func:`splat_radii`).
+    keep : (P,) bool, optional
+        Points that occlude (e.g. not on the room shell); default all.
+
+    Returns
+    -------
+    scene : open3d.t.geometry.RaycastingScene
+        Two triangles per kept point.
+
+    Notes
+    -----
+    Why squares: a cloud has no triangles, and a surface reconstruction
+    (Poisson, ball pivoting) either closes open scenes into blobs or leaves
+    holes, and costs seconds. Splats (surfels) are the occluder of
+    point-based rendering; a square covers its disc and tiles a regular
+    sampling without gaps at half-size >= 0.71 of the spacing. Measured
+    against the true geometry in ``docs/notes/points.md``.
+    """
+    import open3d as o3d
+
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+    r = np.asarray(radii, dtype=np.float32).reshape(-1)
+    if n.shape != p.shape or r.shape != (p.shape[0],):
+        raise ValueError(f"points (P, 3), normals (P, 3) and radii (P,) must agree, got {p.shape}, {n.shape}, "
+                         f"{r.shape}")
+    if keep is not None:
+        k = np.asarray(keep, dtype=bool).reshape(-1)
+        p, n, r = p[k], n[k], r[k]
+    rc = o3d.t.geometry.RaycastingScene()
+    if p.shape[0] == 0:
+        return rc
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.float32([[1, 0, 0]]), np.float32([[0, 1, 0]]))
+    e1 = np.cross(n, helper)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-12)
+    e2 = np.cross(n, e1)
+    e1 *= r[:, None]
+    e2 *= r[:, None]
+    verts = np.stack([p - e1 - e2, p + e1 - e2, p + e1 + e2, p - e1 + e2], axis=1).reshape(-1, 3)
+    base = 4 * np.arange(p.shape[0], dtype=np.uint32)[:, None]
+    tris = np.concatenate([base + np.uint32([0, 1, 2]), base + np.uint32([0, 2, 3])], axis=1).reshape(-1, 3)
+    rc.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts)), o3d.core.Tensor(np.ascontiguousarray(tris)))
+    return rc
+
+
+class GeometryShadows:
+    """A cloud or a mesh as the occluder of every light, at its own points (cached per light geometry).
+
+    The visibility provider of :func:`geo_relight.points.relight_points`
+    and :func:`geo_relight.points.relight_mesh` (pass it as
+    ``render_shading(visibility=)``): the same quadratures as the depth
+    mesh's (:func:`cap_visibility`, :func:`point_visibility`), the same
+    room-shell rule for distant lights (:func:`shell_mask`), but the caster
+    is the geometry given: a mesh's triangles, or a cloud's splats
+    (:func:`splat_caster`).
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Metres; the samples (and, for a cloud, the occluders).
+    normals : (P, 3) float
+        Unit normals (cosine weights; ray origins are lifted along them).
+    triangles : (T, 3) int, optional
+        A mesh's triangles over ``points`` (its vertices); default: a cloud.
+    splat_radius : float or (P,) float, optional
+        Splat half-sizes, metres; default :func:`splat_radii`.
+    splat_lift : float
+        A cloud's ray origins are lifted by this many splat half-sizes more
+        than the depth mesh's ``SHADOW_OFFSET z``, so that the splats of a
+        noisy surface do not shadow their neighbours.
+    cap_samples_n, max_distance, point_samples_n, point_t_min
+        As :class:`ShadowCache`.
+    drop_shell : bool
+        Distant lights ignore the room shell (:func:`shell_mask`).
+    viewpoint : (3,) float, optional
+        A point inside the room (a camera centre), metres, for the shell test
+        (planes with nothing behind them as seen from there); default the
+        origin (the camera of a frame, or of the frame a fused cloud is in).
+    """
+
+    def __init__(self, points, normals, *, triangles=None, splat_radius=None, splat_lift: float = 1.0,
+                 cap_samples_n: int = 32, max_distance: float = 2.0, point_samples_n: int = 16,
+                 point_t_min: float = 0.0, drop_shell: bool = True, viewpoint=None):
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        n = np.ascontiguousarray(np.asarray(normals, dtype=np.float32).reshape(-1, 3))
+        if p.shape != n.shape:
+            raise ValueError(f"points and normals must both be (P, 3), got {p.shape} and {n.shape}")
+        if not np.all(np.isfinite(p)) or not np.all(np.isfinite(n)):
+            raise ValueError("points and normals must be finite")
+        self.points, self.normals = p, n
+        self.triangles = None if triangles is None else np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        if self.triangles is not None and self.triangles.size and (
+                self.triangles.min() < 0 or self.triangles.max() >= p.shape[0]):
+            raise ValueError(f"triangles must index the {p.shape[0]} points, got indices in "
+                             f"[{self.triangles.min()}, {self.triangles.max()}]")
+        self._radius = splat_radius
+        if not (math.isfinite(splat_lift) and splat_lift >= 0):
+            raise ValueError(f"splat_lift must be >= 0 (splat half-sizes), got {splat_lift!r}")
+        self.splat_lift = float(splat_lift)
+        self.cap_samples_n, self.point_samples_n = int(cap_samples_n), int(point_samples_n)
+        if not max_distance > 0:
+            raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
+        self.max_distance = float(max_distance)
+        if not (math.isfinite(point_t_min) and point_t_min >= 0):
+            raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
+        self.point_t_min = float(point_t_min)
+        self.drop_shell = bool(drop_shell)
+        self.viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
+        self._casters: dict = {}
+        self._cache: dict = {}
+        self._shell = None
+        self._origins = None
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    @property
+    def radii(self) -> np.ndarray:
+        """(P,) float32 splat half-sizes (a cloud's; computed on first use)."""
+        if not isinstance(self._radius, np.ndarray) or self._radius.shape != (self.points.shape[0],):
+            if self._radius is None:
+                self._radius = splat_radii(self.points)
+            else:
+                r = np.asarray(self._radius, dtype=np.float32)
+                if r.ndim == 0 or r.shape == (1,):
+                    r = np.full(self.points.shape[0], float(r.reshape(-1)[0]), np.float32)
+                if r.shape != (self.points.shape[0],) or not np.all(np.isfinite(r)) or np.any(r < 0):
+                    raise ValueError(f"splat_radius must be a number or ({self.points.shape[0]},) of metres >= 0, "
+                                     f"got shape {r.shape}")
+                self._radius = r
+        return self._radius
+
+    @property
+    def shell(self) -> np.ndarray:
+        """(P,) bool: points on the room shell (:func:`shell_mask` seen from ``viewpoint``)."""
+        if self._shell is None:
+            q = (self.points - self.viewpoint.astype(np.float32))
+            self._shell = shell_mask(q, np.ones(q.shape[0], bool))
+        return self._shell
+
+    def caster(self, distant: bool):
+        """The RaycastingScene of distant lights (shell removed if ``drop_shell``) or of point lights (all)."""
+        import open3d as o3d
+
+        key = bool(distant) and self.drop_shell
+        rc = self._casters.get(key)
+        if rc is None:
+            if self.triangles is not None:
+                tris = self.triangles
+                if key:
+                    tris = tris[~np.all(self.shell[tris], axis=1)]
+                rc = o3d.t.geometry.RaycastingScene()
+                if len(tris):
+                    rc.add_triangles(o3d.core.Tensor(self.points), o3d.core.Tensor(tris.astype(np.uint32)))
+            else:
+                rc = splat_caster(self.points, self.normals, self.radii, keep=~self.shell if key else None)
+            self._casters[key] = rc
+        return rc
+
+    def _lifted(self) -> np.ndarray:
+        if self._origins is None:
+            if self.triangles is None and self.splat_lift > 0:
+                self._origins = self.points + (self.splat_lift * self.radii)[:, None] * self.normals
+            else:
+                self._origins = self.points
+        return self._origins
+
+    def __call__(self, light) -> np.ndarray:
+        """(P,) float32 visibility of a :class:`geo_relight.render.CapLight` or ``PointLight`` (read-only, cached)."""
+        if getattr(light, "kind", None) == "point":
+            pos = np.asarray(light.position, dtype=np.float64).reshape(3)
+            key = ("point", tuple(np.round(pos, 9)), float(light.radius_m))
+        else:
+            pos = _unit(light.direction)
+            key = ("cap", tuple(np.round(pos, 12)), float(light.radius_deg))
+        vis = self._cache.get(key)
+        if vis is None:
+            if key[0] == "point":
+                vis = point_visibility(self.caster(distant=False), self._lifted(), self.normals, pos, key[2],
+                                       n_samples=self.point_samples_n, t_min=self.point_t_min)
+            else:
+                vis = cap_visibility(self.caster(distant=True), self._lifted(), self.normals, pos, key[2],
+                                     n_samples=self.cap_samples_n, max_distance=self.max_distance)
             vis.setflags(write=False)
             self._cache[key] = vis
         return vis
