@@ -49,6 +49,9 @@ __all__ = [
     "EDIT_TYPES",
     "kinect_sigma",
     "make_room_scene",
+    "make_room_views",
+    "room_view_poses",
+    "look_at",
     "make_plane",
     "make_sphere",
     "make_step",
@@ -490,14 +493,16 @@ def _directional_light(rc, p, n, direction, power):
 
 
 def _render(prims, materials, intr, pose, rng, *, seed, dim, noise, holes, light_position=None,
-            light_intensity=0.0, lights=None, family="point"):
+            light_intensity=0.0, lights=None, family="point", exposure=None, noise_rng=None):
     """Shade, expose and capture a list of primitives (shared by all scene builders).
 
     Without ``lights``: one white point light (``light_position``,
     ``light_intensity``; none if the intensity is 0), the scenes as they were
     before the families (bit-identical). With ``lights`` (a list of
     :class:`Light`): every light adds ``color T V`` to the RGB shading; the key
-    light is put first.
+    light is put first. ``exposure`` fixes the exposure (the target draw is
+    still made, so the generator advances alike); ``noise_rng`` draws the
+    sensor and depth noise instead of ``rng`` (other views of one room).
     """
     holes = noise if holes is None else bool(holes)
     rc, depth, gid, n, p = _surface(prims, intr)
@@ -542,9 +547,10 @@ def _render(prims, materials, intr, pose, rng, *, seed, dim, noise, holes, light
     albedo = _albedo(materials, gid, p, n, pose)
     target = rng.uniform(0.05, 0.1) if dim else rng.uniform(0.18, 0.25)  # mean linear luma
     s3 = shading[..., None] if shading_rgb is None else shading_rgb
-    exposure = float(target / np.mean((albedo * s3) @ LUMA))
-    rgb8, rgb = _capture(exposure * albedo * s3, rng, noise, SHOT_NOISE, READ_NOISE)
-    z = _kinect_depth(depth, n, _pixel_rays(intr), rng, noise=noise, holes=holes)
+    exposure = float(target / np.mean((albedo * s3) @ LUMA)) if exposure is None else float(exposure)
+    nrng = rng if noise_rng is None else noise_rng
+    rgb8, rgb = _capture(exposure * albedo * s3, nrng, noise, SHOT_NOISE, READ_NOISE)
+    z = _kinect_depth(depth, n, _pixel_rays(intr), nrng, noise=noise, holes=holes)
     ro = _readonly
     return SyntheticScene(
         rgb=ro(rgb), rgb8=ro(rgb8), depth=ro(z), mask=ro(z > 0), intrinsics=intr, depth_clean=ro(depth),
@@ -641,6 +647,18 @@ def make_room_scene(
     point seen by the camera. A point light hangs below the ceiling.
     Every light casts hard shadows; ``lights``, ``key_shadow`` and
     ``shading_rgb`` of the scene record them.
+    """
+    prims, mats, intr, pose, rng, light_kw = _room(seed, width, height, family, textured)
+    return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes, **light_kw)
+
+
+def _room(seed: int, width: int, height: int, family: str, textured: bool):
+    """The room of :func:`make_room_scene` before rendering.
+
+    Returns ``(primitives, materials, intrinsics, pose, rng, light_kw)``: the
+    meshes in the camera frame of ``pose`` (camera to world), the materials
+    (world-anchored textures), the generator in the state ``_render`` starts
+    from, and ``_render``'s light arguments (camera frame).
     """
     import open3d as o3d
 
@@ -750,8 +768,7 @@ def make_room_scene(
     log.debug("room %.1fx%.1fx%.1f m, %d objects, family %s", wx, dz, hy, len(prims) - 6, family)
     light_c, power = (light_w - cam) @ rot, rng.uniform(1.0, 2.5)
     if family == "point":
-        return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes,
-                       light_position=light_c, light_intensity=power)
+        return prims, mats, intr, pose, rng, {"light_position": light_c, "light_intensity": power}
     if family == "sun":
         # aim through the window at a floor point 1.6-3.2 m in front of the camera
         target = np.array([cam[0] + rng_f.uniform(-0.6, 0.6), 0.0, cam[2] + rng_f.uniform(1.6, 3.2)])
@@ -769,8 +786,124 @@ def make_room_scene(
         lamp = np.array([rng_f.uniform(x0 + 0.6, x1 - 0.6), -rng_f.uniform(0.8, 1.6), dz - rng_f.uniform(0.2, 0.4)])
         lights = [Light("point", float(rng_f.uniform(0.6, 1.2)), _unit_luma((1.0, 0.75, 0.5)),
                         position=(lamp - cam) @ rot)]
-    return _render(prims, mats, intr, pose, rng, seed=seed, dim=dim, noise=noise, holes=holes, lights=lights,
-                   family=family)
+    return prims, mats, intr, pose, rng, {"lights": lights, "family": family}
+
+
+def _moved_primitive(p: Primitive, r: np.ndarray, t: np.ndarray) -> Primitive:
+    """A primitive in another camera frame, ``x' = r x + t``."""
+    return Primitive(p.name, p.kind, (p.vertices.astype(np.float64) @ r.T + t).astype(np.float32), p.triangles,
+                     p.furniture, np.asarray(p.center, float) @ r.T + t, np.asarray(p.axis, float) @ r.T, p.radius)
+
+
+def _moved_lights(light_kw: dict, r: np.ndarray, t: np.ndarray) -> dict:
+    kw = dict(light_kw)
+    if "light_position" in kw:
+        kw["light_position"] = np.asarray(kw["light_position"], float) @ r.T + t
+    if "lights" in kw:
+        kw["lights"] = [Light(lt.kind, lt.intensity, lt.color,
+                              position=None if lt.position is None else np.asarray(lt.position, float) @ r.T + t,
+                              direction=None if lt.direction is None else np.asarray(lt.direction, float) @ r.T)
+                        for lt in kw["lights"]]
+    return kw
+
+
+def look_at(position, target) -> np.ndarray:
+    """(4, 4) camera-to-world pose of a camera at ``position`` looking at ``target`` (world y down, no roll).
+
+    The camera's x axis is horizontal (perpendicular to the world's y), its y
+    axis points down as far as the view direction allows: the OpenCV frame
+    (x right, y down, z forward) of a level, upright camera.
+    """
+    c, g = np.asarray(position, float).reshape(3), np.asarray(target, float).reshape(3)
+    z = g - c
+    if not np.linalg.norm(z) > 1e-9:
+        raise ValueError(f"target must differ from position, got {g.tolist()} and {c.tolist()}")
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    if not np.linalg.norm(x) > 1e-9:
+        raise ValueError("the view direction must not be vertical (world y)")
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = c
+    return pose
+
+
+def room_view_poses(pose0, n_views: int = 3, *, baseline: float = 0.4, distance: float = 2.5) -> list[np.ndarray]:
+    """Camera poses around ``pose0``: itself, then cameras moved sideways that look at the same point.
+
+    Parameters
+    ----------
+    pose0 : (4, 4) float
+        The first camera (camera to world).
+    n_views : int
+        1, 2 or 3 (or more): ``pose0``, then ``-baseline``, ``+baseline``,
+        ``-2 baseline``, ... metres along its x axis (level, same height).
+    baseline : float
+        Metres between neighbouring cameras.
+    distance : float
+        Every camera looks at the point ``distance`` metres along ``pose0``'s
+        optical axis (:func:`look_at`).
+    """
+    if int(n_views) != n_views or n_views < 1:
+        raise ValueError(f"n_views must be an integer >= 1, got {n_views!r}")
+    p0 = np.asarray(pose0, dtype=np.float64)
+    c0, x0, z0 = p0[:3, 3], p0[:3, 0], p0[:3, 2]
+    side = np.array([x0[0], 0.0, x0[2]]) / max(np.hypot(x0[0], x0[2]), 1e-12)
+    target = c0 + float(distance) * z0
+    poses = [p0.copy()]
+    for i in range(1, int(n_views)):
+        k = (i + 1) // 2 * (-1 if i % 2 else 1)
+        poses.append(look_at(c0 + k * float(baseline) * side, target))
+    return poses
+
+
+def make_room_views(
+    seed: int = 0, width: int = 320, height: int = 240, *, poses=None, n_views: int = 3, baseline: float = 0.4,
+    family: str = "point", dim: bool = True, textured: bool = True, noise: bool = True, holes: bool | None = None,
+) -> tuple[SyntheticScene, ...]:
+    """The room of :func:`make_room_scene` seen by several cameras with known poses.
+
+    Parameters
+    ----------
+    seed, width, height, family, dim, textured, noise, holes
+        As :func:`make_room_scene`; the first view *is* ``make_room_scene``
+        of the same arguments (bit-identical).
+    poses : sequence of (4, 4) float, optional
+        Camera-to-world poses of the other views (world y down, floor at y
+        = 0; the first is always the room's own camera and is not in this
+        list). Default :func:`room_view_poses` of ``n_views`` and ``baseline``.
+    n_views, baseline
+        Views and the sideways step between cameras, metres (when ``poses``
+        is not given).
+
+    Returns
+    -------
+    views : tuple of SyntheticScene
+        One room: the same meshes, materials, lights and world environment
+        (each view's ``sh_radiance``, lights and primitives in its own camera
+        frame; ``cam_to_world`` its pose). The exposure is the first view's
+        (locked, as in a scan); each view has its own sensor and depth noise
+        (``default_rng([seed, 1000 + i])``). A world point has the same
+        ``rgb_clean`` in every view that sees it (Lambertian).
+    """
+    prims0, mats, intr, pose0, rng, light_kw = _room(seed, width, height, family, textured)
+    state = rng.bit_generator.state  # every view draws the same environment from here
+    first = _render(prims0, mats, intr, pose0, rng, seed=seed, dim=dim, noise=noise, holes=holes, **light_kw)
+    others = room_view_poses(pose0, n_views, baseline=baseline)[1:] if poses is None else list(poses)
+    views = [first]
+    for i, pose in enumerate(others, start=1):
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"poses[{i - 1}] must be a finite (4, 4) camera-to-world matrix, got {pose.shape}")
+        rel = np.linalg.inv(pose) @ pose0  # camera 0 -> camera i
+        r, t = rel[:3, :3], rel[:3, 3]
+        rng_i = np.random.default_rng()
+        rng_i.bit_generator.state = state
+        views.append(_render([_moved_primitive(p, r, t) for p in prims0], mats, intr, pose, rng_i, seed=seed,
+                             dim=dim, noise=noise, holes=holes, exposure=first.exposure,
+                             noise_rng=np.random.default_rng([int(seed), 1000 + i]), **_moved_lights(light_kw, r, t)))
+    return tuple(views)
 
 
 def _tiny(prims, mats, width, height, seed, **kw) -> SyntheticScene:
