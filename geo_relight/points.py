@@ -9,6 +9,11 @@ Two uses (issue 16):
   (:func:`scene_cloud`, :func:`scene_mesh`, :func:`write_relit`). The colours
   are the relit image's own pixels, so the 2-D and 3-D outputs of one
   command agree pixel for point.
+* **Several frames**: :func:`frame_cloud` turns a decomposed frame into a
+  reflectance-coloured Open3D cloud in a common frame (known poses);
+  :func:`fuse_clouds` aligns the frames' reflectance scales and fuses them
+  by voxel down-sampling (Open3D); :meth:`PointLighting.fit` fits one
+  lighting to the fused shading (``data_scripts/fuse_and_relight.py``).
 * **Any cloud or mesh** (e.g. several frames fused with Open3D):
   :func:`relight_points` and :func:`relight_mesh` render a
   :class:`PointLighting` under an edit list at the points, through the same
@@ -74,6 +79,10 @@ __all__ = [
     "write_mesh",
     "write_relit",
     "GLTF_FROM_CAMERA",
+    "frame_cloud",
+    "FusedCloud",
+    "fuse_clouds",
+    "voxel_keys",
 ]
 
 log = logging.getLogger(__name__)
@@ -577,12 +586,15 @@ def _check_arrays(points, normals, colors):
 
 
 def write_cloud(path, points, normals, colors) -> None:
-    """Write a coloured cloud as binary PLY: float32 positions and normals, sRGB uchar colours.
+    """Write a coloured cloud: binary PLY (float32 positions and normals, sRGB uchar colours) or GLB points.
 
     Parameters
     ----------
     path : path-like
-        ``.ply`` (use :func:`geo_relight.outputs.atomic_file` for user paths).
+        ``.ply``, or ``.glb`` (a glTF ``POINTS`` primitive through trimesh:
+        linear ``COLOR_0``, unlit, the node matrix :data:`GLTF_FROM_CAMERA`;
+        glTF points carry no normals). Use
+        :func:`geo_relight.outputs.atomic_file` for user paths.
     points, normals : (P, 3) float
     colors : (P, 3) float
         Linear RGB; clipped and sRGB-encoded to 8 bits as PNG outputs are.
@@ -590,6 +602,19 @@ def write_cloud(path, points, normals, colors) -> None:
     import open3d as o3d
 
     p, n, c = _check_arrays(points, normals, colors)
+    ext = Path(path).suffix.lower()
+    if ext == ".glb":
+        import trimesh
+
+        c8 = np.round(np.clip(c, 0.0, 1.0) * 255.0).astype(np.uint8)  # glTF COLOR_0 is linear
+        rgba = np.concatenate([c8, np.full((len(c8), 1), 255, np.uint8)], axis=1)
+        scene = trimesh.Scene()
+        scene.add_geometry(trimesh.PointCloud(p, colors=rgba), node_name="relit", geom_name="relit",
+                           transform=GLTF_FROM_CAMERA)
+        Path(path).write_bytes(trimesh.exchange.gltf.export_glb(scene, tree_postprocessor=_unlit))
+        return
+    if ext != ".ply":
+        raise ValueError(f"cloud output {path}: extension must be .ply or .glb, got {ext or 'none'!r}")
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(p)))
     cloud.point.normals = o3d.core.Tensor(np.ascontiguousarray(n))
     cloud.point.colors = o3d.core.Tensor(np.ascontiguousarray(_srgb8(c)))
@@ -685,3 +710,195 @@ def write_relit(path, scene, image, *, mesh: bool = False) -> ScenePoints:
     else:
         raise ValueError(f"3-D output {path}: extension must be .ply, .glb or .obj, got {ext or 'none'!r}")
     return sp
+
+
+# --- several frames -------------------------------------------------------------------------------
+
+
+def frame_cloud(scene, cam_to_world=None, *, reference=None, extra=None, denoise: bool | None = None):
+    """A decomposed frame's reflectance-coloured cloud, in a common frame (an Open3D tensor cloud).
+
+    Parameters
+    ----------
+    scene : geo_relight.scene.Scene
+        A decomposed frame (its valid pixels become the points, :func:`scene_cloud`).
+    cam_to_world : (4, 4) float, optional
+        The frame's camera pose (camera to world); default identity.
+    reference : (4, 4) float, optional
+        Pose of the common frame's camera: points end up in its camera frame
+        (``inv(reference) @ cam_to_world``), so that edits written for that
+        camera apply; default: the world frame.
+    extra : dict of str -> (H, W) or (H, W, k) array, optional
+        More per-pixel attributes to carry (e.g. a ground truth), sampled at
+        the points' pixels.
+    denoise : bool, optional
+        Albedo from the relighter's denoised reflectance (default, what the
+        image path renders with) or the raw one (``False``).
+
+    Returns
+    -------
+    open3d.t.geometry.PointCloud
+        ``positions`` (metres), ``normals``, ``albedo`` (linear ``R H``, the
+        reflectance the relighter multiplies), ``shading`` ((P, 1), the gray
+        ``S0``), and the ``extra`` attributes, float32.
+    """
+    import open3d as o3d
+
+    sp = scene_cloud(scene)
+    rel = scene.relighter
+    albedo = rel.reflectance(denoise).reshape(-1, 3)[sp.pixels]
+    shading = np.asarray(scene.shading, dtype=np.float32).reshape(-1)[sp.pixels]
+    m = np.eye(4) if cam_to_world is None else np.asarray(cam_to_world, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"cam_to_world must be a finite (4, 4) matrix, got shape {m.shape}")
+    if reference is not None:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.shape != (4, 4) or not np.all(np.isfinite(ref)):
+            raise ValueError(f"reference must be a finite (4, 4) matrix, got shape {ref.shape}")
+        m = np.linalg.inv(ref) @ m
+    r, t = m[:3, :3], m[:3, 3]
+    pts = (sp.points.astype(np.float64) @ r.T + t).astype(np.float32)
+    nrm = (sp.normals.astype(np.float64) @ r.T).astype(np.float32)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(pts)))
+    cloud.point.normals = o3d.core.Tensor(np.ascontiguousarray(nrm))
+    cloud.point.albedo = o3d.core.Tensor(np.ascontiguousarray(albedo, dtype=np.float32))
+    cloud.point.shading = o3d.core.Tensor(np.ascontiguousarray(np.where(np.isfinite(shading), shading, 0.0)[:, None],
+                                                               dtype=np.float32))
+    hw = scene.mask.shape
+    for name, arr in (extra or {}).items():
+        a = np.asarray(arr, dtype=np.float32)
+        if a.shape[:2] != hw:
+            raise ValueError(f"extra[{name!r}] must be a per-pixel {hw} array, got shape {a.shape}")
+        a = a.reshape(hw[0] * hw[1], -1)[sp.pixels]
+        setattr(cloud.point, name, o3d.core.Tensor(np.ascontiguousarray(a)))
+    return cloud
+
+
+def voxel_keys(positions, voxel_size: float) -> np.ndarray:
+    """(P, 3) int64 voxel of each position on the absolute grid ``floor(p / voxel_size)``.
+
+    The grid of Open3D's tensor ``PointCloud.voxel_down_sample``: a
+    down-sampled point (the mean of its voxel's points) lies in its voxel,
+    so its key names the voxel.
+    """
+    return np.floor(np.asarray(positions, dtype=np.float64) / float(voxel_size)).astype(np.int64)
+
+
+class FusedCloud(NamedTuple):
+    """Result of :func:`fuse_clouds`.
+
+    Attributes
+    ----------
+    cloud : open3d.t.geometry.PointCloud
+        The fused cloud: one point per voxel, every attribute the mean over
+        the frames' points in it (normals renormalised), plus ``frames``
+        ((N, F), the share of the voxel's points from each frame).
+    frames : tuple of open3d.t.geometry.PointCloud
+        Each frame's cloud down-sampled on the same grid, reflectance-aligned.
+    scales : (F,) float64
+        Factor each frame's albedo was multiplied by (its shading divided by)
+        to match the first frame's.
+    overlap : (F,) int
+        Voxels each frame shares with the first (normals within 25 degrees)
+        that the scale was measured on.
+    voxel_size : float
+    """
+
+    cloud: object
+    frames: tuple
+    scales: np.ndarray
+    overlap: np.ndarray
+    voxel_size: float
+
+
+def _luma(rgb):
+    return np.asarray(rgb, dtype=np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+
+
+def _downsampled(cloud, voxel_size):
+    d = cloud.voxel_down_sample(float(voxel_size))
+    n = d.point.normals.numpy()
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    import open3d as o3d
+
+    d.point.normals = o3d.core.Tensor(np.ascontiguousarray(n, dtype=np.float32))
+    return d
+
+
+def _shared(keys_a, keys_b):
+    """Indices (ia, ib) of the voxels present in both key arrays."""
+    dt = np.dtype([("x", np.int64), ("y", np.int64), ("z", np.int64)])
+    a = np.ascontiguousarray(keys_a).view(dt).reshape(-1)
+    b = np.ascontiguousarray(keys_b).view(dt).reshape(-1)
+    _, ia, ib = np.intersect1d(a, b, return_indices=True)
+    return ia, ib
+
+
+def fuse_clouds(clouds, voxel_size: float, *, align: bool = True, min_overlap: int = 50) -> FusedCloud:
+    """Fuse reflectance-coloured clouds in one frame: align their reflectance scales, voxel down-sample.
+
+    Parameters
+    ----------
+    clouds : sequence of open3d.t.geometry.PointCloud
+        :func:`frame_cloud` of each frame, all in the same common frame.
+    voxel_size : float
+        Metres (Open3D ``voxel_down_sample``, attributes averaged).
+    align : bool
+        Scale each frame's albedo (and divide its shading) by ``s_f``, the
+        median ratio of the first frame's albedo luma to frame ``f``'s over
+        the voxels both see with normals within 25 degrees: each frame's
+        decomposition fixes ``R`` only up to a factor (``I = R S`` is what
+        is measured), and one lighting for the fused cloud needs one scale.
+    min_overlap : int
+        Fewest shared voxels to measure a scale on (else the frame keeps
+        ``s = 1`` and a warning is logged).
+
+    Returns
+    -------
+    FusedCloud
+    """
+    import open3d as o3d
+
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise ValueError(f"voxel_size must be > 0 metres, got {voxel_size!r}")
+    clouds = list(clouds)
+    if not clouds:
+        raise ValueError("clouds must hold at least one cloud")
+    for i, c in enumerate(clouds):
+        if not isinstance(c, o3d.t.geometry.PointCloud) or not all(a in c.point for a in
+                                                                    ("normals", "albedo", "shading")):
+            raise TypeError(f"clouds[{i}] must be an open3d.t.geometry.PointCloud with normals, albedo and shading "
+                            "(geo_relight.points.frame_cloud)")
+    f = len(clouds)
+    down = [_downsampled(c, voxel_size) for c in clouds]
+    scales, overlap = np.ones(f), np.zeros(f, np.int64)
+    k0 = voxel_keys(down[0].point.positions.numpy(), voxel_size)
+    for i in range(1, f):
+        ia, ib = _shared(k0, voxel_keys(down[i].point.positions.numpy(), voxel_size))
+        if ia.size:
+            same = np.sum(down[0].point.normals.numpy()[ia] * down[i].point.normals.numpy()[ib], axis=1) > 0.9
+            ia, ib = ia[same], ib[same]
+        overlap[i] = ia.size
+        if not align:
+            continue
+        if ia.size < min_overlap:
+            log.warning("fuse_clouds: frame %d shares %d voxels with frame 0 (< %d): its reflectance is not aligned",
+                        i, ia.size, min_overlap)
+            continue
+        a0, ai = _luma(down[0].point.albedo.numpy()[ia]), _luma(down[i].point.albedo.numpy()[ib])
+        ok = (a0 > 0) & (ai > 0)
+        scales[i] = float(np.exp(np.median(np.log(a0[ok] / ai[ok])))) if ok.sum() >= min_overlap else 1.0
+    parts = []
+    for i, c in enumerate(clouds):
+        c = c.clone()
+        c.point.albedo = c.point.albedo * float(scales[i])
+        c.point.shading = c.point.shading * float(1.0 / scales[i])
+        share = np.zeros((c.point.positions.shape[0], f), np.float32)
+        share[:, i] = 1.0
+        c.point.frames = o3d.core.Tensor(share)
+        parts.append(c)
+        down[i] = _downsampled(c, voxel_size)
+    merged = parts[0]
+    for c in parts[1:]:
+        merged = merged.append(c)
+    return FusedCloud(_downsampled(merged, voxel_size), tuple(down), scales, overlap, float(voxel_size))

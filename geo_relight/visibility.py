@@ -30,7 +30,7 @@ The unshadowed irradiance (inverse square and cosine) is :func:`point_irradiance
 The occluder of a point cloud or a mesh that did not come from one depth
 image (:class:`GeometryShadows`) is the geometry itself: a mesh's triangles,
 or for a cloud one small square splat per point (:func:`splat_caster`), its
-half-size the distance to the point's 4th nearest neighbour.
+half-size three times the distance to the point's 4th nearest neighbour.
 
 Why by hand: Open3D ray casts rays (``RaycastingScene.test_occlusions``) but
 has no notion of area lights or soft cap quadrature; the sampling and the
@@ -651,10 +651,15 @@ class PointsVisibility:
 #: Neighbour whose distance sets a splat's half-size (:func:`splat_radii`): the 4th nearest, so that a
 #: cloud sampled more coarsely in one direction (a depth image's points on a slanted surface) has no gaps.
 SPLAT_K = 4
+#: Splat half-size in units of that distance. Larger splats close the sensor's holes at silhouettes (where
+#: shadows are cast); tuned on synthetic seed 0 (cap-light visibility error against the true furniture,
+#: 320x240: 1 / 1.5 / 2 / 3 / 4 gave 0.033 / 0.031 / 0.030 / 0.028 / 0.029; docs/notes/points.md).
+SPLAT_SCALE = 3.0
 
 
-def splat_radii(points: np.ndarray, *, k: int = SPLAT_K, max_factor: float = 3.0) -> np.ndarray:
-    """Half-size of each point's square splat: the distance to its ``k``-th nearest neighbour.
+def splat_radii(points: np.ndarray, *, k: int = SPLAT_K, scale: float = SPLAT_SCALE,
+                max_factor: float = 3.0) -> np.ndarray:
+    """Half-size of each point's square splat: ``scale`` times the distance to its ``k``-th nearest neighbour.
 
     Parameters
     ----------
@@ -662,6 +667,8 @@ def splat_radii(points: np.ndarray, *, k: int = SPLAT_K, max_factor: float = 3.0
         Metres.
     k : int
         Neighbour rank (Open3D ``NearestNeighborSearch.knn_search``), >= 1.
+    scale : float
+        Half-size per neighbour distance, > 0 (:data:`SPLAT_SCALE`).
     max_factor : float
         Radii are clipped to this many times their median, so isolated
         outliers do not become large occluders.
@@ -681,7 +688,9 @@ def splat_radii(points: np.ndarray, *, k: int = SPLAT_K, max_factor: float = 3.0
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(p))
     nns.knn_index()
     _, d2 = nns.knn_search(o3d.core.Tensor(p), int(k) + 1)  # the first neighbour is the point itself
-    r = np.sqrt(np.maximum(d2.numpy()[:, -1], 0.0)).astype(np.float32)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be > 0, got {scale!r}")
+    r = np.float32(scale) * np.sqrt(np.maximum(d2.numpy()[:, -1], 0.0)).astype(np.float32)
     return np.minimum(r, np.float32(max_factor) * np.float32(np.median(r)))
 
 
@@ -805,6 +814,7 @@ class GeometryShadows:
         self._cache: dict = {}
         self._shell = None
         self._origins = None
+        self._parent = None
 
     def __len__(self) -> int:
         return len(self._cache)
@@ -837,6 +847,8 @@ class GeometryShadows:
         """The RaycastingScene of distant lights (shell removed if ``drop_shell``) or of point lights (all)."""
         import open3d as o3d
 
+        if self._parent is not None:
+            return self._parent.caster(distant)
         key = bool(distant) and self.drop_shell
         rc = self._casters.get(key)
         if rc is None:
@@ -859,6 +871,27 @@ class GeometryShadows:
             else:
                 self._origins = self.points
         return self._origins
+
+    def for_points(self, points, normals, *, lift: float | None = None) -> GeometryShadows:
+        """A provider at other points (e.g. the frames a fused cloud came from) with this geometry as occluder.
+
+        The casters (and the shell) are shared, built once. ``lift`` (metres)
+        raises the ray origins along the normals so that points a little
+        below the occluder's surface (its noise) do not shadow themselves;
+        default ``splat_lift`` times the median splat half-size (0 for a
+        mesh).
+        """
+        other = GeometryShadows(points, normals, triangles=None, splat_radius=0.0, splat_lift=0.0,
+                                cap_samples_n=self.cap_samples_n, max_distance=self.max_distance,
+                                point_samples_n=self.point_samples_n, point_t_min=self.point_t_min,
+                                drop_shell=self.drop_shell, viewpoint=self.viewpoint)
+        if lift is None:
+            lift = 0.0 if self.triangles is not None else self.splat_lift * float(np.median(self.radii))
+        if not (math.isfinite(lift) and lift >= 0):
+            raise ValueError(f"lift must be >= 0 metres, got {lift!r}")
+        other._origins = other.points + np.float32(lift) * other.normals
+        other._parent = self  # its casters are this geometry's (built on first use, once)
+        return other
 
     def __call__(self, light) -> np.ndarray:
         """(P,) float32 visibility of a :class:`geo_relight.render.CapLight` or ``PointLight`` (read-only, cached)."""
