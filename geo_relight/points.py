@@ -68,6 +68,7 @@ from geo_relight.render import MODELS, LightingState, Samples, compile_edits, re
 
 __all__ = [
     "PointLighting",
+    "PointRelighter",
     "relight_points",
     "relight_mesh",
     "ScenePoints",
@@ -295,39 +296,93 @@ def _points_of(cloud_or_points, normals, albedo, what: str):
     return pts, normals, albedo
 
 
-def _render(lighting: PointLighting, pts, nrm, albedo, edits, *, shading, detail, model, shadows, base_dir,
-            gamma_reference, exact_lights, make_shadows):
-    p = pts.shape[0]
-    if p == 0:
-        raise ValueError("no points to relight")
-    if albedo is None:
-        raise ValueError("albedo is required (linear RGB per point), or a cloud/mesh with colours")
-    rho = np.asarray(albedo, dtype=np.float32)
-    if rho.shape != (p, 3):
-        raise ValueError(f"albedo must have shape ({p}, 3) (linear RGB per point), got {rho.shape}")
-    if not np.all(np.isfinite(rho)):
-        raise ValueError("albedo must be finite")
-    model = lighting.default_model if model is None else model
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    state = lighting.compile(edits, base_dir=base_dir)
-    if state.mode != "global":
-        raise ValueError("a local LightingState needs per-point membership weights: render it with "
-                         "geo_relight.render.render_shading")
-    samples = Samples.from_arrays(nrm, shading=shading, detail=detail, points=pts)
-    if shadows is True:
-        vis = make_shadows() if state.lights else None
-    elif shadows is None or shadows is False:
-        vis = None
-    elif callable(shadows):
-        vis = shadows
-    else:
-        raise TypeError(f"shadows must be True, False or a callable light -> (P,) visibility, got "
-                        f"{type(shadows).__name__}")
-    s = render_shading(state, samples, model=model, visibility=vis, exact_lights=exact_lights,
-                       gamma_reference=gamma_reference).shading
-    np.maximum(s, 0.0, out=s)
-    return rho * s
+class PointRelighter:
+    """A cloud (or a mesh's vertices) prepared once and relit under any number of edit lists.
+
+    The SH basis at the normals, the checked arrays and the shadow caster
+    (with every light's visibility) are kept, so that each :meth:`render`
+    is one :func:`geo_relight.render.render_shading` call: the interactive
+    or scripted case. :func:`relight_points` and :func:`relight_mesh` are
+    one-shot wrappers around it.
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Metres, in the frame of ``lighting`` and of the edits.
+    normals : (P, 3) float
+        Unit normals (normalised here).
+    albedo : (P, 3) float
+        Linear RGB reflectance.
+    lighting : PointLighting, Scene or Relighter
+    shading, detail : (P,) float, optional
+        Base shading ``S0`` and lighting detail (see :func:`relight_points`).
+    shadows : bool or callable
+        True: the geometry itself occludes the added lights
+        (:class:`geo_relight.visibility.GeometryShadows` of the points, with
+        ``triangles`` a mesh, else splats; built on the first light);
+        False: none; a callable ``light -> (P,)`` visibility.
+    triangles : (T, 3) int, optional
+        Mesh triangles over the points (the occluder of ``shadows=True``).
+    """
+
+    def __init__(self, points, normals, albedo, lighting, *, shading=None, detail=None, shadows=True,
+                 triangles=None):
+        self.lighting = _as_lighting(lighting)
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32))
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise ValueError(f"points must have shape (P, 3) with P >= 1, got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points must be finite")
+        nrm = _unit_normals(normals, "normals")
+        if nrm.shape != pts.shape:
+            raise ValueError(f"normals must have shape {pts.shape} (one per point), got {nrm.shape}")
+        if albedo is None:
+            raise ValueError("albedo is required (linear RGB per point), or a cloud/mesh with colours")
+        rho = np.asarray(albedo, dtype=np.float32)
+        if rho.shape != pts.shape:
+            raise ValueError(f"albedo must have shape {pts.shape} (linear RGB per point), got {rho.shape}")
+        if not np.all(np.isfinite(rho)):
+            raise ValueError("albedo must be finite")
+        self.points, self.normals, self.albedo = pts, nrm, rho
+        self.samples = Samples.from_arrays(nrm, shading=shading, detail=detail, points=pts)
+        if shadows is True or shadows is None or shadows is False or callable(shadows):
+            self._shadows = shadows
+        else:
+            raise TypeError(f"shadows must be True, False or a callable light -> (P,) visibility, got "
+                            f"{type(shadows).__name__}")
+        self.triangles = triangles
+
+    @property
+    def shadows(self):
+        """The visibility provider (None without shadows); ``shadows=True`` builds it on first use."""
+        if self._shadows is True:
+            from geo_relight.visibility import GeometryShadows
+
+            self._shadows = GeometryShadows(self.points, self.normals, triangles=self.triangles)
+        return None if self._shadows is None or self._shadows is False else self._shadows
+
+    def shade(self, edits, *, model: str | None = None, base_dir=None, gamma_reference=None,
+              exact_lights: bool = True):
+        """The edited shading (:class:`geo_relight.render.Shading`, ``(P, C)``, not clipped)."""
+        model = self.lighting.default_model if model is None else model
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        state = self.lighting.compile(edits, base_dir=base_dir)
+        if state.mode != "global":
+            raise ValueError("a local LightingState needs per-point membership weights: render it with "
+                             "geo_relight.render.render_shading")
+        vis = self.shadows if state.lights else None
+        return render_shading(state, self.samples, model=model, visibility=vis, exact_lights=exact_lights,
+                              gamma_reference=gamma_reference)
+
+    def render(self, edits, **kwargs) -> np.ndarray:
+        """(P, 3) float32 linear relit colours ``albedo * max(S, 0)``; keywords as :meth:`shade`."""
+        s = self.shade(edits, **kwargs).shading
+        np.maximum(s, 0.0, out=s)
+        if s.shape[1] == 3:  # a fresh array of render_shading's
+            s *= self.albedo
+            return s
+        return self.albedo * s
 
 
 def relight_points(
@@ -376,8 +431,9 @@ def relight_points(
     shadows : bool or callable
         True (default): added lights are shadowed by the cloud itself
         (:class:`geo_relight.visibility.GeometryShadows`, square splats,
-        built anew on each call: keep a ``GeometryShadows(points, normals)``
-        and pass it to reuse its casters and visibilities across edits);
+        built anew on each call: keep a :class:`PointRelighter`, or a
+        ``GeometryShadows(points, normals)`` passed here, to reuse the
+        casters and visibilities across edits);
         False: no cast shadows; a callable ``light -> (P,)`` visibility (e.g.
         ``scene.relighter.shadows.for_points(points, normals)``, the depth
         mesh of a frame).
@@ -413,17 +469,9 @@ def relight_points(
     if normals is None:
         raise ValueError("normals are required: pass normals= or a cloud with normals (Open3D estimate_normals, "
                          "oriented toward the viewer)")
-    nrm = _unit_normals(normals, "normals")
-    if nrm.shape != pts.shape:
-        raise ValueError(f"normals must have shape {pts.shape} (one per point), got {nrm.shape}")
-
-    def make():
-        from geo_relight.visibility import GeometryShadows
-
-        return GeometryShadows(pts, nrm)
-
-    return _render(lt, pts, nrm, albedo, edits, shading=shading, detail=detail, model=model, shadows=shadows,
-                   base_dir=base_dir, gamma_reference=gamma_reference, exact_lights=exact_lights, make_shadows=make)
+    rel = PointRelighter(pts, normals, albedo, lt, shading=shading, detail=detail, shadows=shadows)
+    return rel.render(edits, model=model, base_dir=base_dir, gamma_reference=gamma_reference,
+                      exact_lights=exact_lights)
 
 
 def _mesh_arrays(mesh):
@@ -488,20 +536,10 @@ def relight_mesh(
     """
     lt = _as_lighting(lighting)
     v, tris, n0, c0 = _mesh_arrays(mesh)
-    if not np.all(np.isfinite(v)):
-        raise ValueError("mesh: vertices must be finite")
-    albedo = c0 if albedo is None else albedo
-    nrm = _unit_normals(n0 if normals is None else normals, "normals")
-    if nrm.shape != v.shape:
-        raise ValueError(f"normals must have shape {v.shape} (one per vertex), got {nrm.shape}")
-
-    def make():
-        from geo_relight.visibility import GeometryShadows
-
-        return GeometryShadows(v, nrm, triangles=tris)
-
-    return _render(lt, v, nrm, albedo, edits, shading=shading, detail=detail, model=model, shadows=shadows,
-                   base_dir=base_dir, gamma_reference=gamma_reference, exact_lights=exact_lights, make_shadows=make)
+    rel = PointRelighter(v, n0 if normals is None else normals, c0 if albedo is None else albedo, lt,
+                         shading=shading, detail=detail, shadows=shadows, triangles=tris)
+    return rel.render(edits, model=model, base_dir=base_dir, gamma_reference=gamma_reference,
+                      exact_lights=exact_lights)
 
 
 # --- a frame's cloud and mesh ---------------------------------------------------------------------

@@ -436,7 +436,7 @@ class Samples:
         if v.shape != (p,):
             raise ValueError(f"valid must have one entry per normal ({p}), got {v.shape[0]}")
         if basis_t is None:
-            basis_t = np.ascontiguousarray(_sh.sh_basis(n, 2).T, dtype=np.float32)
+            basis_t = _sh.sh_basis_t(n)
         elif basis_t.shape != (9, p):
             raise ValueError(f"basis_t must have shape (9, {p}), got {basis_t.shape}")
         s0 = flat(shading, "shading")

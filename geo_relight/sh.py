@@ -29,6 +29,7 @@ __all__ = [
     "n_coeffs",
     "order_of",
     "sh_basis",
+    "sh_basis_t",
     "lambert_band",
     "lambert_bands",
     "irradiance_to_radiance",
@@ -114,6 +115,56 @@ def sh_basis(directions: np.ndarray, order: int = 2) -> np.ndarray:
                     out[..., lv * lv + lv + mv] = s * ylm.real
                     out[..., lv * lv + lv - mv] = s * ylm.imag
     out[~valid] = 0.0
+    return out
+
+
+def sh_basis_t(directions: np.ndarray) -> np.ndarray:
+    """The order-2 basis of :func:`sh_basis`, coefficient-major in float32: ``(9, P)``.
+
+    Parameters
+    ----------
+    directions : (P, 3) float
+        Unit vectors (normalised here; zero vectors give a zero column).
+
+    Returns
+    -------
+    basis_t : (9, P) float32
+        ``basis_t[l*l+l+m, p] = Y_lm(direction_p)``; equal to
+        ``sh_basis(directions, 2).T`` to float32 precision. Written by hand
+        for speed: one contiguous row per coefficient (5x the strided float64
+        path at 300k points), the layout one SH edit's ``(C, 9) @ (9, P)``
+        product reads.
+    """
+    d = np.asarray(directions, dtype=np.float32)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise ValueError(f"directions must have shape (P, 3), got {d.shape}")
+    x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
+    norm = np.sqrt(x * x + y * y + z * z)
+    inv = np.divide(np.float32(1.0), norm, out=np.zeros_like(norm), where=norm > 0)
+    x *= inv
+    y *= inv
+    z *= inv
+    out = np.empty((9, d.shape[0]), np.float32)
+    c1 = np.float32(math.sqrt(3.0 / (4.0 * math.pi)))
+    c2 = np.float32(0.5 * math.sqrt(15.0 / math.pi))
+    c20 = np.float32(0.25 * math.sqrt(5.0 / math.pi))
+    out[0] = np.where(norm > 0, np.float32(0.5 / math.sqrt(math.pi)), np.float32(0.0))
+    np.multiply(y, c1, out=out[1])
+    np.multiply(z, c1, out=out[2])
+    np.multiply(x, c1, out=out[3])
+    np.multiply(x, y, out=out[4])
+    out[4] *= c2
+    np.multiply(y, z, out=out[5])
+    out[5] *= c2
+    np.multiply(z, z, out=out[6])
+    out[6] *= np.float32(3.0)
+    out[6] -= np.where(norm > 0, np.float32(1.0), np.float32(0.0))
+    out[6] *= c20
+    np.multiply(x, z, out=out[7])
+    out[7] *= c2
+    np.multiply(x, x, out=out[8])
+    out[8] -= y * y
+    out[8] *= np.float32(0.5) * c2
     return out
 
 
