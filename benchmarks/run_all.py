@@ -26,6 +26,7 @@ BENCHES = [
     "bench_pipeline",
     "bench_batch",
     "bench_viewer",
+    "bench_points",
 ]
 
 
