@@ -194,6 +194,32 @@ def run(seed: int = 0, size=(320, 240), *, n_views: int = 3, baseline: float = 0
             "scenes": scenes}
 
 
+def picture(folder: Path, out: Path, *, window=(1600, 600), gain: float = 2.0) -> None:
+    """The fused input and relit PLYs of ``folder`` read back and rendered off-screen with pyvista (EGL).
+
+    Both clouds get one display gain (in linear light) so the dim capture is visible.
+    """
+    import pyvista as pv
+
+    from geo_relight.io import linear_to_srgb, srgb_to_linear
+    from viewers._vtk import plotter
+
+    p = plotter(off_screen=True, window_size=window, shape=(1, 2), border=False)
+    for i, (name, title) in enumerate((("fused_input.ply", "fused input cloud (3 frames)"),
+                                       ("fused_relit.ply", "fused_relit.ply (relit by the edits)"))):
+        p.subplot(0, i)
+        m = pv.read(folder / name)
+        shown = linear_to_srgb(gain * srgb_to_linear(np.asarray(m["RGB"], np.float32) / 255.0))
+        m["shown"] = np.round(shown * 255.0).astype(np.uint8)
+        p.add_mesh(m, scalars="shown", rgb=True, point_size=4)
+        p.camera.position = (1.3, -1.3, -1.2)  # up and to the right of the first camera (camera frame, y down)
+        p.camera.focal_point = tuple(np.asarray(m.points).mean(axis=0))
+        p.camera.up = (0.0, -1.0, 0.0)
+        p.add_text(title, font_size=11)
+    p.screenshot(str(out))
+    p.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0, help="random seed of the room (default 0)")
@@ -204,10 +230,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--edits", type=Path, help="edits JSON in the first camera's frame (default: a light from above)")
     ap.add_argument("--out", type=Path, required=True,
                     help="output folder (an earlier output of this script, with report.json, is replaced)")
+    ap.add_argument("--picture", type=Path, metavar="OUT.png",
+                    help="also render the fused input and relit PLYs off-screen (pyvista) into this PNG")
+    ap.add_argument("--picture-gain", type=float, default=2.0, help="display gain of both clouds in --picture")
+    ap.add_argument("--overwrite", action="store_true", help="replace the --picture file if it exists")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
 
-    from geo_relight.outputs import atomic_dir, check_output_dir
+    from geo_relight.outputs import atomic_dir, check_output_dir, check_output_file
     from geo_relight.points import write_cloud
 
     def ours(p: Path) -> bool:
@@ -217,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     say = None if args.quiet else (lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", file=sys.stderr))
     try:
         check_output_dir(args.out, ours, "fuse_and_relight output folder")
+        if args.picture:
+            check_output_file(args.picture, overwrite=args.overwrite)
         edits = json.loads(args.edits.read_text()) if args.edits else None
         res = run(args.seed, args.size, n_views=args.views, baseline=args.baseline, voxel=args.voxel, edits=edits,
                   progress=say)
@@ -232,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
             (tmp / "report.json").write_text(json.dumps(res["report"], indent=2))
 
         atomic_dir(args.out, build, is_ours=ours, what="fuse_and_relight output folder")
+        if args.picture:
+            from geo_relight.outputs import atomic_file
+
+            atomic_file(args.picture, lambda t: picture(args.out, t, gain=args.picture_gain), overwrite=args.overwrite)
     except (ValueError, OSError) as exc:
         print(f"fuse_and_relight: error: {exc}", file=sys.stderr)
         return 1
