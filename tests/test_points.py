@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from geo_relight import points as P
-from geo_relight import render, sh, synthetic
+from geo_relight import sh, synthetic
 from geo_relight.cli import main
 from geo_relight.envmap import cap_irradiance
 from geo_relight.io import linear_to_srgb, srgb_to_linear
 from geo_relight.scene import PipelineConfig, Scene, run_pipeline
-from geo_relight.visibility import GeometryShadows, splat_radii
 
 Y00 = 0.5 / math.sqrt(math.pi)
 
@@ -34,19 +33,6 @@ def plane(n=40, z=2.0, spacing=0.02):
 
 
 # --- the lighting --------------------------------------------------------------------------------
-
-
-def test_sh_basis_t_equals_sh_basis():
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(1000, 3))
-    d[3] = 0.0
-    b = sh.sh_basis_t(d)
-    assert b.shape == (9, 1000) and b.dtype == np.float32
-    np.testing.assert_allclose(b, sh.sh_basis(d, 2).T, atol=1e-6)
-    assert np.all(b[:, 3] == 0)
-    np.testing.assert_allclose(b[0, 0], 0.282095, atol=1e-6)  # Y00 = 1 / (2 sqrt(pi))
-    with pytest.raises(ValueError, match=r"\(P, 3\)"):
-        sh.sh_basis_t(np.zeros((4, 2)))
 
 
 def test_point_lighting_known_answers():
@@ -186,34 +172,6 @@ def test_relight_mesh_shadows_from_its_own_triangles():
         P.relight_mesh(object(), lt)
 
 
-def test_splats_shadow_like_the_surface_and_not_themselves():
-    pts, nrm = plane(60, z=3.0, spacing=0.02)  # 1.2 m floor seen from the front
-    rng = np.random.default_rng(3)
-    noisy = pts + rng.normal(0, 0.002, pts.shape).astype(np.float32)  # 2 mm depth noise
-    roof, rn = plane(12, z=2.7, spacing=0.02)  # a 0.24 m square 0.3 m in front
-    cloud = np.concatenate([noisy, roof])
-    normals = np.concatenate([nrm, rn])
-    g = GeometryShadows(cloud, normals, drop_shell=False)
-    lt = render.CapLight(np.array([0.0, 0.0, -1.0]), 5.0, np.ones(3))
-    vis = g(lt)[: len(pts)]
-    x, y = pts[:, 0], pts[:, 1]
-    under = (np.abs(x) < 0.08) & (np.abs(y) < 0.08)
-    # splats fatten an occluder by their half-size, 3 x the 4th-neighbour distance (0.07 m here): the roof
-    # (0.12 m from its centre) shadows out to 0.12 + 0.07 + its 5-degree penumbra (0.03 m)
-    free = (np.abs(x) > 0.25) | (np.abs(y) > 0.25)
-    assert vis[under].max() < 0.05
-    assert vis[free].min() > 0.9 and vis[free].mean() > 0.999
-    floor_only = GeometryShadows(noisy, nrm, drop_shell=False)
-    assert floor_only(lt).min() == 1.0  # no self-shadowing of the noisy floor's splats
-    assert len(g) == 1 and g(lt) is g(lt)  # cached per light geometry
-    r = splat_radii(cloud)
-    assert r.shape == (len(cloud),) and np.median(r) == pytest.approx(3 * 0.02 * math.sqrt(2), rel=0.3)
-    sub = g.for_points(pts[under], nrm[under])
-    assert sub(lt).max() < 0.05
-    with pytest.raises(ValueError, match="triangles must index"):
-        GeometryShadows(pts, nrm, triangles=[[0, 1, 10**6]])
-
-
 # --- a frame: the API and the CLI's 3-D outputs --------------------------------------------------
 
 
@@ -325,35 +283,6 @@ def test_cli_ply_mesh_and_errors(bundle, tmp_path, capsys):
 
 
 # --- several frames ------------------------------------------------------------------------------
-
-
-def test_make_room_views_are_one_room():
-    views = synthetic.make_room_views(2, 96, 72, n_views=3, baseline=0.4)
-    first = synthetic.make_room_scene(2, 96, 72)
-    assert np.array_equal(views[0].rgb8, first.rgb8) and np.array_equal(views[0].depth, first.depth)
-    assert len({v.exposure for v in views}) == 1  # locked exposure
-    c = [v.cam_to_world[:3, 3] for v in views]
-    assert np.linalg.norm(c[1] - c[0]) == pytest.approx(0.4) and np.linalg.norm(c[2] - c[0]) == pytest.approx(0.4)
-    k = views[0].intrinsics.K
-    for v in views[1:]:
-        rel = np.linalg.inv(v.cam_to_world) @ views[0].cam_to_world
-        x = views[0].points.reshape(-1, 3) @ rel[:3, :3].T + rel[:3, 3]
-        uvw = x @ k.T
-        u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-        ui, wi = np.round(u).astype(int), np.round(w).astype(int)
-        ok = (ui >= 0) & (ui < 96) & (wi >= 0) & (wi < 72) & (np.abs(u - ui) < 0.2) & (np.abs(w - wi) < 0.2)
-        ok[ok] &= np.abs(v.depth_clean[wi[ok], ui[ok]] - x[ok, 2]) < 0.005 * x[ok, 2]
-        assert ok.sum() > 300
-        # Lambertian and one exposure: a world point has the same clean colour in both views
-        a, b = views[0].rgb_clean.reshape(-1, 3)[ok], v.rgb_clean[wi[ok], ui[ok]]
-        assert np.median(np.abs(a - b) / (a + 1e-3)) < 0.01
-        # the same world environment
-        np.testing.assert_allclose(v.sh_radiance[0], views[0].sh_radiance[0], rtol=1e-3)
-        assert not np.array_equal(v.rgb8, views[0].rgb8)
-    with pytest.raises(ValueError, match="poses"):
-        synthetic.make_room_views(2, 96, 72, poses=[np.eye(3)])
-    with pytest.raises(ValueError, match="vertical"):
-        synthetic.look_at([0, 0, 0], [0, 1, 0])
 
 
 def test_fuse_clouds_aligns_scales_and_averages():

@@ -164,3 +164,16 @@ def test_fit_sh_errors():
         sh.fit_sh(np.ones((7, 8)), n)
     with pytest.raises(ValueError, match="at least 9 valid pixels"):
         sh.fit_sh(np.ones((8, 8)), n, np.zeros((8, 8), bool))
+
+
+def test_sh_basis_t_equals_sh_basis():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(1000, 3))
+    d[3] = 0.0
+    b = sh.sh_basis_t(d)
+    assert b.shape == (9, 1000) and b.dtype == np.float32
+    np.testing.assert_allclose(b, sh.sh_basis(d, 2).T, atol=1e-6)
+    assert np.all(b[:, 3] == 0)
+    np.testing.assert_allclose(b[0, 0], 0.282095, atol=1e-6)  # Y00 = 1 / (2 sqrt(pi))
+    with pytest.raises(ValueError, match=r"\(P, 3\)"):
+        sh.sh_basis_t(np.zeros((4, 2)))

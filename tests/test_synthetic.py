@@ -460,3 +460,32 @@ def test_make_synthetic_cli(tmp_path):
     assert (out / "color.png").is_file() and (out / "gt.npz").is_file()
     bad = subprocess.run(cmd[:-4] + ["--size", "64by48", "--out", str(out)], capture_output=True, text=True)
     assert bad.returncode != 0 and "size" in bad.stderr
+
+
+def test_make_room_views_are_one_room():
+    views = syn.make_room_views(2, 96, 72, n_views=3, baseline=0.4)
+    first = syn.make_room_scene(2, 96, 72)
+    assert np.array_equal(views[0].rgb8, first.rgb8) and np.array_equal(views[0].depth, first.depth)
+    assert len({v.exposure for v in views}) == 1  # locked exposure
+    c = [v.cam_to_world[:3, 3] for v in views]
+    assert np.linalg.norm(c[1] - c[0]) == pytest.approx(0.4) and np.linalg.norm(c[2] - c[0]) == pytest.approx(0.4)
+    k = views[0].intrinsics.K
+    for v in views[1:]:
+        rel = np.linalg.inv(v.cam_to_world) @ views[0].cam_to_world
+        x = views[0].points.reshape(-1, 3) @ rel[:3, :3].T + rel[:3, 3]
+        uvw = x @ k.T
+        u, w = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        ui, wi = np.round(u).astype(int), np.round(w).astype(int)
+        ok = (ui >= 0) & (ui < 96) & (wi >= 0) & (wi < 72) & (np.abs(u - ui) < 0.2) & (np.abs(w - wi) < 0.2)
+        ok[ok] &= np.abs(v.depth_clean[wi[ok], ui[ok]] - x[ok, 2]) < 0.005 * x[ok, 2]
+        assert ok.sum() > 300
+        # Lambertian and one exposure: a world point has the same clean colour in both views
+        a, b = views[0].rgb_clean.reshape(-1, 3)[ok], v.rgb_clean[wi[ok], ui[ok]]
+        assert np.median(np.abs(a - b) / (a + 1e-3)) < 0.01
+        # the same world environment
+        np.testing.assert_allclose(v.sh_radiance[0], views[0].sh_radiance[0], rtol=1e-3)
+        assert not np.array_equal(v.rgb8, views[0].rgb8)
+    with pytest.raises(ValueError, match="poses"):
+        syn.make_room_views(2, 96, 72, poses=[np.eye(3)])
+    with pytest.raises(ValueError, match="vertical"):
+        syn.look_at([0, 0, 0], [0, 1, 0])

@@ -5,6 +5,7 @@ import pytest
 
 from geo_relight import visibility as vis
 from geo_relight.camera import Intrinsics
+from geo_relight.render import CapLight
 
 W, H = 128, 96
 
@@ -104,3 +105,38 @@ def test_point_light_is_shadowed_by_walls_but_caps_are_not():
     assert cache.caster(distant=True)[0] is not cache.caster(distant=False)[0]
     behind_wall = np.array([0.0, 0.0, 2.5])
     assert np.all(cache.point(behind_wall) == 0)
+
+def _plane(n=40, z=2.0, spacing=0.02):
+    """A fronto-parallel square grid of points at depth z, normals toward the camera."""
+    u = (np.arange(n) - n / 2) * spacing
+    x, y = np.meshgrid(u, u)
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1).astype(np.float32)
+    return pts, np.tile(np.float32([0, 0, -1]), (len(pts), 1))
+
+
+def test_splats_shadow_like_the_surface_and_not_themselves():
+    pts, nrm = _plane(60, z=3.0, spacing=0.02)  # 1.2 m floor seen from the front
+    rng = np.random.default_rng(3)
+    noisy = pts + rng.normal(0, 0.002, pts.shape).astype(np.float32)  # 2 mm depth noise
+    roof, rn = _plane(12, z=2.7, spacing=0.02)  # a 0.24 m square 0.3 m in front
+    cloud = np.concatenate([noisy, roof])
+    normals = np.concatenate([nrm, rn])
+    g = vis.GeometryShadows(cloud, normals, drop_shell=False)
+    lt = CapLight(np.array([0.0, 0.0, -1.0]), 5.0, np.ones(3))
+    v = g(lt)[: len(pts)]
+    x, y = pts[:, 0], pts[:, 1]
+    under = (np.abs(x) < 0.08) & (np.abs(y) < 0.08)
+    # splats fatten an occluder by their half-size, 3 x the 4th-neighbour distance (0.07 m here): the roof
+    # (0.12 m from its centre) shadows out to 0.12 + 0.07 + its 5-degree penumbra (0.03 m)
+    free = (np.abs(x) > 0.25) | (np.abs(y) > 0.25)
+    assert v[under].max() < 0.05
+    assert v[free].min() > 0.9 and v[free].mean() > 0.999
+    floor_only = vis.GeometryShadows(noisy, nrm, drop_shell=False)
+    assert floor_only(lt).min() == 1.0  # no self-shadowing of the noisy floor's splats
+    assert len(g) == 1 and g(lt) is g(lt)  # cached per light geometry
+    r = vis.splat_radii(cloud)
+    assert r.shape == (len(cloud),) and np.median(r) == pytest.approx(3 * 0.02 * np.sqrt(2), rel=0.3)
+    sub = g.for_points(pts[under], nrm[under])
+    assert sub(lt).max() < 0.05
+    with pytest.raises(ValueError, match="triangles must index"):
+        vis.GeometryShadows(pts, nrm, triangles=[[0, 1, 10**6]])
