@@ -14,6 +14,10 @@ Depth encodings (``depth_format``)
 ``npy``, ``exr``, ``tiff``  float32 metres.
 ``auto``         from the extension; a PGM whose little-endian values all lie in
                  the Kinect disparity range [0, 2047] is read as ``nyu-raw``.
+
+Missing depth: 0, negative, NaN, inf, and values of at least
+:data:`NO_SURFACE_M` metres (renderers such as MPI Sintel's store 1e11
+for the sky: "no surface") all become 0 with ``mask`` False.
 """
 
 from __future__ import annotations

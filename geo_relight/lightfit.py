@@ -1,0 +1,660 @@
+"""Inverse-rendering light fit through the depth mesh: the guide of the §3.2 decomposition.
+
+:func:`estimate_room_light` fits the lighting of a frame to its image on its
+geometry, with one free albedo per chromaticity segment, and returns the
+fitted shading that :func:`geo_relight.intrinsic.decompose` uses as the guide
+of eq. 17. Every shadow ray goes through :mod:`geo_relight.visibility`.
+
+References
+----------
+Bao, Z. et al., 2022. Interactive lighting editing system for single indoor
+low-light scene images with corresponding depth maps. Visual Informatics.
+Ramamoorthi, R., Hanrahan, P., 2001. An efficient representation for
+irradiance environment maps. SIGGRAPH.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage
+
+from .geometry import backproject, fill_nearest
+from .visibility import directional_light_terms as _directional_light_terms
+from .visibility import point_irradiance as _point_irradiance
+from .visibility import point_light_terms as _point_light_terms
+
+__all__ = ["LUMA_WEIGHTS", "LIGHT_KINDS", "FittedLight", "RoomLight", "estimate_room_light"]
+
+#: Light kinds :func:`estimate_room_light` can add to the ambient.
+LIGHT_KINDS = ("point", "directional")
+
+log = logging.getLogger(__name__)
+
+#: Channel weights ``omega_R, omega_G, omega_B`` of eq. 12 of Bao et al. 2022 (Rec. 601 luma).
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float64)
+
+
+def _check_inputs(rgb, depth, mask, normals, intrinsics, structure):
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3) linear RGB, got shape {rgb.shape}")
+    h, w = rgb.shape[:2]
+    if h < 3 or w < 3:
+        raise ValueError(f"rgb must be at least 3x3 pixels, got {w}x{h}")
+    depth = np.asarray(depth)
+    if depth.shape != (h, w):
+        raise ValueError(f"depth must be (H, W) = {(h, w)} like rgb, got {depth.shape}")
+    mask = np.asarray(mask)
+    if mask.shape != (h, w):
+        raise ValueError(f"mask must be (H, W) = {(h, w)} like rgb, got {mask.shape}")
+    if mask.dtype != bool:
+        raise TypeError(f"mask must be a bool array, got dtype {mask.dtype}")
+    normals = np.asarray(normals)
+    if normals.shape != (h, w, 3):
+        raise ValueError(f"normals must be (H, W, 3) = {(h, w, 3)}, got {normals.shape}")
+    for name in ("fx", "fy", "cx", "cy", "width", "height"):
+        if not hasattr(intrinsics, name):
+            raise TypeError(f"intrinsics must be a geo_relight.camera.Intrinsics, got {type(intrinsics).__name__}")
+    if (int(intrinsics.width), int(intrinsics.height)) != (w, h):
+        raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height} but rgb is {w}x{h}")
+    rgb = rgb.astype(np.float64)
+    if not np.all(np.isfinite(rgb)):
+        raise ValueError("rgb must be finite (no NaN/inf)")
+    if rgb.min() < 0:
+        raise ValueError(f"rgb must be linear and >= 0, got minimum {rgb.min():.3g}")
+    if structure is not None:
+        structure = np.asarray(structure, dtype=np.float64)
+        if structure.shape not in ((h, w), (h, w, 3)):
+            raise ValueError(f"structure must be (H, W) or (H, W, 3) = {(h, w)}, got {structure.shape}")
+        if not np.all(np.isfinite(structure)):
+            raise ValueError("structure must be finite")
+    return rgb, np.asarray(depth, dtype=np.float64), mask, normals.astype(np.float64), structure
+
+
+
+class RoomLight(NamedTuple):
+    """Room lighting fitted by :func:`estimate_room_light` (gray, up to the albedo scale).
+
+    Attributes
+    ----------
+    irradiance : (9,) float64
+        SH irradiance ``E_lm`` (order 2, index ``l*l+l+m``) of the ambient,
+        so that ``E(n) = sum E_lm Y_lm(n)``; bands above the fitted order are
+        0. (Before 2026-12-14 this held the radiance ``L_lm = E_lm / A_l``.)
+    light_position : (3,) float64
+        The first (strongest) fitted point light, metres, camera frame;
+        zeros if the fit chose none.
+    light_intensity : float
+        Its ``P`` (0 if none).
+    shading : (H, W) float32
+        The model ``S = E(n) AO + sum_j P_j g_j V_j`` on the given geometry
+        (hard visibility ``V_j``), floored at 1 % of its 99th percentile.
+    segments : int
+        Number of chromaticity segments that entered the fit.
+    lights : tuple of FittedLight
+        Every light the model selection kept, the key light (largest mean
+        contribution) first.
+    unshadowed : (H, W) float32
+        The same model without cast shadows (``V_j = 1``).
+    shadow : (H, W) float32
+        Predicted shadow ratio in [0.01, 1]: the model with soft visibility
+        (``V_j`` blurred over ``shadow_softness`` of the width) over
+        ``unshadowed``; the prior of ``H`` (eq. 11) in
+        :func:`geo_relight.intrinsic.decompose`.
+    selection : tuple of (str, float)
+        The models tried, in order, and their Bayesian information criterion
+        (``"ambient"``, then ``"+point"`` / ``"+directional"``); the last
+        one tried that did not lower it was rejected.
+    labels : (H, W) int32
+        The chromaticity segment of each pixel (one free albedo each in the
+        fit), -1 where there is no geometry.
+    """
+
+    irradiance: np.ndarray
+    light_position: np.ndarray
+    light_intensity: float
+    shading: np.ndarray
+    segments: int
+    lights: tuple = ()
+    unshadowed: np.ndarray | None = None
+    shadow: np.ndarray | None = None
+    selection: tuple = ()
+    labels: np.ndarray | None = None
+
+
+class FittedLight(NamedTuple):
+    """One light found by :func:`estimate_room_light`.
+
+    Attributes
+    ----------
+    kind : {"point", "directional"}
+    vector : (3,) float64
+        Position in metres (point) or unit direction from the scene toward
+        the light (directional), camera frame.
+    intensity : float
+        ``P`` of its term: ``P max(0, n.(l - p)) / |l - p|^3 V`` (point) or
+        ``P max(0, n.d) V`` (directional), in the units of the gray image up to
+        the albedo scale.
+    aperture : bool
+        A directional light whose visibility is not the depth mesh's but read
+        from the image (a sun through an opening the camera does not see; see
+        ``aperture_lights`` of :func:`estimate_room_light`).
+    """
+
+    kind: str
+    vector: np.ndarray
+    intensity: float
+    aperture: bool = False
+
+
+
+#: Most rounds of the alternating least squares of :func:`estimate_room_light` (it stops on convergence).
+_ALS_ROUNDS = 2000
+
+#: Fewest pixels with depth and normal that :func:`estimate_room_light` fits to.
+_ROOM_LIGHT_MIN_PIXELS = 500
+
+
+def _with_geometry(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Pixels of ``mask`` with a surface (:func:`geo_relight.geometry.valid_depth`) and a (unit) normal."""
+    from .geometry import valid_depth
+
+    return np.asarray(mask, bool) & valid_depth(depth) & (np.linalg.norm(normals, axis=2) > 0.5)
+
+
+def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: np.ndarray, iters: int,
+                 penalty: np.ndarray | None = None, tol: float = 1e-9):
+    """Alternating least squares of ``y = rho[seg] * (basis @ theta)``; returns theta, rho, weighted SSE.
+
+    Written by hand: the bilinear model (one free albedo per segment times a
+    shared linear lighting model) has no library solver; each half-step is a
+    closed-form weighted least-squares solve (``q x q`` normal equations, then
+    a per-segment ratio). ``penalty`` (q,) adds the ridge
+    ``sum_j penalty_j tr(G) / q theta_j^2`` (``G`` the normal matrix), so its
+    strength is relative to the data's. Runs until the weighted SSE changes by
+    less than ``tol`` relative (at most ``iters`` rounds): ALS creeps along
+    the valley of the bilinear gauge, and on a noise-free synthetic room with
+    the true geometry 30 rounds still had the ambient's band 1 wrong
+    (y, z: -0.31, 0.36 of the constant term against the true -0.47, 0.08),
+    300 rounds had it right (-0.51, 0.05).
+    """
+    rho = np.ones(k)
+    q = basis.shape[1]
+    pen = np.zeros(q) if penalty is None else np.asarray(penalty, dtype=np.float64)
+    prev = np.inf
+    for _ in range(iters):
+        a = rho[seg, None] * basis
+        aw = a * w[:, None]
+        gram = aw.T @ a
+        theta = np.linalg.solve(gram + np.diag(pen * np.trace(gram) / q) + 1e-9 * np.eye(q), aw.T @ y)
+        sfit = basis @ theta
+        rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
+        r = y - rho[seg] * sfit
+        sse = float(np.sum(w * r * r))
+        pos = rho[rho > 0]
+        scale = float(np.median(pos)) if pos.size else 1.0
+        rho, theta = rho / scale, theta * scale  # the product is unchanged: only the gauge is fixed
+        if prev - sse <= tol * max(sse, 1e-300):
+            break
+        prev = sse
+    r = y - rho[seg] * (basis @ theta)
+    return theta, rho, float(np.sum(w * r * r))
+
+
+def estimate_room_light(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    normals: np.ndarray,
+    intrinsics,
+    *,
+    clusters: int = 8,
+    samples: int = 3000,
+    candidates: int = 100,
+    refine_rounds: int = 5,
+    seed: int = 0,
+    max_jump: float = 0.05,
+    max_width: int = 640,
+    ao: bool = True,
+    ao_t_min: float = 0.1,
+    ridge: float = 0.01,
+    normal_window: float | None = 16.0,
+    max_lights: int = 3,
+    kinds: tuple = LIGHT_KINDS,
+    shadow_softness: float = 0.003,
+    image_shadows: bool = False,
+    aperture_lights: bool = False,
+    min_gain: float = 0.02,
+) -> RoomLight:
+    """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
+
+    The model is ``Y(p) = rho_k(p) [E(n_p) AO(p) + sum_j P_j g_j(p)]`` with
+    ``E`` an order-2 SH irradiance, ``AO`` an ambient obscurance ray cast
+    through the depth mesh (``ao``), and lights chosen by evidence: a point
+    light ``g = max(0, n.(l - p)) / |l - p|^3 V(p, l)`` or a directional one
+    (a sun) ``g = max(0, n.d) V(p, d)``, ``V`` ray cast through the depth mesh
+    (:mod:`geo_relight.visibility`), and one free albedo ``rho_k`` per
+    *chromaticity segment*: k-means (scipy) of the Gaussian-smoothed rg
+    chromaticity into ``clusters`` groups, not necessarily connected. Same
+    chromaticity is taken for the same albedo up to texture, which then acts as
+    noise of the fit; grouping surfaces of several orientations (the walls of
+    a room) in one segment is what makes ``E`` and ``l`` identifiable.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Linear RGB.
+    depth, mask, normals, intrinsics
+        As for :func:`decompose` (raw or refined geometry); ``normals`` only
+        select the valid pixels unless ``normal_window`` is None.
+    clusters : int
+        Number of chromaticity segments.
+    samples : int
+        About this many pixels (a regular stride) enter the fit.
+    candidates : int
+        Random light positions tried in the box of the points (2nd-98th
+        percentiles, 10 % margin).
+    refine_rounds : int
+        Then this many rounds of ``candidates / 2`` Gaussian samples around the
+        best position so far, the radius shrinking from 10 % of the box
+        diagonal by 0.6 per round.
+    seed : int
+        Seed of the k-means and of the candidates (the result is deterministic).
+    max_jump : float
+        Relative depth step at which the occluder mesh is cut.
+    max_width : int
+        The fit runs on the image reduced by an integer factor to at most
+        this width (colour block-averaged, geometry sampled), and its shading
+        is resized back bilinearly in the log.
+    ao : bool
+        Multiply the ambient by an ambient obscurance ray cast through the
+        depth mesh (:func:`geo_relight.geometry.ambient_obscurance`, 32 rays,
+        0.6 m; on every 4th pixel for the output, resized).
+    ao_t_min : float
+        Occluders nearer than this along an AO ray are ignored (metres): on a
+        raw Kinect-like depth the surface's own noise otherwise darkens it
+        everywhere.
+    normal_window : float or None
+        The fit's own normals: side-window planes of ``depth``
+        (:func:`geo_relight.geometry.side_window_normals`) with this radius
+        in pixels at 640 wide (scaled with the width), the refinement's
+        normal estimator and window. ``None`` fits on ``normals`` as given.
+        On refined inputs the two are the same; on raw Kinect-like depth
+        the per-pixel PCA normals scatter ``n . (l - p)`` and the fitted
+        light came out 3-5x too weak. Reflectance si-MSE / input-as-albedo
+        of :func:`decompose` with raw inputs, seed 0 (tuning, 640x480):
+        given normals 0.561, radius 8: 0.495, 16: 0.426, 24: 0.463,
+        32: 0.476; refined inputs: given normals 0.404, radius 16: 0.404,
+        24: 0.438, 32: 0.520.
+    max_lights : int
+        Most lights added to the ambient (0: the ambient alone).
+    kinds : tuple of str
+        Light kinds the selection may add (:data:`LIGHT_KINDS`).
+    shadow_softness : float
+        Standard deviation of the blur of each light's visibility, as a
+        fraction of the width (soft shadow edges of ``RoomLight.shadow``).
+    image_shadows : bool
+        Read the key light's visibility from the image where its term is at
+        least a quarter of the rest of the model: lit where ``(y / rho_k -
+        S_other) / (P g0) > 1/2``, then a morphological closing over 4 % of
+        the width (the dark cells of a texture of one chromaticity read as
+        shadow), instead of the depth mesh's. It sees cast
+        shadows of occluders outside the depth mesh (a window frame behind
+        the camera, trees off screen); ``shading`` and ``shadow`` then use it.
+    min_gain : float
+        A light is kept only if it lowers the criterion by more than
+        ``min_gain`` per sample beyond its parameters' ``log N`` each: the
+        residuals of textured surfaces are far from Gaussian, and with the
+        bare criterion spurious lights of small gains (15-31 on 3000 samples,
+        against 126-625 for true ones; synthetic seed 0 of each family at
+        320x240) were kept and cast wrong shadows.
+    aperture_lights : bool
+        Also try, in each round, a directional light whose visibility during
+        the search is the set of samples at least 1.65 times brighter than
+        the ambient-only fit (its lit patch), not the depth mesh: a sun
+        through a window behind the camera, whose frame is not in the mesh,
+        would otherwise be placed where the mesh shadows most of the room.
+        At full size its visibility is read from the image (as with
+        ``image_shadows``).
+    ridge : float
+        Ridge weight on the ambient's radiance coefficients of bands 1-2 in
+        the final fit, relative to the trace of its normal matrix over the
+        number of unknowns (:func:`_segment_als`); the constant ambient and
+        the point light are free. It guards against explaining albedo
+        differences inside a chromaticity segment by band-2 terms: on seed 0
+        with refined inputs the fit without it has ``|L_2m / L_00|`` up to
+        0.9 and band 1 pointing the wrong way (the synthetic rooms' band 2 is
+        at most 0.15-0.23). Seed 0 (tuning, 640x480), reflectance si-MSE /
+        input-as-albedo of :func:`decompose`, raw | refined inputs: 0:
+        0.555 | 0.408; 0.01: 0.561 | 0.404; 0.1: 0.576 | 0.442.
+
+    Returns
+    -------
+    RoomLight
+
+    Notes
+    -----
+    Model selection is greedy: start from the ambient alone; in each round
+    search the best point light and the best directional light on top of the
+    current model, keep the one with the lower search energy, refit
+    everything, and accept it if the Bayesian information criterion
+    ``N log(L / N) + p log N`` drops by more than ``min_gain N`` (``L`` the sum of the squared log
+    residuals, truncated at 2.5 robust standard deviations of the
+    ambient-only fit; ``p`` the segment albedos, the SH coefficients, 4 per
+    point light and 3 per directional one); stop at the first rejection or
+    at ``max_lights``. The first round searches against a constant ambient
+    times AO, as the single-light fit did, so ``max_lights=1,
+    kinds=("point",)`` is that fit.
+
+    The light search scores each candidate position with a constant ambient
+    (order 0): then the per-segment albedos have a closed form for every
+    ratio of point light to ambient, and the score is one pass over the
+    samples (variable projection). Directions start from a Fibonacci sphere
+    of ``2 candidates``. The final fit at the found position uses
+    order 2 by alternating least squares and drops outliers beyond 2.5
+    robust standard deviations of the log residual, twice; if that ambient
+    has a negative mean or is negative on more than 2 % of the samples,
+    orders 1 and then 0 are fitted instead (never on the synthetic rooms;
+    on 2 of the 9 real frames with their raw depth and normals). Measured at
+    640x480 on the synthetic rooms (2026-12-14, converged fit on side-window
+    normals), distance of the found light to the true one, raw | refined
+    depth: seed 0 (tuning) 0.30 | 0.25 m, seeds 1-3 0.18-0.49 | 0.14-0.37 m.
+    With
+    ``ao`` (``ao_t_min`` 0.1 m) seed 0's reflectance si-MSE / input-as-albedo
+    in :func:`decompose` went from 0.639 | 0.575 to 0.555 | 0.531
+    (``ao_t_min`` 0.2: 0.580 | 0.555; 0.05 at 320x240: worse than none on raw
+    inputs).
+    """
+    import cv2
+    from scipy.cluster.vq import kmeans2
+
+    from .geometry import ambient_obscurance, depth_raycaster
+    from .sh import lambert_bands, sh_basis
+
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"estimate_room_light: ridge must be a number >= 0, got {ridge!r}")
+    if normal_window is not None and not (np.isfinite(normal_window) and normal_window > 0):
+        raise ValueError(f"estimate_room_light: normal_window must be > 0 pixels or None, got {normal_window!r}")
+    if int(max_lights) != max_lights or max_lights < 0:
+        raise ValueError(f"estimate_room_light: max_lights must be an integer >= 0, got {max_lights!r}")
+    kinds = tuple(kinds)
+    if not kinds or any(kd not in LIGHT_KINDS for kd in kinds):
+        raise ValueError(f"estimate_room_light: kinds must be a non-empty subset of {LIGHT_KINDS}, got {kinds!r}")
+    if not (np.isfinite(shadow_softness) and shadow_softness >= 0):
+        raise ValueError(f"estimate_room_light: shadow_softness must be >= 0, got {shadow_softness!r}")
+    rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
+    h_full, w_full = rgb.shape[:2]
+    f = max(1, int(np.ceil(w_full / float(max_width))))
+    if f > 1:  # work at <= max_width: colour block-averaged, geometry sampled at the block centres
+        h, w = h_full // f, w_full // f
+        rgb = cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        sl = (slice(f // 2, h * f, f), slice(f // 2, w * f, f))
+        depth, mask, normals = np.asarray(depth)[sl], np.asarray(mask)[sl], np.asarray(normals)[sl]
+        intrinsics = intrinsics.scaled(w, h)
+    h, w = rgb.shape[:2]
+    geo = _with_geometry(mask, depth, normals)
+    if geo.sum() < _ROOM_LIGHT_MIN_PIXELS:
+        raise ValueError(
+            f"estimate_room_light needs >= {_ROOM_LIGHT_MIN_PIXELS} pixels with depth and normal, got {int(geo.sum())}"
+        )
+    if normal_window is not None:
+        from .geometry import scale_window, side_window_normals
+
+        radius = scale_window(normal_window, w)
+        sw = side_window_normals(np.where(geo, depth, 0.0).astype(np.float32), geo, intrinsics, radius=radius)
+        normals = np.where(geo[..., None], sw, 0.0).astype(np.float32)
+    dfill, nfill = fill_nearest(geo, np.asarray(depth, np.float32), np.asarray(normals, np.float32))
+    scene, _ = depth_raycaster(np.where(geo, depth, 0).astype(np.float32), geo, intrinsics, max_jump=max_jump)
+    pts = backproject(dfill, intrinsics).reshape(-1, 3).astype(np.float64)
+    nrm = nfill.reshape(-1, 3).astype(np.float64)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+
+    # chromaticity segments
+    sig = max(1.0, 3.0 * w / 320.0)
+    blur = ndimage.gaussian_filter(np.maximum(rgb, 0.0), (sig, sig, 0.0), mode="nearest")
+    eps = 1e-3 * max(float(np.percentile(blur @ LUMA_WEIGHTS, 99)), 1e-12)
+    chrom = ((blur[..., :2] + eps) / (blur.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)
+    flat_geo = geo.ravel()
+    pts_c = chrom[flat_geo]
+    # a gray or one-coloured image has fewer distinct chromaticities than clusters: k-means++ would divide
+    # by zero and leave clusters empty (warnings for the user, nothing wrong with the labels)
+    k_c = max(1, min(int(clusters), len(np.unique(np.round(pts_c, 4), axis=0))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
+        _, lab = kmeans2(pts_c, k_c, minit="++", seed=np.random.default_rng(seed))
+    seg_full = np.full(h * w, -1)
+    seg_full[flat_geo] = lab
+
+    stride = max(1, int(round(np.sqrt(flat_geo.sum() / float(samples)))))
+    sub = np.zeros((h, w), bool)
+    sub[::stride, ::stride] = True
+    idx = np.flatnonzero(sub.ravel() & flat_geo)
+    seg_ids, seg = np.unique(seg_full[idx], return_inverse=True)
+    k = int(seg.max()) + 1
+    y = (rgb @ LUMA_WEIGHTS).ravel()[idx]
+    p_s, n_s = pts[idx], nrm[idx]
+    bands = lambert_bands(2)
+    b_env = sh_basis(n_s, 2) * bands[None, :]
+    ao_s = np.ones(idx.size)
+    if ao:
+        # occluders nearer than ao_t_min are the sensor's own noisy surface: ignored
+        ao_s = ambient_obscurance(scene, p_s, n_s, t_min=ao_t_min)
+        b_env = b_env * ao_s[:, None]
+
+    ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
+    onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))
+    yy = float(np.sum(y * y))
+
+    aperture = {"s": None}  # the image's lit mask on the samples, for a sun through an unseen opening
+
+    def terms(kind, vecs, p_, n_):
+        if kind == "point":
+            return _point_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
+        g = _directional_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
+        if kind == "aperture":  # only on the samples: lit where the image is much brighter than the ambient fit
+            g = g * aperture["s"][None]
+        return g
+
+    def search(kind, base, rng):
+        """Best position (point) or direction (directional) of one more light on top of ``base``."""
+        b_ = np.bincount(seg, y * base, k)
+        d_ = np.bincount(seg, base * base, k)
+
+        def energies(vecs):
+            # y = c_k (base + t g): for a fixed ratio t the per-segment scales c_k are closed-form, so
+            # SSE(t) follows from per-segment sums (variable projection)
+            g = terms(kind, vecs, p_s, n_s)  # (C, P)
+            c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
+            e_ = np.asarray(onehot.T @ (g * base).T).T
+            f_ = np.asarray(onehot.T @ (g * g).T).T
+            gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
+            t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
+            num = (b_[None, None] + t * c_[:, None]) ** 2
+            den = np.maximum(d_[None, None] + 2 * t * e_[:, None] + t * t * f_[:, None], 1e-12)
+            return yy - (num / den).sum(axis=2).max(axis=1)
+
+        if kind == "point":  # random candidates in the box of the points, then shrinking balls
+            cand = lo + rng.random((int(candidates), 3)) * (hi - lo)
+            radius = 0.1 * float(np.linalg.norm(hi - lo))
+        else:  # directions: a Fibonacci sphere, then shrinking cones
+            cand = _fibonacci_sphere(2 * int(candidates))
+            radius = 0.25
+        e = energies(cand)
+        vec, best = cand[int(np.argmin(e))], float(np.min(e))
+        for _ in range(int(refine_rounds)):
+            cand = vec[None] + rng.normal(0.0, radius, (int(candidates) // 2, 3))
+            if kind != "point":
+                cand /= np.maximum(np.linalg.norm(cand, axis=1, keepdims=True), 1e-12)
+            e = energies(cand)
+            if float(np.min(e)) < best:
+                vec, best = cand[int(np.argmin(e))], float(np.min(e))
+            radius *= 0.6
+        return np.asarray(vec, dtype=np.float64), best
+
+    def fit(components):
+        """ALS fit of the ambient (orders 2, 1, 0) plus the lights' powers at fixed geometry."""
+        cols = [terms(kind, vec, p_s, n_s)[0] for kind, vec in components]
+        for order in (2, 1, 0):
+            nb = (order + 1) ** 2
+            basis = np.concatenate([b_env[:, :nb]] + [c[:, None] for c in cols], axis=1)
+            wts = np.ones(idx.size)
+            pen = np.zeros(basis.shape[1])
+            pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the lights stay free
+            theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
+            for _ in range(2):  # robust refit: texture and shadow-edge outliers of the log residual
+                r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
+                med = np.median(r)
+                mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
+                wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
+                theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
+            if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
+                theta = -theta
+            # an ambient that is negative for many normals is an over-fit: drop to a lower order
+            if theta[0] > 0 and np.mean(b_env[:, :nb] @ theta[:nb] <= 0) <= 0.02:
+                break
+        theta[nb:] = np.maximum(theta[nb:], 0.0)  # a light of negative power is no light
+        r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
+        return {"theta": theta, "rho": rho, "nb": nb, "basis": basis, "resid": r - np.median(r)}
+
+    def bic(model, n_lights_params, clip):
+        # truncated-quadratic log residual (texture and unmodelled edges are outliers) on all samples
+        loss = float(np.sum(np.minimum(model["resid"] ** 2, clip * clip)))
+        n_par = k + model["nb"] + n_lights_params
+        return idx.size * np.log(max(loss, 1e-300) / idx.size) + n_par * np.log(idx.size)
+
+    lo, hi = np.percentile(pts[flat_geo], 2, axis=0), np.percentile(pts[flat_geo], 98, axis=0)
+    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    components: list = []
+    model = fit(components)
+    # the samples much brighter (x 1.65) than the ambient-only fit: a sun's lit patch when its occluder
+    # (a window frame, trees) is not in the depth mesh; the "aperture" kind uses it as the sun's visibility
+    aperture["s"] = (model["resid"] > 0.5).astype(np.float64)
+    clip = 2.5 * 1.4826 * float(np.median(np.abs(model["resid"]))) + 1e-12  # fixed from the ambient-only fit
+    n_par = 0
+    score = bic(model, n_par, clip)
+    selection = [("ambient", score)]
+    for round_ in range(int(max_lights)):
+        if round_ == 0:  # against a constant ambient (times AO), as the single-light fit always did
+            base = ao_s.copy()
+        else:
+            base = np.maximum(model["basis"] @ model["theta"], 0.0)
+            base = base / max(float(np.median(base[base > 0])) if np.any(base > 0) else 1.0, 1e-12)
+        found = []
+        tries = list(kinds)
+        if "directional" in kinds and aperture_lights and not any(kd == "aperture" for kd, _ in components):
+            tries.append("aperture")
+        for j, kind in enumerate(tries):
+            rng = np.random.default_rng(seed if (round_ == 0 and j == 0) else [seed, round_, j])
+            vec, e = search(kind, base, rng)
+            found.append((e, kind, vec))
+        _, kind, vec = min(found, key=lambda t: t[0])
+        trial = fit(components + [(kind, vec)])
+        extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
+        trial_score = bic(trial, n_par + extra, clip)
+        selection.append((f"+{kind}", trial_score))
+        if not trial_score < score - float(min_gain) * idx.size:
+            break
+        components, model, score, n_par = components + [(kind, vec)], trial, trial_score, n_par + extra
+    theta, nb = model["theta"], model["nb"]
+    irr = np.zeros(9)
+    irr[:nb] = bands[:nb] * theta[:nb]  # the fit's unknowns are radiance (basis Y_lm A_l): E_lm = A_l L_lm
+    powers = [float(v) for v in theta[nb:]]
+    lights = [FittedLight("directional" if kind == "aperture" else kind, np.asarray(vec, np.float64), pw,
+                          kind == "aperture") for (kind, vec), pw in zip(components, powers, strict=True)]
+    # key light first: the largest mean contribution over the samples
+    contrib = [pw * float(np.mean(model["basis"][:, nb + i])) for i, pw in enumerate(powers)]
+    lights = [lights[i] for i in np.argsort(contrib)[::-1]]
+
+    ao_all = np.ones(h * w)
+    if ao:  # on every 4th pixel, resized bilinearly: AO is smooth and the guide is blurred
+        q = np.zeros((h, w), bool)
+        q[::4, ::4] = True
+        hq, wq = (h + 3) // 4, (w + 3) // 4
+        ao_q = ambient_obscurance(scene, pts[q.ravel()], nrm[q.ravel()], t_min=ao_t_min).reshape(hq, wq)
+        ao_all = cv2.resize(ao_q, (wq * 4, hq * 4), interpolation=cv2.INTER_LINEAR)[:h, :w].ravel()
+    amb = sh_basis(nrm, 2) @ irr * ao_all
+    s_all, s_free, s_soft = amb.copy(), amb.copy(), amb.copy()
+    soft = max(0.0, float(shadow_softness)) * w
+    per_light = []
+    for lt in lights:
+        g = terms(lt.kind, lt.vector, pts, nrm)[0]
+        if lt.kind == "point":
+            g0 = _point_irradiance(pts, nrm, lt.vector).astype(np.float64)
+        else:
+            g0 = np.maximum(nrm @ lt.vector, 0.0)
+        per_light.append((g, g0, np.where(g0 > 0, (g > 0).astype(np.float64), 0.0)))
+    if (image_shadows or lights and lights[0].aperture) and lights:
+        # the key light's visibility from the image where the fit can read it: y = rho_k (S_other + P g0 v),
+        # so v = (y / rho_k - S_other) / (P g0), clipped to [0, 1] and median-filtered against texture.
+        # It sees the shadows of occluders the depth mesh lacks (a window frame behind the camera)
+        g_k, g0_k, vis_k = per_light[0]
+        other = amb + sum(lt.intensity * pl[0] for lt, pl in zip(lights[1:], per_light[1:], strict=True))
+        rho_lab = np.full(int(clusters), np.nan)
+        rho_lab[seg_ids] = model["rho"]
+        rho_pix = np.where(seg_full >= 0, rho_lab[np.maximum(seg_full, 0)], np.nan)
+        contrib = lights[0].intensity * g0_k
+        readable = np.isfinite(rho_pix) & (rho_pix > 0) & (contrib > 0.25 * np.maximum(other, 1e-12))
+        y_all = (rgb @ LUMA_WEIGHTS).ravel()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v_img = np.clip((y_all / rho_pix - other) / np.maximum(contrib, 1e-12), 0.0, 1.0)
+        # hard shadows: lit where v > 1/2, then a morphological closing over 4 % of the width fills the
+        # dark cells of a same-chroma texture inside a lit patch (a shadow must be larger than that)
+        lit = np.where(readable, v_img > 0.5, vis_k > 0.5).reshape(h, w).astype(np.uint8)
+        size = max(3, int(round(0.04 * w)) | 1)
+        lit = cv2.morphologyEx(lit, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+        v_img = lit.ravel().astype(np.float64) * (g0_k > 0)
+        per_light[0] = (g0_k * v_img, g0_k, v_img)
+    for lt, (g, g0, vis) in zip(lights, per_light, strict=True):
+        if soft > 0:  # soft edges: normalised blur of the visibility over the pixels the light faces
+            faces = (g0 > 0).reshape(h, w).astype(np.float64)
+            num = ndimage.gaussian_filter(vis.reshape(h, w), soft, mode="nearest")
+            den = ndimage.gaussian_filter(faces, soft, mode="nearest")
+            vis_soft = np.where(faces > 0, num / np.maximum(den, 1e-12), 0.0).ravel()
+        else:
+            vis_soft = vis
+        s_all += lt.intensity * g
+        s_free += lt.intensity * g0
+        s_soft += lt.intensity * g0 * vis_soft
+    top = float(np.percentile(s_all, 99))
+    if not np.isfinite(top) or top <= 0:
+        raise ValueError("estimate_room_light: the fitted shading is not positive")
+    s_all = np.maximum(s_all, 0.01 * top).reshape(h, w)
+    top_free = max(float(np.percentile(s_free, 99)), top)
+    s_free = np.maximum(s_free, 0.01 * top_free).reshape(h, w)
+    s_soft = np.maximum(s_soft, 0.01 * top_free).reshape(h, w)
+    shadow = np.clip(s_soft / s_free, 0.01, 1.0)
+    labels = seg_full.reshape(h, w).astype(np.int32)
+    if f > 1:  # back to the input size, bilinear in the log (the guide is blurred further anyway)
+        labels = cv2.resize(labels, (w_full, h_full), interpolation=cv2.INTER_NEAREST)
+        up = lambda a: np.exp(cv2.resize(np.log(a), (w_full, h_full), interpolation=cv2.INTER_LINEAR))  # noqa: E731
+        s_all, s_free, shadow = up(s_all), up(s_free), np.minimum(up(shadow), 1.0)
+    first_point = next((lt for lt in lights if lt.kind == "point"), None)
+    log.info("light fit: %s; chosen %s", [(d, round(float(v), 1)) for d, v in selection],
+             [(lt.kind, np.round(lt.vector, 2).tolist(), round(lt.intensity, 3)) for lt in lights])
+    return RoomLight(
+        irradiance=irr,
+        light_position=np.zeros(3) if first_point is None else first_point.vector,
+        light_intensity=0.0 if first_point is None else float(first_point.intensity),
+        shading=s_all.astype(np.float32),
+        segments=k,
+        lights=tuple(lights),
+        unshadowed=s_free.astype(np.float32),
+        shadow=shadow.astype(np.float32),
+        selection=tuple(selection),
+        labels=labels,
+    )
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (deterministic)."""
+    i = np.arange(int(n)) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
