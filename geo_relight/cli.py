@@ -127,8 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument(
         "--depth-upsample", default="guided", choices=("guided", "nearest", "none"),
-        help="depth smaller than the color: joint-bilateral upsampling guided by the color (default), nearest "
-        "samples, or none (work at the depth's resolution)",
+        help="depth smaller than the color: guided (default: bilinear within surfaces, edges placed by the color), "
+        "nearest samples, or none (work at the depth's resolution)",
     )
     d.add_argument(
         "--depth-intrinsics",
