@@ -31,15 +31,33 @@ import numpy as np
 
 from .io import linear_to_srgb, srgb_to_linear
 
-__all__ = ["noise_sigma", "denoise", "DEFAULT_STRENGTH"]
+__all__ = ["noise_sigma", "relative_noise", "denoise", "DEFAULT_STRENGTH", "DEFAULT_TEMPLATE", "DEFAULT_SECOND_PASS"]
 
 #: NL-means ``h`` in units of the estimated noise sigma. Chosen on synthetic
-#: room seed 0 (the tuning scene; real pipeline of 2026-12-13, 320x240, mean
-#: si-PSNR of the benchmark's 10 add_light edits with cast shadows; 30.04 dB
-#: without denoising): 0.3: 30.63, 0.5: 31.44, 0.6: 31.52, 0.7: 31.55, 0.8: 31.54,
-#: 1.0: 31.21, 1.4: 29.62, 2.0: 28.09 dB. Stronger filtering flattens
-#: texture, and the relit image shows it.
+#: room seed 0 (the tuning scene; real pipeline, 320x240, mean si-PSNR of the
+#: benchmark's 10 add_light edits with cast shadows). With 7x7 patches and one
+#: pass (run of 2026-12-13; 30.04 dB without denoising): 0.3: 30.63, 0.5: 31.44,
+#: 0.6: 31.52, 0.7: 31.55, 0.8: 31.54, 1.0: 31.21, 1.4: 29.62, 2.0: 28.09 dB.
+#: Stronger filtering flattens texture, and the relit image shows it. With the
+#: 3x3 patches and the second pass of 2026-12-15 see :data:`DEFAULT_TEMPLATE`.
 DEFAULT_STRENGTH = 0.7
+
+#: NL-means patch (template) size in pixels. 3 since 2026-12-15 (7, OpenCV's default, before). Seed 0,
+#: real pipeline, 320x240, the 10 add_light edits (si-PSNR dB / SSIM / log-luma gradient error), one
+#: pass: 7x7 at 0.7: 31.52 / 0.937 / 0.0584; 5x5 at 0.7: 31.76 / 0.944 / 0.0519; 3x3 at 0.6 / 0.7 /
+#: 0.8 / 0.9: 31.96 / 32.02 / 32.02 / 31.96 dB, gradient error 0.0484 / 0.0453 / 0.0438 / 0.0438.
+#: Smaller patches find more similar neighbours in texture and in the dark, so they remove more
+#: noise for the same blur (docs/notes/relight_holes_noise.md).
+DEFAULT_TEMPLATE = 3
+
+#: ``h`` of a second NL-means pass over the first one's output, as a fraction of the first's (0: one
+#: pass). The second pass matches patches on an image with less noise, so it removes what the first
+#: left without flattening more texture. Seed 0 as above (with the inpainted holes), 3x3 patches:
+#: one pass at 0.8: 32.51 dB / 0.953 / 0.0418; 0.7 then 0.4: 32.46 / 0.953 / 0.0384; 0.6 then 0.6:
+#: 32.43 / 0.953 / 0.0385; 0.5 then 0.5: 32.43 / 0.953 / 0.0408. At 640x480 (seed 0, true shading
+#: ratio on the denoised input, 4 edits): one pass 0.7: 41.90 dB / 0.980 / 0.0311; 0.7 then 0.4:
+#: 42.04 / 0.986 / 0.0194.
+DEFAULT_SECOND_PASS = 0.6
 
 #: Share of the pixels (by Sobel gradient magnitude) that the noise estimate keeps (Tai & Yang 2008).
 _EDGE_PERCENTILE = 90.0
@@ -95,12 +113,36 @@ def noise_sigma(rgb: np.ndarray) -> float:
     return _sigma_of_encoded(_encode(rgb)[0])
 
 
-def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float | None = None) -> np.ndarray:
+def relative_noise(rgb: np.ndarray) -> float:
+    """Visible noise of an image: its :func:`noise_sigma` over its mean encoded luma (both in 8-bit levels).
+
+    Invariant to the image's scale (both are measured in the encoding of
+    :func:`noise_sigma`, relative to the 99.9th percentile). Issue 13's
+    criterion: an edit must not raise it above the input's.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float
+        Linear RGB, any scale.
+
+    Returns
+    -------
+    ratio : float
+        0 for a noise-free flat image; 0 too for an all-black one.
+    """
+    q = _encode(rgb)[0]
+    mean = float((q.astype(np.float64) @ _LUMA).mean())
+    return _sigma_of_encoded(q) / mean if mean > 0 else 0.0
+
+
+def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float | None = None,
+            template: int = DEFAULT_TEMPLATE, second_pass: float = DEFAULT_SECOND_PASS) -> np.ndarray:
     """NL-means denoising of a linear image in its 8-bit sRGB encoding.
 
-    OpenCV's ``fastNlMeansDenoisingColored`` (Buades et al. 2005; 7x7
-    patches, 21x21 search, luma and colour filtered with the same ``h``)
-    with ``h = strength * sigma``. Only the denoiser's *change* is decoded
+    OpenCV's ``fastNlMeansDenoisingColored`` (Buades et al. 2005;
+    ``template`` x ``template`` patches, 21x21 search, luma and colour
+    filtered with the same ``h``) with ``h = strength * sigma``, then once
+    more over its own output with ``second_pass * h``. Only the denoiser's *change* is decoded
     and added to the input, so an input finer than 8 bits keeps its
     precision where nothing was removed.
 
@@ -113,11 +155,16 @@ def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float
         ``h`` in units of ``sigma`` (>= 0; 0 returns a copy).
     sigma : float, optional
         Noise of the encoded luma in 8-bit levels; default :func:`noise_sigma`.
+    template : int
+        Patch size in pixels, odd, >= 1 (:data:`DEFAULT_TEMPLATE`).
+    second_pass : float
+        ``h`` of the second pass as a fraction of the first's, >= 0; 0: one
+        pass (:data:`DEFAULT_SECOND_PASS`).
 
     Returns
     -------
     denoised : (H, W, 3) float32
-        Linear, same units as ``rgb``, >= 0. About 0.3 s at 640x480.
+        Linear, same units as ``rgb``, >= 0. About 0.6 s at 640x480 (two passes).
     """
     import cv2
 
@@ -125,10 +172,17 @@ def denoise(rgb: np.ndarray, *, strength: float = DEFAULT_STRENGTH, sigma: float
         raise ValueError(f"strength must be a number >= 0, got {strength!r}")
     if sigma is not None and not (math.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"sigma must be a number >= 0 (8-bit levels), got {sigma!r}")
+    if int(template) != template or template < 1 or template % 2 == 0:
+        raise ValueError(f"template must be an odd patch size >= 1 in pixels, got {template!r}")
+    if not (math.isfinite(second_pass) and second_pass >= 0):
+        raise ValueError(f"second_pass must be a number >= 0 (a fraction of h; 0: one pass), got {second_pass!r}")
     q, white, img = _encode(rgb)
     h = float(strength) * (_sigma_of_encoded(q) if sigma is None else float(sigma))
     if h <= 0:
         return np.maximum(img, 0.0)
-    d = cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(q), None, h, h, 7, 21)
+    d = cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(q), None, h, h, int(template), 21)
+    if second_pass > 0:
+        h2 = float(second_pass) * h
+        d = cv2.fastNlMeansDenoisingColored(d, None, h2, h2, int(template), 21)
     change = srgb_to_linear(d.astype(np.float32) / 255.0) - srgb_to_linear(q.astype(np.float32) / 255.0)
     return np.maximum(img + white * change, 0.0).astype(np.float32)

@@ -89,6 +89,7 @@ from geo_relight.lighting import (
     estimate_local_lighting,
     fill_normals,
 )
+from geo_relight.inpaint import HoleFill, InpaintConfig
 from geo_relight.render import MODELS, LightingState, Samples, Shading, compile_edits, render_shading
 from geo_relight.visibility import ShadowCache, cap_samples
 from geo_relight.visibility import cap_visibility as light_visibility
@@ -124,6 +125,10 @@ MODES = ("global", "local")
 #: Default of ``Relighter(default_mode=...)`` and ``relight --mode``: global until local measures better
 #: (docs/notes/local_lighting.md).
 DEFAULT_MODE = "global"
+
+#: Default of ``Relighter(inpaint=...)``: the shading change of pixels without depth is inpainted from the
+#: surrounding surface (:mod:`geo_relight.inpaint`); None relights them with the nearest valid normal.
+DEFAULT_INPAINT = InpaintConfig()
 
 #: Default of ``Relighter(cast_shadows=...)`` when depth and intrinsics are given: on, because it
 #: raised si-PSNR for both models and both decompositions on the benchmark (module docstring).
@@ -268,6 +273,7 @@ class Relighter:
         denoise: float = _dn.DEFAULT_STRENGTH,
         local: LocalLighting | None = None,
         default_mode: str | None = None,
+        inpaint: InpaintConfig | None = DEFAULT_INPAINT,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -328,6 +334,10 @@ class Relighter:
         self.default_mode = DEFAULT_MODE if default_mode is None else default_mode
         if self.default_mode not in MODES:
             raise ValueError(f"default_mode must be one of {MODES}, got {default_mode!r}")
+        if inpaint is not None and not isinstance(inpaint, InpaintConfig):
+            raise TypeError(f"inpaint must be a geo_relight.inpaint.InpaintConfig or None, got {type(inpaint).__name__}")
+        self.inpaint = inpaint
+        self._holes = None  # the HoleFill, built with the first samples
         self._samples: dict = {}
         self._init_shadows(depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance)
 
@@ -447,6 +457,34 @@ class Relighter:
             envmap_method=self.envmap_method, mean_irradiance=self.mean_irradiance,
             local_environments=self.local.environments if mode == "local" else None)
 
+    def hole_fill(self) -> HoleFill | None:
+        """The :class:`geo_relight.inpaint.HoleFill` of the pixels without depth (None if off or no hole).
+
+        Built on first use (a sparse LU of the hole pixels, 0.1-0.3 s at
+        640 x 480 for 10 % holes), guided by the input ``R * shadow * S``.
+        """
+        if self.inpaint is None or self._valid_flat.all() and self.inpaint.margin == 0:
+            return None
+        if self._holes is None:
+            guide = self._rh * np.maximum(self._s0, 0.0)[..., None]
+            self._holes = HoleFill(self.valid, guide, self.inpaint)
+        return self._holes if self._holes.size else None
+
+    @property
+    def inpainted(self) -> np.ndarray:
+        """(H, W) bool: the pixels whose shading change is inpainted (:mod:`geo_relight.inpaint`).
+
+        The pixels without depth (``~mask``, the bundle's ``mask.npy``) and
+        the valid pixels within ``inpaint.margin`` of them; all False when
+        ``inpaint=None`` (every pixel relit from its normal, holes with the
+        nearest valid one).
+        """
+        fill = self.hole_fill()
+        out = np.zeros(self.shape, bool)
+        if fill is not None:
+            out.reshape(-1)[fill.holes] = True
+        return out
+
     def samples(self, mode: str | None = None) -> Samples:
         """The image's pixels as :class:`geo_relight.render.Samples` (normals filled, base shading, detail).
 
@@ -458,12 +496,13 @@ class Relighter:
         got = self._samples.get(mode)
         if got is None:
             pts = None if self.shadows is None else self.shadows.points
+            fill = self.hole_fill()
             if mode == "local":
                 got = Samples(self._normals_t, self._basis_t, self._s0_flat, self.local.detail.reshape(-1), pts,
-                              self.local.weights, self._valid_flat)
+                              self.local.weights, self._valid_flat, fill)
             else:
                 got = Samples(self._normals_t, self._basis_t, self._s0_flat, self._detail_flat, pts, None,
-                              self._valid_flat)
+                              self._valid_flat, fill)
             self._samples[mode] = got
         return got
 

@@ -377,6 +377,12 @@ class Samples:
         pixel indices.
     valid : (P,) bool
         Samples whose shading defines a gamma edit's reference.
+    holes : geo_relight.inpaint.HoleFill, optional
+        For the pixels of an image: the samples without depth (its
+        :attr:`~geo_relight.inpaint.HoleFill.holes`), whose shading change
+        is inpainted from the others instead of rendered from their
+        normals (see :func:`render_shading`). Its ``shading`` must be this
+        ``shading``. None: every sample is rendered from its normal.
     """
 
     normals_t: np.ndarray
@@ -386,6 +392,7 @@ class Samples:
     points: np.ndarray | None = None
     weights: object | None = None
     valid: np.ndarray | None = None
+    holes: object | None = None
 
     @property
     def size(self) -> int:
@@ -398,7 +405,7 @@ class Samples:
 
     @classmethod
     def from_arrays(cls, normals, *, shading=None, detail=None, points=None, weights=None, valid=None,
-                    basis_t=None) -> Samples:
+                    basis_t=None, holes=None) -> Samples:
         """Check and pack per-sample arrays (any leading shape is flattened to ``P``).
 
         Parameters
@@ -414,6 +421,9 @@ class Samples:
             Default: every sample.
         basis_t : (9, P) float32, optional
             A precomputed ``sh_basis(normals, 2).T``.
+        holes : geo_relight.inpaint.HoleFill, optional
+            The samples are the pixels of an image (row-major) and these are
+            its holes; needs ``shading``.
         """
         n = np.asarray(normals, dtype=np.float32)
         if n.shape[-1:] != (3,):
@@ -442,8 +452,11 @@ class Samples:
         s0 = flat(shading, "shading")
         if s0 is not None:
             s0 = np.where(np.isfinite(s0), s0, np.float32(0.0))
+        if holes is not None and (s0 is None or holes.known.size != p):
+            raise ValueError(f"holes is for {holes.known.size} pixels with a base shading; got {p} samples"
+                             f"{' and no shading' if s0 is None else ''}")
         return cls(np.ascontiguousarray(n.T), basis_t, s0, flat(detail, "detail"), flat(points, "points", (3,)),
-                   weights, v)
+                   weights, v, holes)
 
 
 class Shading(NamedTuple):
@@ -469,6 +482,11 @@ def _blend(coef: np.ndarray, weights) -> np.ndarray:
     flat = coef.reshape(k, -1).astype(np.float32)
     out = weights @ flat
     return np.asarray(out, dtype=np.float32).reshape((-1,) + coef.shape[1:])
+
+
+def _uniform(de: np.ndarray) -> bool:
+    """True when the K lightings' changes are equal (one change for every sample)."""
+    return de.shape[0] == 1 or bool(np.allclose(de, de[:1], rtol=0, atol=1e-12 * max(np.abs(de).max(), 1e-300)))
 
 
 def _sh_irradiance(de: np.ndarray, samples: Samples):
@@ -528,6 +546,102 @@ def _base_shading(state: LightingState, samples: Samples) -> np.ndarray:
     return g[:, None] if g is not None else c
 
 
+# --- holes: the shading change inpainted from the surrounding samples ------------------------------
+
+
+def _same_object_cached(fill, key, obj, make):
+    """``fill.cached`` for a value derived from ``obj`` (an array, keyed by its id): rebuilt if the id was reused."""
+    got = fill.cached(key, lambda: (obj, make()))
+    if got[0] is not obj:
+        fill._cache.pop(key, None)
+        got = fill.cached(key, lambda: (obj, make()))
+    return got[1]
+
+
+def _light_key(light) -> tuple:
+    if light.kind == "point":
+        return ("point", tuple(np.round(np.asarray(light.position, np.float64), 9)), float(light.radius_m))
+    return ("cap", tuple(np.round(np.asarray(light.direction, np.float64), 12)), float(light.radius_deg))
+
+
+class _HoleStep:
+    """One :class:`ShadeStep`'s ratio ``gain + Delta / S_in`` at the hole samples (:mod:`geo_relight.inpaint`).
+
+    The first step starts from the base shading, which never changes: its
+    fields (the nine SH basis functions times the detail, each light's
+    transfer) are inpainted once and cached in the :class:`HoleFill`; a
+    later step (after a gamma) inpaints its whole ``Delta`` in one solve.
+    """
+
+    def __init__(self, fill, samples: Samples, s_in: np.ndarray, first: bool, detail):
+        self.fill, self.samples, self.first, self.detail = fill, samples, first, detail
+        known = fill.known.reshape(-1)
+        self.known = known
+
+        def den_of(s):
+            eps = fill.config.eps * np.maximum(s[known].mean(axis=0), 1e-12)
+            den = np.maximum(s, eps.astype(np.float32))
+            return den, den[known].sum(axis=0, dtype=np.float64)
+
+        if first:
+            self.den, self.wsum = _same_object_cached(fill, ("base",), samples.shading, lambda: den_of(s_in))
+        else:
+            self.den, self.wsum = den_of(s_in)
+        self.ratio = None  # (N, C) inpainted Delta / S_in so far
+        self.delta = None  # (P, C) Delta still to inpaint (later steps)
+
+    def _add(self, r):
+        self.ratio = r if self.ratio is None else self.ratio + r
+
+    def _fill(self, field_num, field_den):
+        """Inpaint ``field_num / field_den``, its far value ``sum_K field_num / sum_K S_in``."""
+        num = np.asarray(field_num, np.float32)
+        avg = num[self.known].sum(axis=0, dtype=np.float64) / self.wsum
+        return self.fill.fill(num / field_den, avg)
+
+    def sh(self, de: np.ndarray, gray, col, uniform: bool):
+        """The SH change ``de`` (K, 9, 3) irradiance, rendered as ``gray`` (P,) or ``col`` (P, 3) (detail applied)."""
+        if self.first and uniform:
+            d = self.detail
+
+            def fields():
+                b = self.samples.basis_t.T  # (P, 9)
+                num = b if d is None else b * d[:, None]
+                return self._fill(num, self.den)
+
+            m = _same_object_cached(self.fill, ("sh", id(d)), d, fields)  # (N, 9)
+            self._add((m @ de[0][:, :1].astype(np.float32)) if gray is not None
+                      else m @ de[0].astype(np.float32))
+        else:
+            self._later(gray[:, None] if gray is not None else col)
+
+    def light(self, light, e: np.ndarray, scale: np.ndarray, visibility, exact: bool):
+        """A light's gray irradiance ``e`` (P,) (visibility and detail applied) times its ``scale`` (3,)."""
+        c = scale[:1] if np.all(scale == scale[0]) else scale  # gray lights keep a gray shading
+        c = c.astype(np.float32)[None, :]
+        if self.first:
+            key = ("light",) + _light_key(light) + (bool(exact), visibility, id(self.detail))
+            r = _same_object_cached(self.fill, key, self.detail, lambda: self._fill(e, self.den[:, 0]))
+            self._add(r[:, None] * c)
+        else:
+            self._later(e[:, None] * c)
+
+    def _later(self, delta):
+        self.delta = delta.astype(np.float32) if self.delta is None else self.delta + delta
+
+    def apply(self, s: np.ndarray, s_in: np.ndarray, gain: float) -> np.ndarray:
+        """``s`` with its hole rows replaced by ``S_in * (gain + ratio)``; ``s`` is a fresh array."""
+        if self.delta is not None:
+            self._add(self._fill(self.delta, self.den))
+        h = self.fill.holes
+        r = np.float32(gain) if self.ratio is None else np.float32(gain) + self.ratio
+        vals = s_in[h] * r
+        if vals.shape[1] != s.shape[1]:
+            vals = np.broadcast_to(vals, (len(h), s.shape[1]))
+        s[h] = vals
+        return s
+
+
 def render_shading(
     state: LightingState,
     samples: Samples,
@@ -577,6 +691,10 @@ def render_shading(
     if gamma_reference is not None and len(gamma_reference) != n_gamma:
         raise ValueError(f"gamma_reference must hold {n_gamma} values (one per gamma edit), got {len(gamma_reference)}")
     detail = samples.detail if model == "paper" else None
+    fill = samples.holes if samples.holes is not None and samples.holes.size else None
+    if fill is not None and (samples.shading is None or fill.known.size != samples.size):
+        raise ValueError(f"samples.holes is for {fill.known.size} pixels with a base shading; the samples have "
+                         f"{samples.size}{' and no shading' if samples.shading is None else ''}")
     s = base = _base_shading(state, samples)
     refs: list[float] = []
     for step in state.steps:
@@ -595,6 +713,8 @@ def render_shading(
             continue
         if step.is_identity:
             continue
+        s_in = s
+        holes = None if fill is None else _HoleStep(fill, samples, s_in, s_in is base, detail)
         if step.gain != 1.0:
             s = s * np.float32(step.gain)
         de = _BANDS[None, :, None] * step.sh_delta
@@ -608,6 +728,8 @@ def render_shading(
         if detail is not None:
             gray = None if gray is None else gray * detail
             col = None if col is None else col * detail[:, None]
+        if holes is not None and (gray is not None or col is not None):
+            holes.sh(de, gray, col, uniform=_uniform(de))
         for lt in lights:
             e = _light_transfer(lt, samples, exact_lights)
             if visibility is not None:
@@ -615,6 +737,8 @@ def render_shading(
             if detail is not None:
                 e *= detail  # before the colour broadcast: one channel of work
             scale = np.asarray(lt.rgb)
+            if holes is not None:
+                holes.light(lt, e, scale, visibility, exact_lights)
             if np.all(scale == scale[0]):
                 e *= np.float32(scale[0])
                 gray = e if gray is None else gray + e
@@ -625,6 +749,10 @@ def render_shading(
             s = s + gray[:, None]
         if col is not None:  # col is a fresh (P, 3) array: accumulate into it
             s = np.add(col, s, out=col)
+        if holes is not None:
+            if s is s_in:
+                s = s.copy()
+            s = holes.apply(s, s_in, step.gain)
     if s is base:
         s = s.copy()  # the caller owns the result (the relighter clips it in place)
     return Shading(np.ascontiguousarray(s, dtype=np.float32), tuple(refs))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from geo_relight import baselines, envmap, relight, sh
+from geo_relight.inpaint import InpaintConfig
 from geo_relight.io import read_image_float, write_png8
 
 H, W = 48, 64
@@ -166,12 +167,15 @@ def test_environment_is_fitted_radiance(setup):
 
 def test_add_light_whole_sphere_known_answer(setup):
     # a cap of 180 degrees is a constant radiance k m: every normal gains pi k m (additive model)
-    rel, _ = make_relighter(setup)
+    rel, _ = make_relighter(setup, inpaint=InpaintConfig(max_distance=640))  # 64 px at 64 wide: no far pixel
     m = rel.environment0[0, 0] / (2 * math.sqrt(math.pi))
     out = rel.render([{"type": "add_light", "direction": [0, 0, 1], "radius_deg": 180, "intensity": 2}],
                      model="additive")
     want = setup["r"] * (setup["s"] + math.pi * 2 * m)[..., None]
-    np.testing.assert_allclose(out, want, rtol=1e-3)
+    known = ~rel.inpainted
+    np.testing.assert_allclose(out[known], want[known], rtol=1e-3)
+    # the hole gets its border's ratio (1 + pi k m / S nearby), not its own: close where S is smooth
+    np.testing.assert_allclose(out[~known], want[~known], rtol=0.06)
 
 
 @pytest.mark.parametrize("model", relight.MODELS)
@@ -260,13 +264,25 @@ def test_envmap_edit_round_trip_and_paint(setup, tmp_path):
         rel.render([{"type": "envmap", "path": str(tmp_path / "missing.png")}])
 
 
-def test_pixels_outside_the_mask_use_the_nearest_normal(setup):
-    rel, _ = make_relighter(setup)
+def test_pixels_outside_the_mask_use_the_nearest_normal_without_inpainting(setup):
+    rel, _ = make_relighter(setup, inpaint=None)
     light = [{"type": "add_light", "direction": [0, 0, -1], "radius_deg": 30, "intensity": 5}]
     ds = (rel.render(light, model="additive") - rel.render([])) / setup["r"]
-    assert np.isfinite(ds).all()
+    assert np.isfinite(ds).all() and not rel.inpainted.any()
     # the hole (rows 5-9, cols 5-11) gets the irradiance change of its border
     np.testing.assert_allclose(ds[7, 8], ds[7, 4], rtol=0.05)
+
+
+def test_pixels_outside_the_mask_get_the_inpainted_ratio(setup):
+    rel, _ = make_relighter(setup, inpaint=InpaintConfig(max_distance=640))  # 64 px at 64 wide: no far pixel
+    light = [{"type": "add_light", "direction": [0, 0, -1], "radius_deg": 30, "intensity": 5}]
+    ratio = (rel.render(light) / rel.render([]))[..., 0]
+    inp = rel.inpainted
+    assert inp[~setup["mask"]].all()
+    # the known pixels around the hole bound the inpainted ratio (the maximum principle)
+    ring = ~inp & (np.pad(inp, 1)[2:, 1:-1] | np.pad(inp, 1)[:-2, 1:-1] | np.pad(inp, 1)[1:-1, 2:]
+                   | np.pad(inp, 1)[1:-1, :-2])
+    assert ratio[ring].min() - 1e-4 <= ratio[inp].min() <= ratio[inp].max() <= ratio[ring].max() + 1e-4
 
 
 def test_relighter_errors(setup):
