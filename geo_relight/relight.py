@@ -80,6 +80,7 @@ import numpy as np
 from geo_relight import denoise as _dn
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
+from geo_relight.inpaint import HoleFill, InpaintConfig
 from geo_relight.lighting import (
     Lighting,
     LightingConfig,
@@ -89,7 +90,6 @@ from geo_relight.lighting import (
     estimate_local_lighting,
     fill_normals,
 )
-from geo_relight.inpaint import HoleFill, InpaintConfig
 from geo_relight.render import MODELS, LightingState, Samples, Shading, compile_edits, render_shading
 from geo_relight.visibility import ShadowCache, cap_samples
 from geo_relight.visibility import cap_visibility as light_visibility
@@ -335,7 +335,8 @@ class Relighter:
         if self.default_mode not in MODES:
             raise ValueError(f"default_mode must be one of {MODES}, got {default_mode!r}")
         if inpaint is not None and not isinstance(inpaint, InpaintConfig):
-            raise TypeError(f"inpaint must be a geo_relight.inpaint.InpaintConfig or None, got {type(inpaint).__name__}")
+            raise TypeError("inpaint must be a geo_relight.inpaint.InpaintConfig or None, "
+                            f"got {type(inpaint).__name__}")
         self.inpaint = inpaint
         self._holes = None  # the HoleFill, built with the first samples
         self._samples: dict = {}
