@@ -101,18 +101,21 @@ def lmse(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None, *, 
     return num / den if den > 0 else 0.0
 
 
-def si_psnr(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None) -> float:
+def si_psnr(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None, *,
+            gain_mask: np.ndarray | None = None) -> float:
     """Scale-invariant PSNR in dB: ``pred`` times its best global gain in linear, then PSNR in sRGB.
 
     Both images are linear RGB; after the gain both are sRGB-encoded (clipped
-    to [0, 1]) and compared with a peak of 1.
+    to [0, 1]) and compared with a peak of 1, over ``mask``. The gain is
+    fitted over ``gain_mask`` (default ``mask``): pass ``gain_mask`` to
+    score a part of an image (its holes, say) under the gain of the whole.
     """
     p = np.asarray(pred, dtype=np.float64)
     t = np.asarray(true, dtype=np.float64)
     if p.shape != t.shape:
         raise ValueError(f"pred {p.shape} and true {t.shape} shapes differ")
     m = _mask(p.shape[:2], mask)
-    a = best_gain(p, t, m)
+    a = best_gain(p, t, m if gain_mask is None else _mask(p.shape[:2], gain_mask))
     ps = linear_to_srgb(a * p).astype(np.float64)
     ts = linear_to_srgb(t).astype(np.float64)
     mse = float(np.mean((ps[m] - ts[m]) ** 2))
@@ -165,19 +168,22 @@ def luma(rgb: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected (H, W, 3) linear RGB or (H, W) luma, got shape {a.shape}")
 
 
-def _scaled_luma(pred, true, mask):
+def _scaled_luma(pred, true, mask, gain_mask=None):
     p, t = luma(pred), luma(true)
     if p.shape != t.shape:
         raise ValueError(f"pred {np.shape(pred)} and true {np.shape(true)} shapes differ")
     m = _mask(p.shape, mask)
-    if m.shape != p.shape:
-        raise ValueError(f"mask shape {m.shape} differs from the image's {p.shape}")
-    if not m.any():
-        raise ValueError("mask selects no pixel")
-    return best_gain(p, t, m) * p, t, m
+    g = m if gain_mask is None else _mask(p.shape, gain_mask)
+    for name, a in (("mask", m), ("gain_mask", g)):
+        if a.shape != p.shape:
+            raise ValueError(f"{name} shape {a.shape} differs from the image's {p.shape}")
+        if not a.any():
+            raise ValueError(f"{name} selects no pixel")
+    return best_gain(p, t, g) * p, t, m
 
 
-def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None) -> float:
+def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None, *,
+              gain_mask: np.ndarray | None = None) -> float:
     """SSIM of the sRGB-encoded luma after the best scale (Wang et al. 2004), averaged over ``mask``.
 
     Parameters
@@ -186,6 +192,8 @@ def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None
     mask : (H, W) bool, optional
         Pixels whose SSIM values are averaged (the windows still read their
         neighbours).
+    gain_mask : (H, W) bool, optional
+        Pixels the best scale is fitted on (default ``mask``).
 
     Returns
     -------
@@ -208,7 +216,7 @@ def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None
 
     from .io import linear_to_srgb
 
-    p, t, m = _scaled_luma(pred, true, mask)
+    p, t, m = _scaled_luma(pred, true, mask, gain_mask)
     ps = 255.0 * np.clip(linear_to_srgb(np.clip(p, 0.0, None)).astype(np.float64), 0.0, 1.0)
     ts = 255.0 * np.clip(linear_to_srgb(np.clip(t, 0.0, None)).astype(np.float64), 0.0, 1.0)
     q = cv2.quality.QualitySSIM_create(np.ascontiguousarray(ts))
@@ -218,7 +226,7 @@ def ssim_luma(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None
 
 
 def gradient_error(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None = None, *,
-                   eps: float = LOG_EPS) -> float:
+                   eps: float = LOG_EPS, gain_mask: np.ndarray | None = None) -> float:
     """``mean |grad log(Y + eps) - grad log(Y_gt + eps)|`` over both axes, ``Y`` the linear luma after the best scale.
 
     Parameters
@@ -228,6 +236,8 @@ def gradient_error(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None =
         Forward differences count when both pixels are inside.
     eps : float
         Offset of the log (1e-3), in the truth's linear units.
+    gain_mask : (H, W) bool, optional
+        Pixels the best scale is fitted on (default ``mask``).
 
     Returns
     -------
@@ -238,7 +248,7 @@ def gradient_error(pred: np.ndarray, true: np.ndarray, mask: np.ndarray | None =
     """
     if not eps > 0:
         raise ValueError(f"eps must be > 0, got {eps!r}")
-    p, t, m = _scaled_luma(pred, true, mask)
+    p, t, m = _scaled_luma(pred, true, mask, gain_mask)
     lp = np.log(np.clip(p, 0.0, None) + eps)
     lt = np.log(np.clip(t, 0.0, None) + eps)
     my, mx = _forward_pairs(m)

@@ -607,11 +607,15 @@ class _HoleStep:
             def fields():
                 b = self.samples.basis_t.T  # (P, 9)
                 num = b if d is None else b * d[:, None]
-                return self._fill(num, self.den)
+                return np.ascontiguousarray(self._fill(num, self.den).T)  # (9, N)
 
-            m = _same_object_cached(self.fill, ("sh", id(d)), d, fields)  # (N, 9)
-            self._add((m @ de[0][:, :1].astype(np.float32)) if gray is not None
-                      else m @ de[0].astype(np.float32))
+            mt = _same_object_cached(self.fill, ("sh", id(d)), d, fields)
+            coef = (de[0][:, :1] if gray is not None else de[0]).astype(np.float32)  # (9, C)
+            # nine scaled rows rather than an (N, 9) @ (9, C) product: BLAS is slow on that shape on a busy host
+            r = mt[0][:, None] * coef[0]
+            for k in range(1, 9):
+                r += mt[k][:, None] * coef[k]
+            self._add(r)
         else:
             self._later(gray[:, None] if gray is not None else col)
 

@@ -124,3 +124,20 @@ def test_relight_metrics_reject_bad_inputs(fn):
         fn(t, t, np.zeros(t.shape[:2], bool))
     with pytest.raises(ValueError, match="mask shape"):
         fn(t, t, np.ones((3, 3), bool))
+
+
+def test_gain_mask_scores_a_part_under_the_gain_of_the_whole():
+    t = _rng_image(3)
+    part = np.zeros(t.shape[:2], bool)
+    part[:, : t.shape[1] // 2] = True
+    p = t.copy()
+    p[part] *= 2.0  # the left half twice too bright: its own best gain (1/2) would hide that
+    whole = np.ones(t.shape[:2], bool)
+    assert M.si_psnr(p, t, part) == float("inf")
+    assert M.si_psnr(p, t, part, gain_mask=whole) < 30.0
+    own = M.ssim_luma(p, t, part)  # < 1 only where the windows reach into the other half
+    assert own > 0.97 and M.ssim_luma(p, t, part, gain_mask=whole) < own - 0.005
+    assert M.gradient_error(p, t, part) == pytest.approx(0.0, abs=1e-9)
+    assert M.gradient_error(p, t, part, gain_mask=whole) >= 0.0
+    with pytest.raises(ValueError, match="gain_mask selects no pixel"):
+        M.ssim_luma(p, t, part, gain_mask=np.zeros(t.shape[:2], bool))
