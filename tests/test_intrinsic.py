@@ -43,6 +43,10 @@ def _rays(h, w):
 #: geometry C_B is trustworthy, so its waiver of the intensity similarity is switched on (cb_waive),
 #: and the CG tolerance is tightened so that solver stopping does not blur the comparisons.
 EXACT = IntrinsicConfig(lle_reg=1e-3, gamma_s=4.0, cb_waive=1.0, tol=1e-5)
+#: The sphere-wall scene's distant light casts no shadow (its shading is ``0.2 + max(0, -n . l)`` everywhere),
+#: so the fit's directional light, whose shadows are ray cast through the depth mesh, is the wrong model there:
+#: it darkens the wall behind the sphere (reflectance si-MSE / input 0.57 with it, 0.23 without; 40x52).
+NO_SHADOW_SCENE = replace(EXACT, room_light_kinds=("point",))
 
 
 def sphere_wall_scene(h=60, w=80, noise=0.0, seed=0):
@@ -151,7 +155,7 @@ def test_invalid_depth_pixels_get_values():
     mask2 = mask & ~hole
     depth2 = np.where(mask2, depth, 0).astype(np.float32)
     n2 = np.where(mask2[..., None], n, 0).astype(np.float32)
-    res = decompose(rgb, depth2, mask2, n2, k, EXACT)
+    res = decompose(rgb, depth2, mask2, n2, k, NO_SHADOW_SCENE)
     assert res.lle_fraction == pytest.approx(mask2.mean())
     assert np.all(np.isfinite(res.reflectance[hole])) and np.all(res.shading[hole] > 0)
     assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
@@ -181,7 +185,7 @@ def test_structure_image_accepted():
     rgb, depth, mask, n, k, albedo, _s = sphere_wall_scene(40, 52)
     gray = rgb @ np.array([0.299, 0.587, 0.114], np.float32)  # an (H, W) structure layer
     for structure in (rgb, gray):
-        res = decompose(rgb, depth, mask, n, k, EXACT, structure=structure)
+        res = decompose(rgb, depth, mask, n, k, NO_SHADOW_SCENE, structure=structure)
         assert np.all(np.isfinite(res.reflectance))
         assert si_mse(res.reflectance, albedo) < 0.5 * si_mse(rgb, albedo)
 
@@ -350,16 +354,16 @@ def test_structure_image_does_not_hide_texture_from_reflectance_weights():
 
 def test_threaded_solver_matches_serial(monkeypatch):
     """The row-split products (threads) give exactly the single-thread result."""
-    from geo_relight import intrinsic
+    from geo_relight import solvers
 
     rng = np.random.default_rng(0)
     a = sp.random(1001, 1001, density=0.01, format="csr", random_state=1, dtype=np.float32)
     x = rng.random(1001).astype(np.float32)
     for parts in (1, 2, 3, 7):
-        np.testing.assert_array_equal(intrinsic._RowSplitMatrix(a, parts) @ x, a @ x)
+        np.testing.assert_array_equal(solvers.RowSplitMatrix(a, parts) @ x, a @ x)
     rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
     threaded = decompose(rgb, depth, mask, n, k)
-    monkeypatch.setattr(intrinsic, "_n_threads", lambda: 1)
+    monkeypatch.setattr(solvers, "n_threads", lambda: 1)
     serial = decompose(rgb, depth, mask, n, k)
     for name in ("reflectance", "shading", "shadow"):
         np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name))
@@ -435,8 +439,9 @@ def test_segment_als_recovers_the_true_room_lighting():
     # planar segments make a slow ALS valley: 30 rounds (the old fixed count) had band 1 at
     # (-0.31, 0.36, -0.01) against the true (-0.47, 0.08, 0.07); converged it is right.
     from geo_relight.geometry import backproject, depth_raycaster
-    from geo_relight.intrinsic import _point_light_terms, _segment_als
+    from geo_relight.lightfit import _segment_als
     from geo_relight.sh import lambert_bands, sh_basis
+    from geo_relight.visibility import point_light_terms as _point_light_terms
 
     sc = make_room_scene(1, 320, 240, textured=False, noise=False)
     depth = np.where(sc.mask, sc.depth_clean, 0).astype(np.float32)
@@ -504,3 +509,43 @@ def test_shading_guide_recovers_albedo():
                                                                    default.reflectance, plain.reflectance))
     assert e_true < 0.3 * min(e_in, e_plain)
     assert e_def < 0.9 * e_plain
+
+
+def test_shadow_prior_puts_cast_shadows_into_h():
+    # sun through a window (hard shadows of the window frame and the furniture), the noisy capture and its
+    # raw depth: with the shadow prior H < 0.7 covers the true shadow and spares the lit patch; measured
+    # 0.95 / 0.05 at this size (0.96 / 0.10 at 320x240), against 0.00 / 0.00 with the defaults
+    sc = make_room_scene(0, 160, 120, family="sun")
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    cfg = IntrinsicConfig(shadow_prior=1.0, aperture_lights=True, room_light_clusters=3)
+    res = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
+    assert np.mean(res.shadow[sc.key_shadow] < 0.7) > 0.8
+    assert np.mean(res.shadow[sc.key_lit] < 0.7) < 0.1
+    assert res.room_light.lights[0].kind == "directional"
+
+
+def test_sky_depth_is_no_surface():
+    # a renderer's sky (1e11, MPI Sintel) or NaN given straight to decompose: no error, finite output,
+    # the same result as 0 (missing) there
+    rgb, depth, mask, n, k, *_ = sphere_wall_scene(40, 52)
+    sky = depth.copy()
+    sky[:6] = 1e11
+    sky[6:8] = np.nan
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a = decompose(rgb, sky, mask, n, k)
+    zero = np.where(np.isfinite(sky) & (sky < 1e10), sky, 0.0)
+    b = decompose(rgb, zero, mask, n, k)
+    assert np.all(np.isfinite(a.reflectance)) and np.all(a.shading > 0)
+    np.testing.assert_allclose(a.reflectance, b.reflectance, rtol=1e-5, atol=1e-7)
+
+
+def test_new_config_fields_are_checked():
+    for kw, name in (({"shadow_prior": -1.0}, "shadow_prior"), ({"lambda_a": float("nan")}, "lambda_a"),
+                     ({"room_light_kinds": ("sun",)}, "room_light_kinds"),
+                     ({"room_light_max_lights": 1.5}, "room_light_max_lights"),
+                     ({"guide_residual_sigma": -0.1}, "guide_residual_sigma")):
+        with pytest.raises(ValueError, match=name):
+            IntrinsicConfig(**kw)
