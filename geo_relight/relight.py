@@ -53,6 +53,16 @@ a rubber sheet across silhouettes (objects reach back to the wall: -1.0 to
 -1.2 dB against the cut mesh on the oracle) and keeping the shell (worse than
 no shadows: floor next to a wall, ceiling above everything).
 
+Holes (``Relighter(inpaint=...)``, on by default; an extension): pixels
+without depth have no normal, so copying the nearest valid one relit them as
+blocks and smears. They are relit instead by the shading change of the
+surrounding surface, the ratio ``S_out / S_in`` of every shading step
+interpolated into the hole (:mod:`geo_relight.inpaint`, inside
+:func:`geo_relight.render.render_shading`); the input's colour times that
+ratio. On the synthetic benchmark (real pipeline, depth removed in blobs
+over 10 % of each scene) the blob pixels score within 1.5 dB of the valid
+ones (docs/notes/relight_holes_noise.md).
+
 Denoising (``Relighter(denoise=...)``, on by default; an extension): a dim
 photo's sensor noise sits in ``R``, and relighting multiplies it by the new
 shading. The relighter renders with ``R * D(I) / I``, ``D`` the NL-means of
@@ -150,8 +160,10 @@ class Relighter:
     normals : (H, W, 3) float
         Unit normals (camera frame), zero where invalid.
     mask : (H, W) bool
-        Valid pixels; the others are relit with the nearest valid normal
-        (:func:`fill_normals`).
+        Pixels with depth (and a normal). The others are relit by the
+        inpainted shading change of the surrounding surface (``inpaint``;
+        :mod:`geo_relight.inpaint`), or with the nearest valid normal
+        (:func:`fill_normals`) when ``inpaint=None``.
     irradiance : (n,) float
         Fitted gray irradiance ``E_lm`` (n >= 9; bands above 2 are ignored).
     shadow : (H, W) float, optional
@@ -202,6 +214,13 @@ class Relighter:
         may be set later as :attr:`local`.
     default_mode : {'global', 'local'}, optional
         Mode of :meth:`render` when it gets none (default :data:`DEFAULT_MODE`).
+    inpaint : geo_relight.inpaint.InpaintConfig or None
+        How pixels without depth are relit (default :data:`DEFAULT_INPAINT`):
+        each shading step's ratio ``S_out / S_in`` interpolated from the
+        surrounding valid surface, guided by the photo's colours, so they
+        keep the input's colour times their neighbourhood's change (no
+        blocks of copied normals). :attr:`inpainted` says which pixels.
+        None: the nearest valid normal (the behaviour before issue 13).
 
     Notes
     -----
@@ -412,7 +431,7 @@ class Relighter:
         when that is 0 and ``denoise=True`` is asked for); the ratio is
         clipped to [0.1, 10] and its denominator and numerator get ``1e-4``
         of the 99th percentile of ``I``, so black pixels stay finite.
-        Computed once (0.3-0.6 s at 640 x 480 on 2 cores).
+        Computed once (two NL-means passes, 0.6-1.2 s at 640 x 480 on 2 cores).
         """
         use = self.denoise > 0 if denoise is None else bool(denoise)
         if not use:

@@ -38,6 +38,15 @@ Exposure edits are folded into the step they fall in: ``exposure g`` scales
 the step's gain, its ``dL`` and its lights so far (everything rendered up to
 that edit), and the environment that later edits see.
 
+Holes: when the samples are an image's pixels and carry a
+:class:`geo_relight.inpaint.HoleFill` (``Samples.holes``), the pixels
+without depth are not rendered from their (copied) normals. Each
+:class:`ShadeStep` gives them ``S_in * (g + F(Delta / S_in))``, ``Delta`` the
+step's change at the other pixels and ``F`` the guided interpolation into
+the holes; a :class:`GammaStep` applies to them as to every sample. The first
+step's fields (the nine SH basis functions times the detail, each light's
+transfer) are interpolated once and cached in the ``HoleFill``.
+
 References
 ----------
 Bao, Z., Fu, G., Duan, L., Xiao, C., 2022. Interactive lighting editing system
