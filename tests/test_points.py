@@ -197,8 +197,12 @@ def test_relight_points_of_a_frame_equal_its_image(bundle):
     out = P.relight_points(sp.points, sp.normals, rel.reflectance().reshape(-1, 3)[sp.pixels], scene, edits,
                            shading=s0, shadows=rel.shadows.for_points(sp.points, sp.normals),
                            gamma_reference=rel.shade(edits).gamma_reference)
-    # one renderer: the same numbers up to float32 rounding (the pixel cache traces soft point lights adaptively)
-    np.testing.assert_allclose(out, img.reshape(-1, 3)[sp.pixels], atol=1e-4)
+    # one renderer: the same numbers up to float32 rounding (the pixel cache traces soft point lights adaptively),
+    # except next to holes, where the image inpaints the shading change (Relighter.inpainted) and the cloud,
+    # which has no holes, renders its own normals
+    keep = ~np.asarray(rel.inpainted).reshape(-1)[sp.pixels]
+    assert keep.mean() > 0.9
+    np.testing.assert_allclose(out[keep], img.reshape(-1, 3)[sp.pixels][keep], atol=1e-4)
     # the cloud as its own occluder instead of the depth mesh: the same image almost everywhere
     own = P.relight_points(sp.points, sp.normals, rel.reflectance().reshape(-1, 3)[sp.pixels], scene, edits[:1],
                            shading=s0)
