@@ -53,6 +53,16 @@ a rubber sheet across silhouettes (objects reach back to the wall: -1.0 to
 -1.2 dB against the cut mesh on the oracle) and keeping the shell (worse than
 no shadows: floor next to a wall, ceiling above everything).
 
+Holes (``Relighter(inpaint=...)``, on by default; an extension): pixels
+without depth have no normal, so copying the nearest valid one relit them as
+blocks and smears. They are relit instead by the shading change of the
+surrounding surface, the ratio ``S_out / S_in`` of every shading step
+interpolated into the hole (:mod:`geo_relight.inpaint`, inside
+:func:`geo_relight.render.render_shading`); the input's colour times that
+ratio. On the synthetic benchmark (real pipeline, depth removed in blobs
+over 10 % of each scene) the blob pixels score within 1.5 dB of the valid
+ones (docs/notes/relight_holes_noise.md).
+
 Denoising (``Relighter(denoise=...)``, on by default; an extension): a dim
 photo's sensor noise sits in ``R``, and relighting multiplies it by the new
 shading. The relighter renders with ``R * D(I) / I``, ``D`` the NL-means of
@@ -80,6 +90,7 @@ import numpy as np
 from geo_relight import denoise as _dn
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
+from geo_relight.inpaint import HoleFill, InpaintConfig
 from geo_relight.lighting import (
     Lighting,
     LightingConfig,
@@ -125,6 +136,10 @@ MODES = ("global", "local")
 #: (docs/notes/local_lighting.md).
 DEFAULT_MODE = "global"
 
+#: Default of ``Relighter(inpaint=...)``: the shading change of pixels without depth is inpainted from the
+#: surrounding surface (:mod:`geo_relight.inpaint`); None relights them with the nearest valid normal.
+DEFAULT_INPAINT = InpaintConfig()
+
 #: Default of ``Relighter(cast_shadows=...)`` when depth and intrinsics are given: on, because it
 #: raised si-PSNR for both models and both decompositions on the benchmark (module docstring).
 DEFAULT_CAST_SHADOWS = True
@@ -145,8 +160,10 @@ class Relighter:
     normals : (H, W, 3) float
         Unit normals (camera frame), zero where invalid.
     mask : (H, W) bool
-        Valid pixels; the others are relit with the nearest valid normal
-        (:func:`fill_normals`).
+        Pixels with depth (and a normal). The others are relit by the
+        inpainted shading change of the surrounding surface (``inpaint``;
+        :mod:`geo_relight.inpaint`), or with the nearest valid normal
+        (:func:`fill_normals`) when ``inpaint=None``.
     irradiance : (n,) float
         Fitted gray irradiance ``E_lm`` (n >= 9; bands above 2 are ignored).
     shadow : (H, W) float, optional
@@ -197,6 +214,13 @@ class Relighter:
         may be set later as :attr:`local`.
     default_mode : {'global', 'local'}, optional
         Mode of :meth:`render` when it gets none (default :data:`DEFAULT_MODE`).
+    inpaint : geo_relight.inpaint.InpaintConfig or None
+        How pixels without depth are relit (default :data:`DEFAULT_INPAINT`):
+        each shading step's ratio ``S_out / S_in`` interpolated from the
+        surrounding valid surface, guided by the photo's colours, so they
+        keep the input's colour times their neighbourhood's change (no
+        blocks of copied normals). :attr:`inpainted` says which pixels.
+        None: the nearest valid normal (the behaviour before issue 13).
 
     Notes
     -----
@@ -268,6 +292,7 @@ class Relighter:
         denoise: float = _dn.DEFAULT_STRENGTH,
         local: LocalLighting | None = None,
         default_mode: str | None = None,
+        inpaint: InpaintConfig | None = DEFAULT_INPAINT,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -328,6 +353,11 @@ class Relighter:
         self.default_mode = DEFAULT_MODE if default_mode is None else default_mode
         if self.default_mode not in MODES:
             raise ValueError(f"default_mode must be one of {MODES}, got {default_mode!r}")
+        if inpaint is not None and not isinstance(inpaint, InpaintConfig):
+            raise TypeError("inpaint must be a geo_relight.inpaint.InpaintConfig or None, "
+                            f"got {type(inpaint).__name__}")
+        self.inpaint = inpaint
+        self._holes = None  # the HoleFill, built with the first samples
         self._samples: dict = {}
         self._init_shadows(depth, intrinsics, cast_shadows, shadow_samples, shadow_max_distance)
 
@@ -401,7 +431,7 @@ class Relighter:
         when that is 0 and ``denoise=True`` is asked for); the ratio is
         clipped to [0.1, 10] and its denominator and numerator get ``1e-4``
         of the 99th percentile of ``I``, so black pixels stay finite.
-        Computed once (0.3-0.6 s at 640 x 480 on 2 cores).
+        Computed once (two NL-means passes, 0.6-1.2 s at 640 x 480 on 2 cores).
         """
         use = self.denoise > 0 if denoise is None else bool(denoise)
         if not use:
@@ -447,6 +477,34 @@ class Relighter:
             envmap_method=self.envmap_method, mean_irradiance=self.mean_irradiance,
             local_environments=self.local.environments if mode == "local" else None)
 
+    def hole_fill(self) -> HoleFill | None:
+        """The :class:`geo_relight.inpaint.HoleFill` of the pixels without depth (None if off or no hole).
+
+        Built on first use (a sparse LU of the hole pixels, 0.1-0.3 s at
+        640 x 480 for 10 % holes), guided by the input ``R * shadow * S``.
+        """
+        if self.inpaint is None or self._valid_flat.all() and self.inpaint.margin == 0:
+            return None
+        if self._holes is None:
+            guide = self._rh * np.maximum(self._s0, 0.0)[..., None]
+            self._holes = HoleFill(self.valid, guide, self.inpaint)
+        return self._holes if self._holes.size else None
+
+    @property
+    def inpainted(self) -> np.ndarray:
+        """(H, W) bool: the pixels whose shading change is inpainted (:mod:`geo_relight.inpaint`).
+
+        The pixels without depth (``~mask``, the bundle's ``mask.npy``) and
+        the valid pixels within ``inpaint.margin`` of them; all False when
+        ``inpaint=None`` (every pixel relit from its normal, holes with the
+        nearest valid one).
+        """
+        fill = self.hole_fill()
+        out = np.zeros(self.shape, bool)
+        if fill is not None:
+            out.reshape(-1)[fill.holes] = True
+        return out
+
     def samples(self, mode: str | None = None) -> Samples:
         """The image's pixels as :class:`geo_relight.render.Samples` (normals filled, base shading, detail).
 
@@ -458,12 +516,13 @@ class Relighter:
         got = self._samples.get(mode)
         if got is None:
             pts = None if self.shadows is None else self.shadows.points
+            fill = self.hole_fill()
             if mode == "local":
                 got = Samples(self._normals_t, self._basis_t, self._s0_flat, self.local.detail.reshape(-1), pts,
-                              self.local.weights, self._valid_flat)
+                              self.local.weights, self._valid_flat, fill)
             else:
                 got = Samples(self._normals_t, self._basis_t, self._s0_flat, self._detail_flat, pts, None,
-                              self._valid_flat)
+                              self._valid_flat, fill)
             self._samples[mode] = got
         return got
 
