@@ -200,7 +200,12 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("relight", help="render a bundle under edited lighting")
     r.add_argument("bundle", help="scene bundle directory")
     src = r.add_mutually_exclusive_group(required=True)
-    src.add_argument("--edits", help="edits JSON file (a list of operations)")
+    src.add_argument(
+        "--edits", action="append", metavar="EDITS.json",
+        help="edits JSON file (a list of operations). Repeatable: several files are rendered in one process "
+        "(the bundle is loaded and the denoising and shadow casters built once); then give one --out per file "
+        "(in the same order) or a single --out FOLDER, which gets FOLDER/<edits file name>.png",
+    )
     src.add_argument(
         "--add-light", type=_vec3, metavar="X,Y,Z", help="add a light toward this camera-frame direction"
     )
@@ -245,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", required=True, action="append", metavar="OUT",
         help="output .png (8-bit sRGB) or .npy/.exr (linear float32) image; .ply: the relit point cloud (valid "
         "pixels, refined normals, sRGB colours); .glb or .obj (or .ply with --mesh): the relit depth mesh "
-        "(trimesh). Repeat --out to write several outputs of one render (they agree pixel for point)",
+        "(trimesh). Repeat --out to write several outputs of one render (they agree pixel for point); with "
+        "several --edits, one --out per edits file or one folder (see --edits)",
     )
     r.add_argument("--mesh", action="store_true", help="a .ply --out is the depth mesh, not the point cloud")
     _add_overwrite(r)
@@ -444,25 +450,74 @@ def _cmd_envmap(args) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _relight_jobs(args) -> list[tuple[object, Path, list[Path]]]:
+    """``(edits, base_dir, outputs)`` of each render a ``relight`` command line asks for (checked before the work).
+
+    One ``--edits`` file (or a single-edit option): one render, every ``--out`` an output of it (the contract
+    before several ``--edits`` existed). N > 1 ``--edits`` files: N renders, and either N ``--out`` files (the
+    i-th written from the i-th edits file) or exactly one ``--out`` that is a folder (an existing folder, a
+    path ending in ``/``, or one without an extension), which gets ``<edits file stem>.png`` per edits file.
+    """
+    import os
+
+    if not args.edits:
+        return [(edits_from_args(args), Path.cwd(), _check_relight_outs(args.out, args.overwrite))]
+    files = [Path(e) for e in args.edits]
+    if len(files) == 1:  # exactly as before several --edits existed
+        return [(args.edits[0], files[0].resolve().parent, _check_relight_outs(args.out, args.overwrite))]
+    keys = [os.path.abspath(f) for f in files]
+    if len(set(keys)) != len(keys):
+        dup = next(f for f, k in zip(files, keys, strict=True) if keys.count(k) > 1)
+        raise ValueError(f"--edits {dup} is given twice")
+    for f in files:
+        if not f.is_file():
+            raise ValueError(f"--edits {f}: no such file")
+    if len(args.out) == 1 and (Path(args.out[0]).is_dir() or args.out[0].endswith(("/", os.sep))
+                               or not Path(args.out[0]).suffix):
+        folder = Path(args.out[0])
+        if os.path.lexists(folder) and not folder.is_dir():
+            raise ValueError(f"--out {folder}: exists and is not a folder")
+        stems = [f.stem for f in files]
+        if len(set(stems)) != len(stems):
+            dup = next(t for t in stems if stems.count(t) > 1)
+            raise ValueError(f"--out folder {folder}: two --edits files are named {dup!r} (each writes "
+                             f"{dup}.png); give one --out file per --edits file instead")
+        outs = _check_relight_outs([str(folder / f"{t}.png") for t in stems], args.overwrite)
+        return [(str(f), f.resolve().parent, [o]) for f, o in zip(files, outs, strict=True)]
+    if len(args.out) != len(files):
+        raise ValueError(f"{len(files)} --edits files need {len(files)} --out files (the i-th --out is written "
+                         f"from the i-th --edits) or one --out folder, got {len(args.out)} --out")
+    outs = _check_relight_outs(args.out, args.overwrite)
+    return [(str(f), f.resolve().parent, [o]) for f, o in zip(files, outs, strict=True)]
+
+
 def _cmd_relight(args) -> None:
+    from .envmap import parse_edits
     from .io import write_image
     from .scene import Scene
 
-    outs = _check_relight_outs(args.out, args.overwrite)
+    jobs = _relight_jobs(args)
     scene = Scene.load(args.bundle)
-    if args.edits:
-        edits, base = args.edits, Path(args.edits).resolve().parent
-    else:
-        edits, base = edits_from_args(args), Path.cwd()
-    img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None,
-                        mode=args.mode)
-    for out in outs:  # one render, every output from it: the 3-D files take the image's pixels
-        if out.suffix.lower() in _IMAGE_EXTENSIONS:
-            _write_file(out, lambda t: write_image(t, img), args.overwrite)
-        else:
-            from .points import write_relit
+    if len(jobs) > 1:  # every edits file parsed and compiled before the first render: a bad one fails early
+        for edits, base, _ in jobs:
+            try:
+                parse_edits(edits, base_dir=base)
+            except (ValueError, OSError, json.JSONDecodeError) as exc:
+                raise ValueError(f"--edits {edits}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    written = []
+    for edits, base, outs in jobs:
+        img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None,
+                            mode=args.mode)
+        for out in outs:  # one render, every output from it: the 3-D files take the image's pixels
+            if out.suffix.lower() in _IMAGE_EXTENSIONS:
+                _write_file(out, lambda t, img=img: write_image(t, img), args.overwrite)
+            else:
+                from .points import write_relit
 
-            _write_file(out, lambda t: write_relit(t, scene, img, mesh=args.mesh), args.overwrite)
+                _write_file(out, lambda t, img=img: write_relit(t, scene, img, mesh=args.mesh), args.overwrite)
+            written.append(out)
+    if len(jobs) > 1:
+        print(f"wrote {len(written)} outputs of {len(jobs)} edits files", file=sys.stderr)
 
 
 def _cmd_enhance(args) -> None:

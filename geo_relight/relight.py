@@ -221,6 +221,14 @@ class Relighter:
         keep the input's colour times their neighbourhood's change (no
         blocks of copied normals). :attr:`inpainted` says which pixels.
         None: the nearest valid normal (the behaviour before issue 13).
+    cache : geo_relight.cache.ArrayCache, optional
+        Where the edit-independent arrays persist between processes (a
+        bundle's ``cache/`` folder; :attr:`geo_relight.scene.Scene.relighter`
+        passes one for a loaded bundle): the denoised reflectance
+        (:meth:`reflectance`) and each light's cast-shadow visibility
+        (:class:`geo_relight.visibility.ShadowCache` ``store``). Entries are
+        keyed by their settings and a digest of their inputs, so a stale one
+        is recomputed. None (default): computed once per Relighter.
 
     Notes
     -----
@@ -293,6 +301,7 @@ class Relighter:
         local: LocalLighting | None = None,
         default_mode: str | None = None,
         inpaint: InpaintConfig | None = DEFAULT_INPAINT,
+        cache=None,
     ):
         s = np.asarray(shading, dtype=np.float32)
         if s.ndim != 2:
@@ -325,6 +334,10 @@ class Relighter:
             raise ValueError(f"denoise must be a strength >= 0 (0: off), got {denoise!r}")
         self.denoise = float(denoise)
         self._rh_dn = None  # denoised R * shadow, built on the first render that uses it
+        if cache is not None and not all(callable(getattr(cache, m, None)) for m in ("load", "store")):
+            raise TypeError(f"cache must have load(name, key) and store(name, key, array) (a "
+                            f"geo_relight.cache.ArrayCache), got {type(cache).__name__}")
+        self.cache = cache
         self._s0 = np.where(np.isfinite(s), s, 0.0).astype(np.float32)
         self._s0_flat = self._s0.reshape(-1)
         self._detail = d
@@ -395,7 +408,7 @@ class Relighter:
         # the depth mesh as occluder, one cached visibility per light (built on the first shadowed render)
         self.shadows = None if self._depth is None else ShadowCache(
             self._depth, self._depth_valid, intrinsics, self._normals_t.T, cap_samples_n=self.shadow_samples,
-            max_distance=self.shadow_max_distance)
+            max_distance=self.shadow_max_distance, store=self.cache)
 
     def visibility(self, direction, radius_deg: float) -> np.ndarray:
         """Cast-shadow visibility of a distant soft cap light at every pixel (cached).
@@ -431,19 +444,39 @@ class Relighter:
         when that is 0 and ``denoise=True`` is asked for); the ratio is
         clipped to [0.1, 10] and its denominator and numerator get ``1e-4``
         of the 99th percentile of ``I``, so black pixels stay finite.
-        Computed once (two NL-means passes, 0.6-1.2 s at 640 x 480 on 2 cores).
+        Computed once (two NL-means passes, 0.6-1.2 s at 640 x 480 on 2 cores),
+        or read from :attr:`cache` when it holds it for the same settings
+        and input (and written there when it did not).
         """
         use = self.denoise > 0 if denoise is None else bool(denoise)
         if not use:
             return self._rh
         if self._rh_dn is None:
             img = self._rh * np.maximum(self._s0, 0.0)[..., None]
-            eps = np.float32(1e-4 * max(float(np.percentile(img, 99)), 1e-12))
             strength = self.denoise if self.denoise > 0 else _dn.DEFAULT_STRENGTH
-            ratio = (_dn.denoise(img, strength=strength) + eps) / (img + eps)
-            self._rh_dn = (self._rh * np.clip(ratio, 0.1, 10.0)).astype(np.float32)
+            key = self._denoise_key(img, strength) if self.cache is not None else None
+            got = None if key is None else self.cache.load("denoised_reflectance", key)
+            if got is None or got.shape != self._rh.shape or got.dtype != np.float32:
+                eps = np.float32(1e-4 * max(float(np.percentile(img, 99)), 1e-12))
+                ratio = (_dn.denoise(img, strength=strength) + eps) / (img + eps)
+                got = (self._rh * np.clip(ratio, 0.1, 10.0)).astype(np.float32)
+                if key is not None:
+                    self.cache.store("denoised_reflectance", key, got)
+            self._rh_dn = got
             self._rh_dn.setflags(write=False)
         return self._rh_dn
+
+    @staticmethod
+    def _denoise_key(img: np.ndarray, strength: float) -> dict:
+        """What the denoised reflectance depends on: the denoiser's settings, OpenCV, and the input ``I``."""
+        import cv2
+
+        from .cache import digest
+
+        return {"what": "R * shadow * clip((D(I) + eps) / (I + eps), 0.1, 10)", "format": 1,
+                "strength": float(strength), "template": int(_dn.DEFAULT_TEMPLATE),
+                "second_pass": float(_dn.DEFAULT_SECOND_PASS), "eps": 1e-4, "opencv": cv2.__version__,
+                "input": digest(img)}
 
     # ---- edits as data ---------------------------------------------------------------------------
 

@@ -23,6 +23,11 @@ project read them):
 ``local_sh.json``             per-segment irradiance SH (local lighting, §3.3), row k = label k
 ``cloud.ply``                 Open3D point cloud, colored, with the refined normals
 ``*.png``                     previews (color, normals, structure, R, S, H, detail, envmap)
+``cache/*.npz``               created by ``relight`` (not by ``decompose``): edit-independent
+                              arrays, each with the key it was computed for
+                              (:mod:`geo_relight.cache`): ``denoised_reflectance.npz``,
+                              ``visibility-<hash>.npz`` (one per light geometry); a
+                              stale entry is recomputed, the folder is safe to delete
 ============================  ======================================================
 
 Outputs of stages that did not run are absent, never faked.
@@ -217,6 +222,7 @@ class Scene:
                 depth=self.depth,
                 intrinsics=self.intrinsics,
                 envmap_exposure=self.meta.get("envmap_exposure"),
+                cache=self.__dict__.get("_cache"),
             )
             # one tone mapping for every export of this scene, so edited PNGs re-import at the right scale
             self.meta["envmap_exposure"] = float(cached.envmap_exposure)
@@ -390,8 +396,16 @@ class Scene:
             io.write_png8(d / "segments.png", labels_to_rgb(self.segments), srgb=False)
 
     @classmethod
-    def load(cls, directory) -> Scene:
+    def load(cls, directory, *, cache: bool = True) -> Scene:
         """Read a bundle written by :meth:`save`; arrays come back bit-identical.
+
+        ``cache`` (default True): the scene's :attr:`relighter` keeps what
+        every relight needs and no edit changes (the denoised reflectance,
+        each light's cast-shadow visibility) in the bundle's ``cache/``
+        folder (:class:`geo_relight.cache.ArrayCache`), read back by later
+        processes when its key (settings and input digest) still matches;
+        a bundle without it, or one that cannot be written, works the same.
+        False: nothing is read from or written to ``cache/``.
 
         Raises
         ------
@@ -461,8 +475,13 @@ class Scene:
             if seg is None or int(seg.max()) + 1 != len(local):
                 raise ValueError(f"bundle {d}: local_sh.json has {len(local)} segments but segments.npy "
                                  f"{'is missing' if seg is None else f'has {int(seg.max()) + 1}'}")
-        return cls(intrinsics=intrinsics, irradiance=irr, local_irradiance=local, local_fallback=fallback, meta=meta,
-                   **arrays)
+        scene = cls(intrinsics=intrinsics, irradiance=irr, local_irradiance=local, local_fallback=fallback,
+                    meta=meta, **arrays)
+        if cache:
+            from .cache import ArrayCache
+
+            scene.__dict__["_cache"] = ArrayCache(d)
+        return scene
 
 
 def is_bundle(path) -> bool:

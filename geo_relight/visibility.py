@@ -502,11 +502,15 @@ class ShadowCache:
         and refined with all disk samples only where that coarse visibility
         is not uniform or a depth edge is near (:meth:`point`); 1 traces
         every pixel.
+    store : geo_relight.cache.ArrayCache, optional
+        Keeps each light's visibility between processes (a bundle's
+        ``cache/``), keyed by the light's geometry, every setting above and a
+        digest of ``depth``, ``valid``, ``normals`` and the intrinsics.
     """
 
     def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
                  point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4,
-                 point_t_min: float = 0.0):
+                 point_t_min: float = 0.0, store=None):
         self.depth = np.asarray(depth, dtype=np.float32)
         self.valid = np.asarray(valid, dtype=bool)
         self.shape = self.depth.shape
@@ -525,6 +529,42 @@ class ShadowCache:
         self.point_t_min = float(point_t_min)
         self._casters: dict = {}
         self._cache: dict = {}
+        self.store = store
+        self._geometry_digest = None
+
+    def _stored_key(self, key: tuple) -> tuple[str, dict]:
+        """Name and key of a light's visibility in :attr:`store`: the light, every setting, the geometry's digest."""
+        import hashlib
+        import json
+
+        from .cache import digest
+
+        if self._geometry_digest is None:
+            k = self.intrinsics
+            self._geometry_digest = digest(self.depth, self.valid, self.normals,
+                                           np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], np.float64))
+        full = {"what": "visibility", "format": 1, "light": [key[0], list(key[1]), key[2]],
+                "cap_samples_n": self.cap_samples_n, "max_distance": self.max_distance,
+                "point_samples_n": self.point_samples_n, "drop_shell": self.drop_shell, "max_jump": self.max_jump,
+                "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry_digest}
+        name = hashlib.blake2b(json.dumps(full, sort_keys=True).encode(), digest_size=10).hexdigest()
+        return f"visibility-{name}", full
+
+    def _cached(self, key: tuple, compute) -> np.ndarray:
+        vis = self._cache.get(key)
+        if vis is None:
+            stored = self._stored_key(key) if self.store is not None else None
+            if stored is not None:
+                vis = self.store.load(*stored)
+                if vis is not None and (vis.shape != (self.depth.size,) or vis.dtype != np.float32):
+                    vis = None
+            if vis is None:
+                vis = compute()
+                if stored is not None:
+                    self.store.store(*stored, vis)
+            vis.setflags(write=False)
+            self._cache[key] = vis
+        return vis
 
     def caster(self, distant: bool):
         """(RaycastingScene, (H W, 3) points) of the distant-light or the point-light caster."""
@@ -551,30 +591,27 @@ class ShadowCache:
         """(H W,) float32 :func:`cap_visibility` of a distant cap (read-only, cached)."""
         d = _unit(direction)
         key = ("cap", tuple(np.round(d, 12)), float(radius_deg))
-        vis = self._cache.get(key)
-        if vis is None:
+
+        def compute():
             rc, pts = self.caster(distant=True)
-            vis = cap_visibility(rc, pts, self.normals, d, float(radius_deg), n_samples=self.cap_samples_n,
-                                 max_distance=self.max_distance)
-            vis.setflags(write=False)
-            self._cache[key] = vis
-        return vis
+            return cap_visibility(rc, pts, self.normals, d, float(radius_deg), n_samples=self.cap_samples_n,
+                                  max_distance=self.max_distance)
+
+        return self._cached(key, compute)
 
     def point(self, position, radius_m: float = 0.0) -> np.ndarray:
         """(H W,) float32 :func:`point_visibility` of a spherical light (read-only, cached)."""
         c = np.asarray(position, dtype=np.float64).reshape(3)
         key = ("point", tuple(np.round(c, 9)), float(radius_m))
-        vis = self._cache.get(key)
-        if vis is None:
+
+        def compute():
             rc, pts = self.caster(distant=False)
             if self.point_step > 1 and radius_m > 0:
-                vis = self._adaptive_point(rc, pts, c, float(radius_m))
-            else:
-                vis = point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n,
-                                       t_min=self.point_t_min)
-            vis.setflags(write=False)
-            self._cache[key] = vis
-        return vis
+                return self._adaptive_point(rc, pts, c, float(radius_m))
+            return point_visibility(rc, pts, self.normals, c, float(radius_m), n_samples=self.point_samples_n,
+                                    t_min=self.point_t_min)
+
+        return self._cached(key, compute)
 
     def _adaptive_point(self, rc, pts, c, radius_m) -> np.ndarray:
         """Soft point visibility traced on every ``point_step``-th pixel, refined where it is not uniform.
