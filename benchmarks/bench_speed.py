@@ -9,7 +9,9 @@ jobs share (the host load is printed with each table; compare figures within one
   to the 640x480 room, and the peak resident memory (RSS sampled every 10 ms from ``/proc`` while the stage
   runs; ``start`` is imports and decoding, ``save`` writing the bundle).
 * the 640x480 room on one thread (``GEO_RELIGHT_THREADS=1``) against all cores;
-* ``relight`` processes on a saved 640x480 bundle and ``enhance --method lime`` at 640x480.
+* ``relight`` processes on a saved 640x480 bundle (its ``cache/`` emptied, then filled: a new cap or point
+  light, the same light again, gamma and exposure, three ``--edits`` files in one process against three
+  processes) and ``enhance --method lime`` at 640x480.
 
 Targets (issue 19): decompose <= 10 s median at 640x480; every stage of every frame <= 1.3x the per-pixel
 time of the 640x480 room, <= 1.2x at 1280x960; peak RSS <= 1 GB at 640x480, <= 3 GB at 1280x960; one relight
@@ -133,20 +135,57 @@ def _per_mpix(res: dict) -> dict:
 
 
 def _relight_rows(bundle: Path, out: Path) -> list[list]:
+    """``relight`` processes on a saved bundle: a cold cache, cached denoising / visibility, several --edits."""
+    import shutil
+
+    from geo_relight.cache import CACHE_DIR
+
     edits = {
-        "new cap light": [{"type": "add_light", "direction": [0, -1, 0.3], "radius_deg": 30, "intensity": 6}],
-        "new point light": [{"type": "add_point_light", "position": [0.3, -0.8, 2.0], "intensity": 3}],
+        "cap": [{"type": "add_light", "direction": [0, -1, 0.3], "radius_deg": 30, "intensity": 6}],
+        "cap2": [{"type": "add_light", "direction": [0.5, -1, 0.2], "radius_deg": 25, "intensity": 4}],
+        "point": [{"type": "add_point_light", "position": [0.3, -0.8, 2.0], "intensity": 3}],
         "gamma": [{"type": "gamma", "gamma": 0.6}],
         "exposure": [{"type": "exposure", "gain": 1.5}],
     }
+    files = {}
+    for name, ops in edits.items():
+        files[name] = out / "edits" / f"{name}.json"
+        files[name].parent.mkdir(parents=True, exist_ok=True)
+        files[name].write_text(json.dumps(ops))
+
+    def clear():
+        shutil.rmtree(bundle / CACHE_DIR, ignore_errors=True)
+
+    def one(label, names, cache_state):
+        args = ["relight", str(bundle)]
+        for n in names:
+            args += ["--edits", str(files[n])]
+        target = out / "relit" / (f"{names[0]}.png" if len(names) == 1 else "_".join(names) + "/")
+        res = run_cli([*args, "--out", str(target), "--overwrite"])
+        return [label, cache_state, round(res["wall"], 2), round(res["peak_mb"]), res["rc"]]
+
     rows = []
-    for i, (name, ops) in enumerate(edits.items()):
-        ef = out / f"edits_{i}.json"
-        ef.write_text(json.dumps(ops))
-        for run in ("first", "again"):
-            res = run_cli(["relight", str(bundle), "--edits", str(ef), "--out", str(out / f"relit_{i}_{run}.png"),
-                           "--overwrite"])
-            rows.append([name, run, round(res["wall"], 2), round(res["peak_mb"]), res["rc"]])
+    clear()
+    rows.append(one("new cap light", ["cap"], "empty"))
+    rows.append(one("same cap light again", ["cap"], "denoising + visibility"))
+    rows.append(one("new cap light", ["cap2"], "denoising"))
+    rows.append(one("new point light", ["point"], "denoising"))
+    rows.append(one("same point light again", ["point"], "denoising + visibility"))
+    rows.append(one("gamma", ["gamma"], "denoising"))
+    rows.append(one("exposure", ["exposure"], "denoising"))
+    clear()
+    rows.append(one("gamma", ["gamma"], "empty"))
+    three = ["cap2", "gamma", "exposure"]
+    clear()
+    sep = [one(f"3 processes: {n}", [n], "empty" if i == 0 else "filled by the previous") for i, n in
+           enumerate(three)]
+    rows += sep
+    rows.append(["3 processes, total", "", round(sum(r[2] for r in sep), 2), max(r[3] for r in sep),
+                 max(r[4] for r in sep)])
+    clear()
+    rows.append(one("one process, 3 --edits (" + ", ".join(three) + ")", three, "empty"))
+    rows.append(one("one process, 3 --edits again", three, "denoising + visibility"))
+    clear()
     return rows
 
 
@@ -217,9 +256,10 @@ def run(out_dir: Path) -> str:
     bundle = ref[0]["bundle"] if ref else None
     if bundle is not None:
         lines += ["### `relight` processes on a saved 640x480 bundle", "",
-                  f"Host load {_load()}. `first`: the first process for these edits; `again`: the same command "
-                  "once more (what a bundle's caches can save).", "",
-                  table(["edits", "run", "process s", "peak RSS MB", "exit"], _relight_rows(bundle, out)), ""]
+                  f"Host load {_load()}. Whole processes (`geo-relight relight BUNDLE --edits ...`); `cache`: what "
+                  "the bundle's `cache/` held when the process started (targets: <= 1.5 s for a new light, "
+                  "<= 1 s with its visibility cached).", "",
+                  table(["edits", "cache", "process s", "peak RSS MB", "exit"], _relight_rows(bundle, out)), ""]
         lines += ["### LIME at 640x480", "", f"Host load {_load()}.", "",
                   table(["what", "run", "s", "exit"], _lime_rows(Path(one[1]), out)), ""]
     (out / "speed.json").write_text(json.dumps([{k: v for k, v in r.items() if k not in ("stderr", "bundle")}

@@ -28,6 +28,7 @@ BENCHES = [
     "bench_batch",
     "bench_viewer",
     "bench_points",
+    "bench_speed",
 ]
 
 
