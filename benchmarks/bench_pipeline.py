@@ -2,7 +2,12 @@
 
 For each frame: ``geo-relight decompose`` (timings per stage from scene.json),
 then the environment map and three relit views (light from above, left,
-front) through the Python API, laid out in one picture per frame.
+front) through the Python API, laid out in one picture per frame. The three
+relit views are also written at full size, and a second picture shows two
+crops at native resolution (issue 13): the window with the most hole border
+(pixels without depth next to pixels with it) and the window with the most
+smoothly curved surface (refined normals turning by 1.5-12 degrees per pixel,
+no crease), both chosen by these rules, never by hand.
 """
 
 from __future__ import annotations
@@ -28,6 +33,68 @@ VIEWS = {
 }
 
 
+def pick_crops(mask: np.ndarray, normals: np.ndarray, size: int) -> dict:
+    """Top-left corners of two ``size`` x ``size`` windows: ``hole border`` and ``curved surface``.
+
+    ``hole border``: the most valid/invalid neighbour pairs among windows that are 30-85 % valid (a border
+    seen from both sides, not a window inside a hole). ``curved surface``: the most valid pixels whose
+    refined normal turns by 1.5-12 degrees to its right or lower neighbour (smooth curvature, below a
+    crease) among windows at least 95 % valid. Windows step by ``size / 4``. A window with no such pixel is
+    not returned.
+    """
+    import cv2
+
+    h, w = mask.shape
+    size = int(min(size, h, w))
+    m = mask.astype(np.float32)
+    border = np.zeros_like(m)
+    border[:, 1:] += m[:, 1:] != m[:, :-1]
+    border[1:, :] += m[1:, :] != m[:-1, :]
+    n = np.asarray(normals, dtype=np.float32)
+    cos_x = np.clip(np.sum(n[:, 1:] * n[:, :-1], axis=2), -1, 1)
+    cos_y = np.clip(np.sum(n[1:, :] * n[:-1, :], axis=2), -1, 1)
+    turn = np.zeros_like(m)
+    turn[:, 1:] = np.maximum(turn[:, 1:], np.degrees(np.arccos(cos_x)) * (mask[:, 1:] & mask[:, :-1]))
+    turn[1:, :] = np.maximum(turn[1:, :], np.degrees(np.arccos(cos_y)) * (mask[1:, :] & mask[:-1, :]))
+    curved = ((turn >= 1.5) & (turn <= 12.0) & mask).astype(np.float32)
+    box = {k: cv2.boxFilter(v, -1, (size, size), normalize=True, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+           for k, v in (("valid", m), ("border", border), ("curved", curved))}
+    step = max(1, size // 4)
+    ys, xs = np.arange(0, h - size + 1, step), np.arange(0, w - size + 1, step)
+    out = {}
+    for label, score, lo, hi in (("hole border", box["border"], 0.30, 0.85),
+                                  ("curved surface", box["curved"], 0.95, 1.01)):
+        sub = score[np.ix_(ys, xs)]
+        ok = (box["valid"][np.ix_(ys, xs)] >= lo) & (box["valid"][np.ix_(ys, xs)] <= hi) & (sub > 0)
+        if ok.any():
+            i, j = np.unravel_index(np.argmax(np.where(ok, sub, -1.0)), sub.shape)
+            out[label] = (int(ys[i]), int(xs[j]))
+    return out
+
+
+def _crops(name, scene, relit: dict, gain: float, out_dir: Path):
+    """Native-resolution crops (shown at 2x) of the input and the three relit views; None if none is found."""
+    h, w = scene.mask.shape
+    size = max(64, w // 4)
+    picks = pick_crops(scene.mask, scene.normals, size)
+    if not picks:
+        return None
+    tiles = []
+    for label, (y, x) in picks.items():
+        sl = (slice(y, y + size), slice(x, x + size))
+
+        def up(a, sl=sl):
+            return np.repeat(np.repeat(a[sl], 2, axis=0), 2, axis=1)
+
+        tiles.append((f"{label} x{x} y{y}: input (x{gain:.1f})", up(np.clip(scene.rgb * gain, 0, 1)), True))
+        tiles.append(("valid depth", up(scene.mask.astype(np.float32)), False))
+        for view, img in relit.items():
+            tiles.append((f"light from {view}", up(np.clip(img * gain, 0, 1)), True))
+    pic = out_dir / f"pipeline_{name}_crops.png"
+    io.write_png8(pic, contact_sheet(tiles, cols=5, tile_width=2 * size).astype(np.float32) / 255.0, srgb=False)
+    return pic
+
+
 def _frame(name, color, depth, extra, out_dir: Path):
     bundle = out_dir / "bundles" / name
     with warnings.catch_warnings():
@@ -47,16 +114,19 @@ def _frame(name, color, depth, extra, out_dir: Path):
         ("reflectance", display(scene.reflectance), True),
         ("shading x shadow", display(scene.shading * scene.shadow), True),
     ]
+    relit = {}
     for view, edits in VIEWS.items():
-        img = scene.relight(edits)
+        img = relit[view] = scene.relight(edits)
         tiles.append((f"light from {view} (x{gain:.1f})", np.clip(img * gain, 0, 1), True))
+        io.write_png8(out_dir / f"pipeline_{name}_{view}.png", np.clip(img * gain, 0, 1))  # full size, sRGB
+    crops = _crops(name, scene, relit, gain, out_dir)
     env = out_dir / f"pipeline_{name}_envmap.png"
     scene.export_envmap(env)
     tiles.append(("envmap", io.read_color(env), True))
     pic = out_dir / f"pipeline_{name}.png"
     io.write_png8(pic, contact_sheet(tiles, cols=3, tile_width=300).astype(np.float32) / 255.0, srgb=False)
     meta = json.loads((bundle / "scene.json").read_text())
-    return meta, pic
+    return meta, pic, crops
 
 
 def run(out_dir: Path) -> str:
@@ -86,7 +156,7 @@ def run(out_dir: Path) -> str:
         if res is None:
             rows.append([name, "FAILED", "", "", "", "", "", ""])
             continue
-        meta, pic = res
+        meta, pic, crops = res
         t = meta["timings_s"]
         rows.append(
             [
@@ -101,6 +171,9 @@ def run(out_dir: Path) -> str:
             ]
         )
         pics.append(f"![{name}]({pic.name})")
+        if crops is not None:
+            pics.append(f"![{name} crops]({crops.name})")
+        pics.append("Full size: " + ", ".join(f"[{v}](pipeline_{name}_{v}.png)" for v in VIEWS))
     return "\n".join(
         [
             "## Whole pipeline on the registered real frames (CLI `decompose`)",
@@ -108,7 +181,10 @@ def run(out_dir: Path) -> str:
             "Each frame decoded with its manifest format, depth scale and intrinsics, run through"
             " `geo-relight decompose` (refinement on), then relit with a 30 deg cap light of intensity 6 from"
             " above, the left and the front. Seconds per stage (from scene.json); reconstruction error is the"
-            " relative RMSE of R*S*H against the input.",
+            " relative RMSE of R*S*H against the input. Below each frame's sheet: crops at native resolution"
+            " (shown at 2x) of its most hole-bordered and its most smoothly curved window (`pick_crops`: chosen"
+            " by rule, not by hand), input, valid depth and the three relit views, where facets and blocks"
+            " would show; then links to the full-size relit views.",
             "",
             table(
                 [
