@@ -68,6 +68,7 @@ import numpy as np
 
 from geo_relight import envmap as _env
 from geo_relight import sh as _sh
+from geo_relight.visibility import light_key_of
 
 __all__ = [
     "MODELS",
@@ -567,12 +568,6 @@ def _same_object_cached(fill, key, obj, make):
     return got[1]
 
 
-def _light_key(light) -> tuple:
-    if light.kind == "point":
-        return ("point", tuple(np.round(np.asarray(light.position, np.float64), 9)), float(light.radius_m))
-    return ("cap", tuple(np.round(np.asarray(light.direction, np.float64), 12)), float(light.radius_deg))
-
-
 class _HoleStep:
     """One :class:`ShadeStep`'s ratio ``gain + Delta / S_in`` at the hole samples (:mod:`geo_relight.inpaint`).
 
@@ -633,7 +628,7 @@ class _HoleStep:
         c = scale[:1] if np.all(scale == scale[0]) else scale  # gray lights keep a gray shading
         c = c.astype(np.float32)[None, :]
         if self.first:
-            key = ("light",) + _light_key(light) + (bool(exact), visibility, id(self.detail))
+            key = ("light",) + light_key_of(light) + (bool(exact), visibility, id(self.detail))
             r = _same_object_cached(self.fill, key, self.detail, lambda: self._fill(e, self.den[:, 0]))
             self._add(r[:, None] * c)
         else:

@@ -65,6 +65,8 @@ __all__ = [
     "point_light_terms",
     "directional_light_terms",
     "ShadowCache",
+    "light_key",
+    "light_key_of",
     "PointsVisibility",
     "splat_radii",
     "splat_caster",
@@ -85,6 +87,25 @@ def _unit(v) -> np.ndarray:
     if not (v.shape == (3,) and np.all(np.isfinite(v)) and n > 1e-12):
         raise ValueError(f"direction must be 3 finite numbers, not all zero, got {np.asarray(v).tolist()!r}")
     return v / n
+
+
+def light_key(kind: str, vector, size: float) -> tuple:
+    """Cache key of a light's geometry: ``(kind, rounded vector, size)``.
+
+    ``kind`` is ``"cap"`` (``vector`` a direction, made unit; ``size`` the radius in degrees) or ``"point"``
+    (``vector`` a position in metres; ``size`` the radius in metres). Colour and intensity are not part of
+    it: a light's visibility depends only on its geometry, which every shadow cache here keys on.
+    """
+    if kind == "point":
+        return ("point", tuple(np.round(np.asarray(vector, dtype=np.float64).reshape(3), 9)), float(size))
+    return ("cap", tuple(np.round(_unit(vector), 12)), float(size))
+
+
+def light_key_of(light) -> tuple:
+    """:func:`light_key` of a :class:`geo_relight.render.CapLight` or ``PointLight``."""
+    if getattr(light, "kind", None) == "point":
+        return light_key("point", light.position, light.radius_m)
+    return light_key("cap", light.direction, light.radius_deg)
 
 
 def cap_samples(direction, radius_deg: float, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -549,8 +570,8 @@ class ShadowCache:
 
     def cap(self, direction, radius_deg: float) -> np.ndarray:
         """(H W,) float32 :func:`cap_visibility` of a distant cap (read-only, cached)."""
-        d = _unit(direction)
-        key = ("cap", tuple(np.round(d, 12)), float(radius_deg))
+        key = light_key("cap", direction, radius_deg)
+        d = np.asarray(key[1], dtype=np.float64)
         vis = self._cache.get(key)
         if vis is None:
             rc, pts = self.caster(distant=True)
@@ -563,7 +584,7 @@ class ShadowCache:
     def point(self, position, radius_m: float = 0.0) -> np.ndarray:
         """(H W,) float32 :func:`point_visibility` of a spherical light (read-only, cached)."""
         c = np.asarray(position, dtype=np.float64).reshape(3)
-        key = ("point", tuple(np.round(c, 9)), float(radius_m))
+        key = light_key("point", c, radius_m)
         vis = self._cache.get(key)
         if vis is None:
             rc, pts = self.caster(distant=False)
@@ -671,12 +692,8 @@ class PointsVisibility:
 
     def __call__(self, light) -> np.ndarray:
         c = self.cache
-        if getattr(light, "kind", None) == "point":
-            pos = np.asarray(light.position, dtype=np.float64).reshape(3)
-            key = ("point", tuple(np.round(pos, 9)), float(light.radius_m))
-        else:
-            pos = _unit(light.direction)
-            key = ("cap", tuple(np.round(pos, 12)), float(light.radius_deg))
+        key = light_key_of(light)
+        pos = np.asarray(light.position if key[0] == "point" else _unit(light.direction), dtype=np.float64)
         vis = self._cache.get(key)
         if vis is None:
             if key[0] == "point":
@@ -941,12 +958,8 @@ class GeometryShadows:
 
     def __call__(self, light) -> np.ndarray:
         """(P,) float32 visibility of a :class:`geo_relight.render.CapLight` or ``PointLight`` (read-only, cached)."""
-        if getattr(light, "kind", None) == "point":
-            pos = np.asarray(light.position, dtype=np.float64).reshape(3)
-            key = ("point", tuple(np.round(pos, 9)), float(light.radius_m))
-        else:
-            pos = _unit(light.direction)
-            key = ("cap", tuple(np.round(pos, 12)), float(light.radius_deg))
+        key = light_key_of(light)
+        pos = np.asarray(light.position if key[0] == "point" else _unit(light.direction), dtype=np.float64)
         vis = self._cache.get(key)
         if vis is None:
             if key[0] == "point":
