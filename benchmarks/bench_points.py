@@ -30,7 +30,6 @@ Targets (issue 16): < 50 ms per relight of 300k points; < 1 s per GLB.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -39,21 +38,14 @@ from pathlib import Path
 import numpy as np
 
 try:  # run_all imports us as a package module
-    from .common import table
+    from .common import load_average, table
 except ImportError:  # pragma: no cover
-    from benchmarks.common import table
+    from benchmarks.common import load_average, table
 
 TARGET_RELIGHT_MS = 50.0
 TARGET_GLB_S = 1.0
 N_POINTS = 300_000
 LIGHT = {"type": "add_light", "direction": [0.0, -1.0, 0.3], "radius_deg": 30.0, "intensity": 6.0}
-
-
-def _load() -> str:
-    try:
-        return "/".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:  # pragma: no cover
-        return "n/a"
 
 
 def _times(fn, repeat: int) -> tuple[float, float]:
@@ -78,7 +70,7 @@ def bench(repeat: int = 9, seed: int = 1) -> dict:
     nrm = syn.normals.reshape(-1, 3)[:N_POINTS].copy()
     alb = syn.albedo.reshape(-1, 3)[:N_POINTS].copy()
     lighting = PointLighting.fit(syn.shading.reshape(-1)[:N_POINTS], nrm)
-    load0 = _load()
+    load0 = load_average()
     edits = lambda i: [dict(LIGHT, intensity=4.0 + 0.25 * i)]  # noqa: E731 - a new intensity every call
     rows = []
     t0 = time.perf_counter()
@@ -117,7 +109,7 @@ def bench(repeat: int = 9, seed: int = 1) -> dict:
     rows.append(("write_relit GLB (depth mesh built too)", ms_e, cpu_e))
     return {"rows": rows, "relight_ms": ms, "relight_warm_ms": ms_w, "cold_s": cold, "glb_ms": ms_g,
             "oneshot_ms": ms_1,
-            "glb_e2e_ms": ms_e, "load_before": load0, "load_after": _load(), "repeat": repeat, "seed": seed,
+            "glb_e2e_ms": ms_e, "load_before": load0, "load_after": load_average(), "repeat": repeat, "seed": seed,
             "n_points": len(pts)}
 
 

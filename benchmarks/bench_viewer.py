@@ -19,7 +19,6 @@ Target (issue 15): < 100 ms per edit at 640x480.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -27,19 +26,12 @@ from pathlib import Path
 import numpy as np
 
 try:  # run_all imports us as a package module
-    from .common import table
+    from .common import load_average, table
 except ImportError:  # pragma: no cover
-    from benchmarks.common import table
+    from benchmarks.common import load_average, table
 
 TARGET_MS = 100.0
 LIGHT = {"type": "add_light", "direction": [0.0, -1.0, 0.3], "radius_deg": 30.0, "intensity": 6.0}
-
-
-def _load() -> str:
-    try:
-        return "/".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:  # pragma: no cover
-        return "n/a"
 
 
 def _median_ms(values) -> float:
@@ -96,7 +88,7 @@ def bench(size=(640, 480), repeat: int = 7, seed: int = 1, out_dir: Path | None 
     t_pipe = time.perf_counter() - t0
     result = {"size": size, "pipeline_s": t_pipe, "n_valid": int(np.count_nonzero(scene.mask)), "runs": []}
     for run_index, stride in enumerate((None, 1)):
-        load0 = _load()
+        load0 = load_average()
         t0 = time.perf_counter()
         v = RelightViewer(scene, edits=[LIGHT], off_screen=True, stride=stride)
         t_build = time.perf_counter() - t0
@@ -105,7 +97,7 @@ def bench(size=(640, 480), repeat: int = 7, seed: int = 1, out_dir: Path | None 
         if out_dir is not None and stride is None:
             v.screenshot(out_dir / "viewer_screenshot.png", overwrite=True)
         result["runs"].append({"stride": v.frames.stride, "points": len(v.frames.geometry().points),
-                               "build_s": t_build, "rows": rows, "load_before": load0, "load_after": _load()})
+                               "build_s": t_build, "rows": rows, "load_before": load0, "load_after": load_average()})
         v.close()
     return result
 

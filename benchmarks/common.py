@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -31,3 +32,14 @@ def table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def load_average() -> str:
+    """The host's 1 / 5 / 15-minute load averages, e.g. ``"2.1/3.0/4.5"`` (``"n/a"`` where unknown).
+
+    Printed with every timing: the machines are shared, so a figure means something only next to it.
+    """
+    try:
+        return "/".join(f"{v:.1f}" for v in os.getloadavg())
+    except OSError:  # pragma: no cover
+        return "n/a"
