@@ -35,16 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from .common import EVAL_SEEDS, table
+from .common import load_average as _load
 
 STAGES = ("start", "geometry", "refine", "intrinsic", "lighting", "save")
 _STAGE_LINE = re.compile(r"\]\s+(\w+) (\.\.\.|done)")
-
-
-def _load() -> str:
-    try:
-        return " / ".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:
-        return "?"
 
 
 def _rss_mb(pid: int) -> float:
