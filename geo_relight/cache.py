@@ -14,13 +14,15 @@ the stored key equals the asked one, so a stale entry (other settings, an
 edited bundle array) is never used: it is recomputed and replaced. Files are
 written atomically (:func:`geo_relight.outputs.atomic_file`), only inside the
 bundle's ``cache/`` folder, and a bundle that cannot be written (read-only)
-simply is not cached. Deleting ``cache/`` is always safe.
+simply is not cached. At most :data:`MAX_ENTRIES` entries are kept (least
+recently used removed first). Deleting ``cache/`` is always safe.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 from pathlib import Path
 
@@ -30,6 +32,10 @@ __all__ = ["ArrayCache", "digest", "CACHE_DIR"]
 
 #: The cache folder inside a bundle.
 CACHE_DIR = "cache"
+
+#: Most entries a bundle's cache keeps (the least recently used go first): one visibility of a
+#: 640x480 frame is 1.2 MB, so a script trying many lights does not grow the bundle without bound.
+MAX_ENTRIES = 64
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -56,9 +62,15 @@ class ArrayCache:
     bundle : path-like
         The bundle folder (it must hold ``scene.json``: a cache is never
         written anywhere else).
+    max_entries : int
+        Entries kept; on a store beyond it the least recently used
+        (by modification time, which :meth:`load` refreshes) are removed.
     """
 
-    def __init__(self, bundle):
+    def __init__(self, bundle, *, max_entries: int = MAX_ENTRIES):
+        if int(max_entries) != max_entries or max_entries < 1:
+            raise ValueError(f"max_entries must be an integer >= 1, got {max_entries!r}")
+        self.max_entries = int(max_entries)
         b = Path(bundle)
         if not (b / "scene.json").is_file():
             raise ValueError(f"cache: {b} is not a geo_relight scene bundle (no scene.json)")
@@ -84,6 +96,10 @@ class ArrayCache:
         except (OSError, ValueError, KeyError, EOFError):  # a damaged entry is recomputed, then replaced
             return None
         self.hits += 1
+        try:
+            os.utime(p)  # recently used: pruned last
+        except OSError:
+            pass
         return arr
 
     def store(self, name: str, key: dict, array: np.ndarray) -> bool:
@@ -102,4 +118,19 @@ class ArrayCache:
         except (OSError, ValueError):  # read-only bundle, full disk: relight on without the cache
             return False
         self.writes += 1
+        self._prune()
         return True
+
+    def _prune(self) -> None:
+        """Remove the least recently used entries beyond :attr:`max_entries` (only ``*.npz`` of this folder)."""
+        try:
+            entries = [(e.stat().st_mtime, e) for e in self.folder.iterdir()
+                       if e.is_file() and e.suffix == ".npz" and _NAME.match(e.stem)]
+        except OSError:
+            return
+        entries.sort(key=lambda t: t[0])
+        for _, e in entries[: max(0, len(entries) - self.max_entries)]:
+            try:
+                e.unlink()
+            except OSError:
+                pass

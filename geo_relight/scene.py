@@ -27,7 +27,8 @@ project read them):
                               arrays, each with the key it was computed for
                               (:mod:`geo_relight.cache`): ``denoised_reflectance.npz``,
                               ``visibility-<hash>.npz`` (one per light geometry); a
-                              stale entry is recomputed, the folder is safe to delete
+                              stale entry is recomputed, at most 64 entries are kept (least
+                              recently used go first), the folder is safe to delete
 ============================  ======================================================
 
 Outputs of stages that did not run are absent, never faked.

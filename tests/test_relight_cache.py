@@ -160,3 +160,19 @@ def test_array_cache_checks(tmp_path):
     np.testing.assert_array_equal(c.load("x", {"a": 1}), np.arange(3.0))
     assert c.load("x", {"a": 2}) is None
     assert _files(tmp_path) == ["cache/x.npz", "scene.json"]
+
+
+def test_cache_keeps_the_most_recently_used_entries(tmp_path):
+    (tmp_path / "scene.json").write_text("{}")
+    (tmp_path / CACHE_DIR).mkdir()
+    (tmp_path / CACHE_DIR / "notes.txt").write_text("not ours")  # only entries are ever removed
+    c = ArrayCache(tmp_path, max_entries=2)
+    for i in range(3):
+        assert c.store(f"e{i}", {"i": i}, np.full(2, i))
+        os.utime(c.path(f"e{i}"), (1000 + i, 1000 + i))
+    assert c.load("e0", {"i": 0}) is None  # the oldest went
+    assert c.load("e1", {"i": 1}) is not None  # used now: newest
+    assert c.store("e3", {"i": 3}, np.zeros(2))
+    assert _files(tmp_path / CACHE_DIR) == ["e1.npz", "e3.npz", "notes.txt"]
+    with pytest.raises(ValueError, match="max_entries"):
+        ArrayCache(tmp_path, max_entries=0)
