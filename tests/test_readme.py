@@ -53,6 +53,11 @@ def test_every_readme_command_runs(tmp_path):
     # what the README says the user makes by hand: a painted map and an edits file
     (tmp_path / "edits.json").write_text(_block("### Edits JSON", "json"))
     assert json.loads((tmp_path / "edits.json").read_text())
+    # the two edits files of the several --edits examples
+    (tmp_path / "above.json").write_text(json.dumps([{"type": "add_light", "direction": [0, -1, 0.3],
+                                                      "radius_deg": 30, "intensity": 4}]))
+    (tmp_path / "warm.json").write_text(json.dumps([{"type": "add_light", "direction": [-1, 0, 0], "radius_deg": 30,
+                                                     "intensity": 3, "color": [1, 0.8, 0.6]}]))
     for c in cmds:
         if (tmp_path / "env.png").is_file() and not (tmp_path / "env_painted.png").exists():
             shutil.copy(tmp_path / "env.png", tmp_path / "env_painted.png")  # "after painting on env.png"
