@@ -5,6 +5,7 @@ Subcommands
 ``decompose RGB DEPTH --out DIR``   run the pipeline, write a scene bundle
 ``envmap DIR --out FILE``           export the (edited) environment map
 ``relight DIR ... --out OUT``       render the scene under edited lighting (image, relit cloud or mesh)
+                                    (several ``--edits``: one render each, in one process)
 ``enhance RGB --method ... --out``  LIME / gamma baselines on a plain image
 ``demo --out DIR``                  the whole pipeline on the embedded synthetic scene
 ``view DIR``                        the pyvista relighting viewer (``--screenshot OUT.png``: off-screen)
