@@ -387,10 +387,13 @@ class IntrinsicConfig:
     room_light_normal_window: float | None = 16.0
     room_light_max_lights: int = 3
     room_light_kinds: tuple = LIGHT_KINDS
+    room_light_weight_power: float = 1.0
     shadow_prior: float = 0.0
     shadow_softness: float = 0.003
     lambda_a: float = 0.0
     guide_residual: float = 1.0
+    absolute_levels: str = "segments"
+    absolute_sigma: float = 0.0
     guide_residual_sigma: float = 0.02
     image_shadows: bool = False
     aperture_lights: bool = False
@@ -463,6 +466,13 @@ class IntrinsicConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"IntrinsicConfig.{name} must be >= 0, got {v!r}")
+        if not (np.isfinite(self.room_light_weight_power) and 0 <= self.room_light_weight_power <= 2):
+            raise ValueError(
+                f"IntrinsicConfig.room_light_weight_power must be in [0, 2], got {self.room_light_weight_power!r}")
+        if self.absolute_levels not in ("segments", "global"):
+            raise ValueError(f"IntrinsicConfig.absolute_levels must be 'segments' or 'global', got {self.absolute_levels!r}")
+        if not (np.isfinite(self.absolute_sigma) and self.absolute_sigma >= 0):
+            raise ValueError(f"IntrinsicConfig.absolute_sigma must be >= 0, got {self.absolute_sigma!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
             raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
         if self.sh_init not in ("luma", "solve"):
@@ -922,7 +932,7 @@ def decompose(
             ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
             max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
             shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
-            aperture_lights=bool(cfg.aperture_lights),
+            aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():
@@ -1075,7 +1085,16 @@ def decompose(
         # absolute reflectance prior: rho drawn toward one level per chromaticity segment of the light fit,
         # the segment's mean of i - g - h (without a fit: one level for the image)
         resid = ibar.ravel() - i0 - (0.0 if shading_guide is None else g_log) - h0
-        rhs_g[0::3] += cfg.lambda_a * w_iw * _segment_levels(resid, w_iw, lab)
+        a_lab = lab if cfg.absolute_levels == "segments" else None
+        target = _segment_levels(resid, w_iw, a_lab)
+        if cfg.absolute_sigma > 0:
+            # only the low frequencies: the warm start's rho with its low-pass deviation from the level removed
+            sig_a = max(cfg.absolute_sigma * w, 1.0)
+            wgt = w_iw.reshape(h, w)
+            dev = ndimage.gaussian_filter(((resid - target) * w_iw).reshape(h, w), sig_a, mode="nearest") / np.maximum(
+                ndimage.gaussian_filter(wgt, sig_a, mode="nearest"), 1e-12)
+            target = resid - dev.ravel()
+        rhs_g[0::3] += cfg.lambda_a * w_iw * target
     timings["guide"] = time.perf_counter() - t_g
 
     t3 = time.perf_counter()

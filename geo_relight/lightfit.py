@@ -230,6 +230,7 @@ def estimate_room_light(
     image_shadows: bool = False,
     aperture_lights: bool = False,
     min_gain: float = 0.02,
+    weight_power: float = 1.0,
 ) -> RoomLight:
     """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
@@ -385,6 +386,8 @@ def estimate_room_light(
     kinds = tuple(kinds)
     if not kinds or any(kd not in LIGHT_KINDS for kd in kinds):
         raise ValueError(f"estimate_room_light: kinds must be a non-empty subset of {LIGHT_KINDS}, got {kinds!r}")
+    if not (np.isfinite(weight_power) and 0 <= weight_power <= 2):
+        raise ValueError(f"estimate_room_light: weight_power must be in [0, 2], got {weight_power!r}")
     if not (np.isfinite(shadow_softness) and shadow_softness >= 0):
         raise ValueError(f"estimate_room_light: shadow_softness must be >= 0, got {shadow_softness!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
@@ -449,7 +452,12 @@ def estimate_room_light(
 
     ts = np.concatenate([[0.0], np.logspace(-3, 3, 61)])
     onehot = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), seg)), shape=(idx.size, k))
-    yy = float(np.sum(y * y))
+    # sample weights of the least squares: 1 (absolute error) or 1 / y^2 (relative error, i.e. close to the
+    # log residual the criterion scores), y floored at 2 % of its 99th percentile
+    y_floor = 0.02 * max(float(np.percentile(y, 99)), 1e-12)
+    w_rel = 1.0 / np.maximum(y, y_floor) ** float(weight_power)
+    w_rel = w_rel / float(np.mean(w_rel))
+    yy = float(np.sum(w_rel * y * y))
 
     aperture = {"s": None}  # the image's lit mask on the samples, for a sun through an unseen opening
 
@@ -463,16 +471,16 @@ def estimate_room_light(
 
     def search(kind, base, rng):
         """Best position (point) or direction (directional) of one more light on top of ``base``."""
-        b_ = np.bincount(seg, y * base, k)
-        d_ = np.bincount(seg, base * base, k)
+        b_ = np.bincount(seg, w_rel * y * base, k)
+        d_ = np.bincount(seg, w_rel * base * base, k)
 
         def energies(vecs):
             # y = c_k (base + t g): for a fixed ratio t the per-segment scales c_k are closed-form, so
             # SSE(t) follows from per-segment sums (variable projection)
             g = terms(kind, vecs, p_s, n_s)  # (C, P)
-            c_ = np.asarray(onehot.T @ (g * y).T).T  # (C, K)
-            e_ = np.asarray(onehot.T @ (g * base).T).T
-            f_ = np.asarray(onehot.T @ (g * g).T).T
+            c_ = np.asarray(onehot.T @ (g * (w_rel * y)).T).T  # (C, K)
+            e_ = np.asarray(onehot.T @ (g * (w_rel * base)).T).T
+            f_ = np.asarray(onehot.T @ (g * g * w_rel).T).T
             gs = np.array([np.median(r[r > 0]) if np.any(r > 0) else 1.0 for r in g])
             t = ts[None, :, None] / gs[:, None, None]  # (C, T, 1)
             num = (b_[None, None] + t * c_[:, None]) ** 2
@@ -503,7 +511,7 @@ def estimate_room_light(
         for order in (2, 1, 0):
             nb = (order + 1) ** 2
             basis = np.concatenate([b_env[:, :nb]] + [c[:, None] for c in cols], axis=1)
-            wts = np.ones(idx.size)
+            wts = w_rel.copy()
             pen = np.zeros(basis.shape[1])
             pen[1:nb] = float(ridge)  # bands 1-2 of the ambient; its constant and the lights stay free
             theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
@@ -511,7 +519,7 @@ def estimate_room_light(
                 r = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(rho[seg] * (basis @ theta), 1e-12))
                 med = np.median(r)
                 mad = 1.4826 * np.median(np.abs(r - med)) + 1e-12
-                wts = (np.abs(r - med) < 2.5 * mad).astype(np.float64)
+                wts = (np.abs(r - med) < 2.5 * mad) * w_rel
                 theta, rho, _ = _segment_als(y, basis, seg, k, wts, _ALS_ROUNDS, pen)
             if np.median(basis @ theta) < 0:  # the bilinear model is only defined up to a common sign
                 theta = -theta
@@ -553,10 +561,14 @@ def estimate_room_light(
             rng = np.random.default_rng(seed if (round_ == 0 and j == 0) else [seed, round_, j])
             vec, e = search(kind, base, rng)
             found.append((e, kind, vec))
-        _, kind, vec = min(found, key=lambda t: t[0])
-        trial = fit(components + [(kind, vec)])
-        extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
-        trial_score = bic(trial, n_par + extra, clip)
+        # every kind's best candidate is refitted and scored: the search's energy (a constant ambient, no
+        # refit) does not rank the kinds reliably once the samples are weighted by 1 / y^2
+        trials = []
+        for _, kind, vec in found:
+            extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
+            tr = fit(components + [(kind, vec)])
+            trials.append((bic(tr, n_par + extra, clip), kind, vec, tr, extra))
+        trial_score, kind, vec, trial, extra = min(trials, key=lambda t: t[0])
         selection.append((f"+{kind}", trial_score))
         if not trial_score < score - float(min_gain) * idx.size:
             break
