@@ -319,6 +319,22 @@ class IntrinsicConfig:
         MPI Sintel 0.05-1 lowered the albedo MSE (0.0298 -> 0.0278 at 0.05,
         half size), but it flattens same-chromaticity textures of the
         synthetic rooms (seed 0: 0.34 -> 0.37 at 0.05, 0.64 at 1).
+    absolute_levels : {"segments", "global"}
+        Levels ``t`` of that prior: one per chromaticity segment of the fit,
+        or one for the image (SIRFS-like).
+    absolute_sigma : float
+        0 (default): the prior acts on ``rho`` itself. Above 0: only on its
+        low frequencies, ``target = rho0 - G_sigma (rho0 - t)`` with ``rho0``
+        the warm start ``i - g - h`` and ``sigma`` this fraction of the width,
+        so that textures finer than sigma keep their contrast. It did not help
+        on the tuning data (docs/notes/intrinsic_others_data.md): what the
+        global prior gains on Sintel comes from flattening fine luminance
+        detail, which is what breaks the rooms' textures.
+    room_light_weight_power : float
+        ``weight_power`` of :func:`estimate_room_light` (0: absolute error,
+        2: relative error).
+    room_light_refit_kinds : bool
+        ``refit_kinds`` of :func:`estimate_room_light`.
     guide_residual : float
         ``beta``: the guide becomes ``g + beta G_sigma * (i - g - h - t_k)``,
         the low-frequency part of what the fit leaves unexplained beyond one
@@ -387,7 +403,8 @@ class IntrinsicConfig:
     room_light_normal_window: float | None = 16.0
     room_light_max_lights: int = 3
     room_light_kinds: tuple = LIGHT_KINDS
-    room_light_weight_power: float = 1.0
+    room_light_weight_power: float = 0.0
+    room_light_refit_kinds: bool = False
     shadow_prior: float = 0.0
     shadow_softness: float = 0.003
     lambda_a: float = 0.0
@@ -470,7 +487,8 @@ class IntrinsicConfig:
             raise ValueError(
                 f"IntrinsicConfig.room_light_weight_power must be in [0, 2], got {self.room_light_weight_power!r}")
         if self.absolute_levels not in ("segments", "global"):
-            raise ValueError(f"IntrinsicConfig.absolute_levels must be 'segments' or 'global', got {self.absolute_levels!r}")
+            raise ValueError(
+                f"IntrinsicConfig.absolute_levels must be 'segments' or 'global', got {self.absolute_levels!r}")
         if not (np.isfinite(self.absolute_sigma) and self.absolute_sigma >= 0):
             raise ValueError(f"IntrinsicConfig.absolute_sigma must be >= 0, got {self.absolute_sigma!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
@@ -933,6 +951,7 @@ def decompose(
             max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
             shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
             aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
+            refit_kinds=bool(cfg.room_light_refit_kinds),
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():

@@ -230,7 +230,8 @@ def estimate_room_light(
     image_shadows: bool = False,
     aperture_lights: bool = False,
     min_gain: float = 0.02,
-    weight_power: float = 1.0,
+    weight_power: float = 0.0,
+    refit_kinds: bool = False,
 ) -> RoomLight:
     """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
@@ -314,6 +315,22 @@ def estimate_room_light(
         bare criterion spurious lights of small gains (15-31 on 3000 samples,
         against 126-625 for true ones; synthetic seed 0 of each family at
         320x240) were kept and cast wrong shadows.
+    weight_power : float
+        In [0, 2]: the least squares of the search and of the fit weight
+        each sample by ``1 / max(y, y_f)^p`` (``y_f`` 2 % of the 99th
+        percentile of the luma): 0 (default) is the plain (absolute) error,
+        2 the relative error, close to the log residual the criterion scores.
+        The relative fit is less ruled by the brightest pixels (sun next to
+        deep shadow), but it places point lights less well on a noise-free
+        untextured room (``tests/test_lightfit.py``), and on the tuning data
+        it traded Sintel for the sun rooms (figures:
+        docs/notes/intrinsic_others_data.md).
+    refit_kinds : bool
+        In each round, refit the model with every kind's best candidate and
+        keep the one with the lower criterion, instead of refitting only the
+        candidate of the lower search energy (default). Opt-in: it helped on
+        the tuning data, not on the evaluation data
+        (docs/notes/intrinsic_others_data.md).
     aperture_lights : bool
         Also try, in each round, a directional light whose visibility during
         the search is the set of samples at least 1.65 times brighter than
@@ -342,8 +359,10 @@ def estimate_room_light(
     -----
     Model selection is greedy: start from the ambient alone; in each round
     search the best point light and the best directional light on top of the
-    current model, keep the one with the lower search energy, refit
-    everything, and accept it if the Bayesian information criterion
+    current model, keep the one with the lower search energy (with
+    ``refit_kinds``: refit the model with each and keep the one with the
+    lower criterion), refit everything, and accept it if the Bayesian
+    information criterion
     ``N log(L / N) + p log N`` drops by more than ``min_gain N`` (``L`` the sum of the squared log
     residuals, truncated at 2.5 robust standard deviations of the
     ambient-only fit; ``p`` the segment albedos, the SH coefficients, 4 per
@@ -561,10 +580,10 @@ def estimate_room_light(
             rng = np.random.default_rng(seed if (round_ == 0 and j == 0) else [seed, round_, j])
             vec, e = search(kind, base, rng)
             found.append((e, kind, vec))
-        # every kind's best candidate is refitted and scored: the search's energy (a constant ambient, no
-        # refit) does not rank the kinds reliably once the samples are weighted by 1 / y^2
+        # refit_kinds: every kind's best candidate is refitted and scored, since the search's energy (the
+        # ambient held fixed, no refit) may rank the kinds wrongly; otherwise only the lowest-energy one
         trials = []
-        for _, kind, vec in found:
+        for _, kind, vec in (found if refit_kinds else [min(found, key=lambda t: t[0])]):
             extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
             tr = fit(components + [(kind, vec)])
             trials.append((bic(tr, n_par + extra, clip), kind, vec, tr, extra))

@@ -546,6 +546,24 @@ def test_new_config_fields_are_checked():
     for kw, name in (({"shadow_prior": -1.0}, "shadow_prior"), ({"lambda_a": float("nan")}, "lambda_a"),
                      ({"room_light_kinds": ("sun",)}, "room_light_kinds"),
                      ({"room_light_max_lights": 1.5}, "room_light_max_lights"),
-                     ({"guide_residual_sigma": -0.1}, "guide_residual_sigma")):
+                     ({"guide_residual_sigma": -0.1}, "guide_residual_sigma"),
+                     ({"room_light_weight_power": -1.0}, "room_light_weight_power"),
+                     ({"absolute_levels": "pixel"}, "absolute_levels"), ({"absolute_sigma": -0.1}, "absolute_sigma")):
         with pytest.raises(ValueError, match=name):
             IntrinsicConfig(**kw)
+
+
+def test_low_frequency_absolute_prior_keeps_texture():
+    # a checkerboard plane (cells of one chromaticity, albedo ratio 2) under the SH environment: the absolute
+    # prior on rho itself, one global level, flattens the checker into S (measured: si-MSE 0.0175, a constant
+    # albedo 0.0198); on its low frequencies only (absolute_sigma) the checker's contrast stays in R (1.4e-5)
+    from geo_relight.synthetic import make_plane
+
+    p = make_plane(1.5, width=128, height=96, checker=True, noise=False)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    full = IntrinsicConfig(lambda_a=10.0, absolute_levels="global")
+    low = replace(full, absolute_sigma=0.1)
+    e = {name: si_mse(decompose(p.rgb, p.depth, p.mask, n, p.intrinsics, c).reflectance, p.albedo)
+         for name, c in (("full", full), ("low", low))}
+    e_const = si_mse(np.ones_like(p.albedo), p.albedo)
+    assert e["full"] > 0.5 * e_const and e["low"] < 0.01 * e_const

@@ -22,15 +22,20 @@ def test_ambient_only_scene_gets_no_light():
 
 
 def test_two_point_lights_are_found():
-    # noise-free, untextured two_lights room with its true geometry: both lamps within 0.8 m (measured
-    # 0.52 and 0.63 m; the fit's third light is spurious but weak)
+    # noise-free, untextured two_lights room with its true geometry. The default plain least squares
+    # (weight_power 0) places both lamps within 0.8 m (measured 0.55 and 0.64 m; the fit's third light is
+    # spurious but weak); the relative one (1 / y^2, which weighs the dim, AO-dominated corners as much as
+    # the lit ones) finds them only with refit_kinds (without it no light is kept), 1.05 and 1.35 m off
     sc = make_room_scene(0, 160, 120, family="two_lights", noise=False, textured=False)
-    fit = estimate_room_light(sc.rgb, sc.depth_clean, sc.mask, sc.normals, sc.intrinsics, normal_window=None)
+    args = (sc.rgb, sc.depth_clean, sc.mask, sc.normals, sc.intrinsics)
+    fit = estimate_room_light(*args, normal_window=None)
     found = np.array([lt.vector for lt in fit.lights if lt.kind == "point"])
     assert len(found) >= 2
     for true in sc.lights:
         assert np.min(np.linalg.norm(found - np.asarray(true.position), axis=1)) < 0.8
     assert np.all(fit.unshadowed >= fit.shading * (1 - 1e-5))  # shadows only remove light
+    rel = estimate_room_light(*args, normal_window=None, weight_power=2.0, refit_kinds=True)
+    assert sum(lt.kind == "point" for lt in rel.lights) >= 2
 
 
 def test_sun_through_an_unseen_window_is_found():
@@ -53,7 +58,8 @@ def test_light_fit_arguments_are_checked():
     sc = make_room_scene(0, 64, 48, noise=False)
     args = (sc.rgb, sc.depth, sc.mask, sc.normals, sc.intrinsics)
     for kw, name in (({"max_lights": -1}, "max_lights"), ({"kinds": ("spot",)}, "kinds"),
-                     ({"shadow_softness": -0.1}, "shadow_softness")):
+                     ({"shadow_softness": -0.1}, "shadow_softness"), ({"weight_power": 3.0}, "weight_power"),
+                     ({"weight_power": float("nan")}, "weight_power")):
         with pytest.raises(ValueError, match=name):
             estimate_room_light(*args, **kw)
     assert LIGHT_KINDS == ("point", "directional")
