@@ -6,8 +6,8 @@ front) through the Python API, laid out in one picture per frame. The three
 relit views are also written at full size, and a second picture shows two
 crops at native resolution (issue 13): the window with the most hole border
 (pixels without depth next to pixels with it) and the window with the most
-smoothly curved surface (refined normals turning by 1.5-12 degrees per pixel,
-no crease), both chosen by these rules, never by hand.
+smoothly curved surface (refined normals turning by 3-25 degrees over 3 pixels
+where the photo is untextured), both chosen by these rules, never by hand.
 """
 
 from __future__ import annotations
@@ -33,14 +33,19 @@ VIEWS = {
 }
 
 
-def pick_crops(mask: np.ndarray, normals: np.ndarray, size: int) -> dict:
+#: Pixels over which :func:`pick_crops` measures how far the normal turns.
+CURVE_BASELINE = 3
+
+
+def pick_crops(mask: np.ndarray, normals: np.ndarray, size: int, rgb: np.ndarray | None = None) -> dict:
     """Top-left corners of two ``size`` x ``size`` windows: ``hole border`` and ``curved surface``.
 
     ``hole border``: the most valid/invalid neighbour pairs among windows that are 30-85 % valid (a border
-    seen from both sides, not a window inside a hole). ``curved surface``: the most valid pixels whose
-    refined normal turns by 1.5-12 degrees to its right or lower neighbour (smooth curvature, below a
-    crease) among windows at least 95 % valid. Windows step by ``size / 4``. A window with no such pixel is
-    not returned.
+    seen from both sides, not a window inside a hole). ``curved surface``: the most pixels of smooth,
+    untextured curvature among windows at least 95 % valid: the refined normal turns by 3-25 degrees over
+    ``CURVE_BASELINE`` pixels to the right or below (curved, below a crease), and the photo's log luma
+    changes by less than 0.05 per pixel there (a smooth surface, not clutter, whose noisy normals also
+    turn). Windows step by ``size / 4``. A window with no such pixel is not returned.
     """
     import cv2
 
@@ -51,12 +56,18 @@ def pick_crops(mask: np.ndarray, normals: np.ndarray, size: int) -> dict:
     border[:, 1:] += m[:, 1:] != m[:, :-1]
     border[1:, :] += m[1:, :] != m[:-1, :]
     n = np.asarray(normals, dtype=np.float32)
-    cos_x = np.clip(np.sum(n[:, 1:] * n[:, :-1], axis=2), -1, 1)
-    cos_y = np.clip(np.sum(n[1:, :] * n[:-1, :], axis=2), -1, 1)
+    k = CURVE_BASELINE
+    cos_x = np.clip(np.sum(n[:, k:] * n[:, :-k], axis=2), -1, 1)
+    cos_y = np.clip(np.sum(n[k:, :] * n[:-k, :], axis=2), -1, 1)
     turn = np.zeros_like(m)
-    turn[:, 1:] = np.maximum(turn[:, 1:], np.degrees(np.arccos(cos_x)) * (mask[:, 1:] & mask[:, :-1]))
-    turn[1:, :] = np.maximum(turn[1:, :], np.degrees(np.arccos(cos_y)) * (mask[1:, :] & mask[:-1, :]))
-    curved = ((turn >= 1.5) & (turn <= 12.0) & mask).astype(np.float32)
+    turn[:, k:] = np.maximum(turn[:, k:], np.degrees(np.arccos(cos_x)) * (mask[:, k:] & mask[:, :-k]))
+    turn[k:, :] = np.maximum(turn[k:, :], np.degrees(np.arccos(cos_y)) * (mask[k:, :] & mask[:-k, :]))
+    curved = (turn >= 3.0) & (turn <= 25.0) & mask
+    if rgb is not None:
+        y = np.log(np.maximum(np.asarray(rgb, dtype=np.float32).mean(axis=2), 1e-4))
+        gy, gx = np.gradient(cv2.GaussianBlur(y, (0, 0), 1.0))
+        curved &= np.hypot(gx, gy) < 0.05
+    curved = curved.astype(np.float32)
     box = {k: cv2.boxFilter(v, -1, (size, size), normalize=True, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
            for k, v in (("valid", m), ("border", border), ("curved", curved))}
     step = max(1, size // 4)
@@ -76,7 +87,7 @@ def _crops(name, scene, relit: dict, gain: float, out_dir: Path):
     """Native-resolution crops (shown at 2x) of the input and the three relit views; None if none is found."""
     h, w = scene.mask.shape
     size = max(64, w // 4)
-    picks = pick_crops(scene.mask, scene.normals, size)
+    picks = pick_crops(scene.mask, scene.normals, size, scene.rgb)
     if not picks:
         return None
     tiles = []
