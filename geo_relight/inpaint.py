@@ -32,6 +32,13 @@ so the ratio ``g_step + Delta / S_in`` of a step splits into the fields of
 its parts: the nine SH basis functions times the detail (solved once per
 model) and each added light (solved once per light geometry and cached).
 
+Point lights: the margin's pixels (they have depth) keep their own rendered
+change. A lamp's inverse-square fall-off changes faster than the
+interpolation can follow, and a lamp a few centimetres from an occluding
+edge lost its hot spot when the margin was inpainted (a benchmark room:
+26.8 dB with the old nearest-normal fill, 8.8 dB with the margin
+inpainted, 27.0 dB with this rule; docs/notes/relight_holes_noise.md).
+
 References
 ----------
 Levin, A., Lischinski, D., Weiss, Y., 2004. Colorization using optimization.
@@ -140,6 +147,8 @@ class HoleFill:
     n_unknown : int
         The first ``n_unknown`` of ``holes`` are interpolated; the others
         (farther than ``max_distance``) take the scene average.
+    margin_rows : (M,) int64
+        Rows of ``holes`` that have depth (within the margin of a hole).
 
     Notes
     -----
@@ -180,6 +189,8 @@ class HoleFill:
         uu = np.flatnonzero(unknown.reshape(-1))
         self.holes = np.concatenate([uu, np.flatnonzero(far.reshape(-1))])
         self.n_unknown = n = len(uu)
+        # rows of ``holes`` that have depth (the margin): point lights render them from their own normals
+        self.margin_rows = np.flatnonzero(v.reshape(-1)[self.holes])
         self._cache: OrderedDict = OrderedDict()
         self._lu = None
         if n == 0:

@@ -630,6 +630,13 @@ class _HoleStep:
         if self.first:
             key = ("light",) + light_key_of(light) + (bool(exact), visibility, id(self.detail))
             r = _same_object_cached(self.fill, key, self.detail, lambda: self._fill(e, self.den[:, 0]))
+            mr = self.fill.margin_rows
+            if light.kind == "point" and len(mr):
+                # a point light's inverse-square fall-off changes too fast to interpolate across the margin
+                # (its hot spot next to a hole was lost): the margin's pixels, which have depth, keep their own
+                r = r.copy()
+                hm = self.fill.holes[mr]
+                r[mr] = e[hm] / self.den[hm, 0]
             self._add(r[:, None] * c)
         else:
             self._later(e[:, None] * c)

@@ -248,6 +248,22 @@ def test_point_lights_local_mode_and_shadows_inpaint_too(scene):
     np.testing.assert_allclose(out_l[~inp], rel_near.render(rem, mode="local", model="paper")[~inp], rtol=1e-5)
 
 
+def test_a_point_lights_margin_pixels_keep_their_own_fall_off(scene):
+    # a lamp 5 cm in front of the plane, next to the hole: its inverse-square hot spot must not be
+    # interpolated away on the pixels that have depth (the margin), only in the hole itself
+    rel = _relighter(scene, depth=scene["depth"], intrinsics=scene["intr"])
+    near = _relighter(scene, depth=scene["depth"], intrinsics=scene["intr"], inpaint=None)
+    lamp = [{"type": "add_point_light", "position": [-0.23, -0.14, 1.95], "intensity": 2}]
+    out, ref = rel.render(lamp), near.render(lamp)
+    valid = scene["valid"]
+    margin = rel.inpainted & valid
+    assert margin.any()
+    np.testing.assert_allclose(out[valid], ref[valid], rtol=1e-4, atol=1e-6)  # every pixel with depth: its own
+    assert np.isfinite(out[~valid]).all()
+    cap = EDITS["cap"]  # cap lights still inpaint the margin (their normals there are the least reliable)
+    assert not np.allclose(rel.render(cap)[margin], near.render(cap)[margin], rtol=1e-3)
+
+
 def test_samples_holes_must_match(scene):
     rel = _relighter(scene)
     fill = rel.hole_fill()
