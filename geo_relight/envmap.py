@@ -96,6 +96,7 @@ __all__ = [
     "AddPointLight",
     "Edit",
     "parse_edits",
+    "read_edits_file",
     "cube_directions",
     "texel_solid_angles",
     "cube_lookup",
@@ -290,6 +291,23 @@ def _validate(raw: dict, base_dir: Path | None) -> Edit:
     return EnvMap(str(p))
 
 
+def read_edits_file(path) -> object:
+    """The JSON of an edits file, unchecked (:func:`parse_edits` checks it); a clear error if unreadable.
+
+    Raises
+    ------
+    ValueError
+        The file does not exist or is not valid JSON (the message names the file).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"edits file not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"edits file {path} is not valid JSON: {e}") from None
+
+
 def parse_edits(obj_or_path, *, base_dir=None) -> list[Edit]:
     """Read and validate an edits list (the JSON contract of issue 5).
 
@@ -339,15 +357,9 @@ def parse_edits(obj_or_path, *, base_dir=None) -> list[Edit]:
       distant environment is unchanged.
     """
     if isinstance(obj_or_path, (str, os.PathLike)):
-        path = Path(obj_or_path)
-        if not path.is_file():
-            raise ValueError(f"edits file not found: {path}")
-        try:
-            obj = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"edits file {path} is not valid JSON: {e}") from None
+        obj = read_edits_file(obj_or_path)
         if base_dir is None:
-            base_dir = path.parent
+            base_dir = Path(obj_or_path).parent
     else:
         obj = obj_or_path
     if isinstance(obj, dict) or not isinstance(obj, (list, tuple)):

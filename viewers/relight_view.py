@@ -614,20 +614,16 @@ def build_viewer(bundle, *, edits=None, screenshot: bool = False, **kwargs) -> R
     against its folder, validated here) or a list; ``None`` starts empty, or
     with :data:`DEFAULT_EDITS` when ``screenshot``.
     """
-    import json
 
     from geo_relight.scene import Scene
 
     scene = Scene.load(bundle)
     base = kwargs.pop("base_dir", None)
     if isinstance(edits, (str, Path)):
+        from geo_relight.envmap import read_edits_file
+
         p = Path(edits)
-        if not p.is_file():
-            raise ValueError(f"edits file not found: {p}")
-        try:
-            edits = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"edits file {p} is not valid JSON: {exc}") from None
+        edits = read_edits_file(p)
         base = p.resolve().parent if base is None else base
         if not isinstance(edits, list):
             raise ValueError(f"edits file {p} must hold a JSON list of operations, got {type(edits).__name__}")
