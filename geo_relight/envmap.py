@@ -253,21 +253,11 @@ def _validate(raw: dict, base_dir: Path | None) -> Edit:
         direction = tuple(float(v) for v in d / norm)
         if kind == "remove_light":
             return RemoveLight(direction, r)
-        k = _number(raw["intensity"], "intensity")
-        if k < 0.0:
-            raise ValueError(f"intensity must be >= 0 (multiples of the mean radiance), got {k:g}")
-        color = _vec3(raw.get("color", (1.0, 1.0, 1.0)), "color")
-        if min(color) < 0.0:
-            raise ValueError(f"color components must be >= 0, got {list(color)}")
+        k, color = _intensity_and_color(raw, "the mean radiance")
         return AddLight(direction, r, k, color)
     if kind == "add_point_light":
         pos = _vec3(raw["position"], "position")
-        k = _number(raw["intensity"], "intensity")
-        if k < 0.0:
-            raise ValueError(f"intensity must be >= 0 (multiples of the mean irradiance at 1 m), got {k:g}")
-        color = _vec3(raw.get("color", (1.0, 1.0, 1.0)), "color")
-        if min(color) < 0.0:
-            raise ValueError(f"color components must be >= 0, got {list(color)}")
+        k, color = _intensity_and_color(raw, "the mean irradiance at 1 m")
         radius = _number(raw.get("radius_m", 0.05), "radius_m")
         if radius < 0.0:
             raise ValueError(f"radius_m must be >= 0 metres, got {radius:g}")
@@ -289,6 +279,17 @@ def _validate(raw: dict, base_dir: Path | None) -> Edit:
     if not p.is_absolute() and base_dir is not None:
         p = Path(base_dir) / p
     return EnvMap(str(p))
+
+
+def _intensity_and_color(raw: dict, unit: str) -> tuple[float, tuple]:
+    """A light's checked ``intensity`` (>= 0, in multiples of ``unit``) and ``color`` (>= 0, default white)."""
+    k = _number(raw["intensity"], "intensity")
+    if k < 0.0:
+        raise ValueError(f"intensity must be >= 0 (multiples of {unit}), got {k:g}")
+    color = _vec3(raw.get("color", (1.0, 1.0, 1.0)), "color")
+    if min(color) < 0.0:
+        raise ValueError(f"color components must be >= 0, got {list(color)}")
+    return k, color
 
 
 def read_edits_file(path) -> object:
