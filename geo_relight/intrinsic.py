@@ -1049,7 +1049,7 @@ def decompose(
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
     # the same matrix as sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I), with less memory
     # (values in float32: the solver iterates in float32; the 3x3 blocks below keep float64 diagonals)
-    big = solvers.interleave3((a_rr, a_ss, a_hh), w_iw, dtype=np.float32)
+    big, big_diag = solvers.interleave3((a_rr, a_ss, a_hh), w_iw, dtype=np.float32, return_diagonal=True)
     if w_sh is not None and cfg.sh_init == "solve":
         big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw, dtype=np.float32)
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
@@ -1086,7 +1086,11 @@ def decompose(
         h_log = np.log(np.clip(room_light.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
         in_shadow = nb & (h_log < np.log(0.9))
         d_h = cfg.shadow_prior * np.ones(n) - cfg.lambda_c * cfg.alpha * in_shadow
-        big = (big + sp.csr_matrix((d_h, (3 * np.arange(n) + 2, 3 * np.arange(n) + 2)), shape=big.shape)).tocsr()
+        pos = big_diag[2::3]
+        if np.all(pos >= 0):  # in place (a_hh stores every diagonal entry: ridge > 0)
+            big.data[pos] += d_h.astype(big.dtype)
+        else:  # a sparse sum holds a float64 copy of big at the stage's memory peak
+            big = (big + sp.csr_matrix((d_h, (3 * np.arange(n) + 2, 3 * np.arange(n) + 2)), shape=big.shape)).tocsr()
         blocks[:, 2, 2] += d_h
         rhs_g[2::3] += cfg.shadow_prior * h_log
     lab = None if room_light is None or room_light.labels is None else room_light.labels.ravel()

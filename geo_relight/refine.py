@@ -262,6 +262,17 @@ class RefineConfig:
         the 1 m level), which keeps the depth system well conditioned.
     depth_maxiter : int
         CG iteration cap per depth solve.
+    depth_solver : {"auto", "jacobi", "multigrid"}
+        Preconditioner of the depth solves. ``jacobi``: the diagonal (the
+        only one before 2026-12-15). ``multigrid``: a geometric V-cycle
+        (:func:`geo_relight.solvers.grid_multigrid`) built on the first
+        Gauss-Newton step's matrix and reused for the next. The smoothness
+        weight grows as ``(W / 640)^4`` and the system's condition number
+        with it, so Jacobi-CG needs ~4x the iterations per doubling of the
+        grid (seed 1: 19 / 98 / 400+ at 320 / 640 / 1280 wide); the V-cycle
+        keeps them bounded but costs a set-up that only pays at large grids.
+        ``auto`` (default): multigrid above ``640 * 480 * 1.5`` pixels,
+        else Jacobi (so 640x480 results are exactly those of before).
     """
 
     rtv: RTVConfig = field(default_factory=RTVConfig)
@@ -291,6 +302,7 @@ class RefineConfig:
     noise_adaptive: bool = True
     noise_floor: float = 0.03
     depth_maxiter: int = 400
+    depth_solver: str = "auto"
 
     def __post_init__(self):
         if not isinstance(self.rtv, RTVConfig):
@@ -328,6 +340,9 @@ class RefineConfig:
             raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
         if not 0 < self.noise_floor <= 1:
             raise ValueError(f"RefineConfig.noise_floor must be in (0, 1], got {self.noise_floor!r}")
+        if self.depth_solver not in ("auto", "jacobi", "multigrid"):
+            raise ValueError(f"RefineConfig.depth_solver must be 'auto', 'jacobi' or 'multigrid', "
+                             f"got {self.depth_solver!r}")
         if int(self.depth_maxiter) != self.depth_maxiter or self.depth_maxiter < 1:
             raise ValueError(f"RefineConfig.depth_maxiter must be an integer >= 1, got {self.depth_maxiter!r}")
 
@@ -401,14 +416,21 @@ def _weighted_laplacian(wx: np.ndarray, wy: np.ndarray) -> sp.csr_matrix:
 
 
 def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.ndarray | None = None,
-        dtype=np.float64) -> np.ndarray:
-    """Jacobi-preconditioned CG warm-started at ``x0``; ``dtype=float32`` halves the memory traffic."""
-    if diag is None:
-        diag = a.diagonal()
-    m = sp.diags((1.0 / np.maximum(diag, 1e-12)).astype(dtype)).tocsr()
+        dtype=np.float64, m=None, what: str = "solve") -> np.ndarray:
+    """CG warm-started at ``x0``, Jacobi-preconditioned unless ``m`` is given; ``dtype=float32`` halves the traffic."""
+    if m is None:
+        if diag is None:
+            diag = a.diagonal()
+        m = sp.diags((1.0 / np.maximum(diag, 1e-12)).astype(dtype)).tocsr()
     if sp.issparse(a):
         a = _threaded(a.astype(dtype))
-    x, info = spla.cg(a, b.astype(dtype), x0=np.asarray(x0, dtype), rtol=rtol, maxiter=maxiter, M=m)
+    count = [0]
+
+    def _count(_xk):
+        count[0] += 1
+
+    x, info = spla.cg(a, b.astype(dtype), x0=np.asarray(x0, dtype), rtol=rtol, maxiter=maxiter, M=m, callback=_count)
+    log.debug("%s: %d CG iterations (n=%d)", what, count[0], b.size)
     if info > 0:
         log.debug("CG stopped at maxiter=%d before rtol=%g", maxiter, rtol)
     return x
@@ -869,8 +891,15 @@ def _laplacian_5pt(h: int, w: int) -> sp.csr_matrix:
     return _weighted_laplacian(ones_x, ones_y)
 
 
-def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None) -> np.ndarray:
-    """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``."""
+_MULTIGRID_PIXELS = 640 * 480 * 1.5  # "auto" depth solver: the V-cycle above this (RefineConfig.depth_solver)
+
+
+def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None, precond=None):
+    """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``.
+
+    Returns the new depth and the preconditioner used (``precond``, or the
+    V-cycle built on this step's matrix if the config asks for one), for the next step.
+    """
     h, w = z.shape
     n = h * w
     zu, zv = _fdiff(z)
@@ -889,8 +918,15 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid
     lam2 = cfg.lambda_d2 * (w / 640.0) ** 4  # the paper's weight is for 640-wide frames (see RefineConfig)
     lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + lam2 * (lap.T @ lap)
     rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
-    x = _cg(lhs.tocsr(), rhs, z.ravel(), cfg.rtol, maxiter=int(cfg.depth_maxiter), dtype=np.float32)
-    return x.reshape(h, w)
+    lhs = lhs.tocsr()
+    multigrid = cfg.depth_solver == "multigrid" or (cfg.depth_solver == "auto" and n > _MULTIGRID_PIXELS)
+    if precond is None and multigrid:
+        from .solvers import grid_multigrid
+
+        precond = grid_multigrid(lhs, (h, w))
+    x = _cg(lhs, rhs, z.ravel(), cfg.rtol, maxiter=int(cfg.depth_maxiter), dtype=np.float32, m=precond,
+            what="depth step")
+    return x.reshape(h, w), precond
 
 
 def _check_inputs(rgb, depth, mask, intrinsics):
@@ -1107,11 +1143,13 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
         zm = z0 / 1000.0
         sig = kinect_sigma(np.maximum(zm, 0.4))  # Kinect axial noise, Nguyen et al. 2012
         fid_w = np.clip(kinect_sigma(1.0) ** 2 / sig**2, config.noise_floor, 1.0)  # 1 at z <= 1 m
+    precond = None  # a V-cycle (depth_solver) is built on the first step's matrix and reused
     for _ in range(int(config.n_outer)):
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
         data_w = config.data_scale * (vx & (view > config.min_view_cos)).astype(np.float64)
-        z = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy, fid_w)
+        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy,
+                                 fid_w, precond)
     timings["depth"] = time.perf_counter() - t
 
     # 6. output

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
 __all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "interleave3", "two_grid_solver",
-           "two_grid_solve"]
+           "two_grid_solve", "grid_multigrid"]
 
 log = logging.getLogger("geo_relight.intrinsic")
 
@@ -105,7 +105,7 @@ def _row_block(a: sp.csr_matrix, sl: slice, dtype) -> sp.csr_matrix:
     return block
 
 
-def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
+def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal: bool = False):
     """The (3n, 3n) CSR matrix with ``mats[j]`` on unknowns ``3 p + j`` and ``coupling`` between a pixel's three.
 
     Entry ``(3 p + i, 3 q + i)`` is ``mats[i][p, q]``, entry ``(3 p + i, 3 p + j)``
@@ -115,7 +115,11 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
     at a time. The Kronecker products and their sums held several copies of
     the matrix at once (the intrinsic stage's peak memory at 640x480).
     ``dtype`` is that of the values (``float32`` for a matrix only iterated
-    with, as :func:`two_grid_solver` does).
+    with, as :func:`two_grid_solver` does). With ``return_diagonal`` it also
+    returns the (3n,) positions in ``data`` of the diagonal entries (-1 where
+    a row has none), so a later diagonal term is added in place
+    (``out.data[pos] += d``) instead of by a sparse sum, which held a second
+    copy of the matrix in float64.
     """
     mats = [sp.csr_matrix(m_) for m_ in mats]
     n = mats[0].shape[0]
@@ -133,6 +137,7 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
     idx = np.int32 if nnz < 2**31 and 3 * n < 2**31 else np.int64
     indices = np.empty(nnz, dtype=idx)
     data = np.empty(nnz, dtype=dtype)
+    diag_pos = np.full(3 * n, -1, dtype=np.int64) if return_diagonal else None
     for j, m_ in enumerate(mats):
         lower = np.zeros(n, dtype=np.int64)  # entries left of the pixel's own 3x3 block
         has_diag = np.zeros(n, dtype=bool)
@@ -149,6 +154,9 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
                     + np.where(col > row, 2, np.where(col == row, j, 0)))
             indices[dest] = 3 * col + j
             data[dest] = m_.data[e0:e1]
+            if diag_pos is not None:
+                on = col == row
+                diag_pos[3 * row[on] + j] = dest[on]
         for i in range(3):
             if i != j:
                 slot = indptr[3 * pix + j] + lower + (i if i < j else i - 1 + has_diag)
@@ -156,7 +164,7 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64) -> sp.csr_matrix:
                 data[slot] = c
     out = sp.csr_matrix((data, indices, indptr.astype(idx)), shape=(3 * n, 3 * n))
     out.has_sorted_indices = True
-    return out
+    return (out, diag_pos) if return_diagonal else out
 
 
 def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
@@ -227,3 +235,88 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
 def two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, shape, tol, maxiter) -> np.ndarray:
     """One PCG solve with :func:`two_grid_solver` (coarse-grid initial guess)."""
     return two_grid_solver(big, blocks, shape)(rhs, None, tol, maxiter)
+
+
+def _bilinear_1d(n: int) -> sp.csr_matrix:
+    """(n, n // 2 + 1) linear interpolation from every other sample (the last coarse node may lie past the end)."""
+    nc = n // 2 + 1
+    x = np.arange(n) / 2.0
+    i0 = np.minimum(np.floor(x).astype(np.int64), nc - 2)
+    t = x - i0
+    rows = np.concatenate([np.arange(n), np.arange(n)])
+    m = sp.csr_matrix((np.concatenate([1.0 - t, t]), (rows, np.concatenate([i0, i0 + 1]))), shape=(n, nc))
+    m.eliminate_zeros()
+    return m
+
+
+def _jacobi_radius(a: sp.csr_matrix, diag: np.ndarray, n_iter: int = 12) -> float:
+    """Spectral radius of ``D^-1 A`` by power iteration (overestimated by 5 %: a smoother must not amplify)."""
+    x = np.random.default_rng(0).standard_normal(a.shape[0])
+    rho = 1.0
+    for _ in range(n_iter):
+        y = (a @ x) / diag
+        rho = float(np.linalg.norm(y) / max(np.linalg.norm(x), 1e-300))
+        x = y / max(np.linalg.norm(y), 1e-300)
+    return 1.05 * rho
+
+
+def grid_multigrid(a: sp.csr_matrix, shape, *, coarse_pixels: int = 20000, sweeps: int = 2):
+    """V-cycle preconditioner of an SPD system with one unknown per pixel of an (H, W) grid (row-major).
+
+    Levels: bilinear interpolation ``P`` from every other row and column,
+    Galerkin operators ``P^T A P``, down to at most ``coarse_pixels``
+    unknowns, factorised there with SuperLU. Smoother: ``sweeps`` damped
+    Jacobi steps before and after the coarse correction (symmetric, so the
+    cycle is an SPD preconditioner for CG), damping ``1.6 / rho(D^-1 A)``
+    (power iteration), which damps the upper three quarters of the
+    spectrum; a fixed 0.6 is unstable on a biharmonic stencil, whose
+    ``rho(D^-1 A)`` is about 3.2. The cycles run in float32, with the
+    fine-level products threaded (:class:`RowSplitMatrix`).
+
+    Built for the §3.1 depth system (data + fidelity + biharmonic
+    smoothness: Jacobi-CG iterations there grow ~4x per doubling of the
+    grid); the hierarchy of one matrix stays a good preconditioner for a
+    matrix of the same structure with other weights (the next Gauss-Newton
+    step), so build it once. Why by hand: pyamg's smoothed aggregation
+    took longer to set up (1.4-1.6 s at 640x480) than the whole Jacobi-CG
+    solve, and needed 11-35 iterations as well (notes/speed.md).
+
+    Returns
+    -------
+    scipy.sparse.linalg.LinearOperator
+        ``M`` with ``M @ r`` one V-cycle (float32).
+    """
+    import scipy.sparse.linalg as sla
+
+    h, w = (int(v) for v in shape)
+    a = sp.csr_matrix(a, dtype=np.float64)
+    if a.shape != (h * w, h * w):
+        raise ValueError(f"grid_multigrid: matrix {a.shape} does not match the grid {h}x{w}")
+    threads = n_threads()
+    levels = []
+    while h * w > coarse_pixels and min(h, w) > 4:
+        diag = a.diagonal()
+        omega = 1.6 / _jacobi_radius(a, diag)
+        p = sp.kron(_bilinear_1d(h), _bilinear_1d(w), format="csr")
+        pt = p.T.tocsr()
+        a_next = (pt @ (a @ p)).tocsr()
+        op = RowSplitMatrix(a, threads, np.float32) if not levels else a.astype(np.float32)
+        levels.append((op, (omega / diag).astype(np.float32), p.astype(np.float32), pt.astype(np.float32)))
+        a, h, w = a_next, h // 2 + 1, w // 2 + 1
+    lu = sla.splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    log.debug("grid multigrid: %d levels, coarse %d unknowns", len(levels), a.shape[0])
+
+    def vcycle(r, k=0):
+        if k == len(levels):
+            return lu.solve(r.astype(np.float64)).astype(np.float32)
+        op, dinv, p, pt = levels[k]
+        x = dinv * r
+        for _ in range(sweeps - 1):
+            x += dinv * (r - op @ x)
+        x += p @ vcycle(pt @ (r - op @ x), k + 1)
+        for _ in range(sweeps):
+            x += dinv * (r - op @ x)
+        return x
+
+    n = levels[0][1].size if levels else a.shape[0]
+    return sla.LinearOperator((n, n), matvec=lambda r: vcycle(np.asarray(r, np.float32).ravel()), dtype=np.float32)

@@ -594,3 +594,51 @@ def test_low_frequency_absolute_prior_keeps_texture():
          for name, c in (("full", full), ("low", low))}
     e_const = si_mse(np.ones_like(p.albedo), p.albedo)
     assert e["full"] > 0.5 * e_const and e["low"] < 0.01 * e_const
+
+
+def test_interleave3_diagonal_positions():
+    """``return_diagonal`` gives each row's diagonal slot in ``data`` (-1 where the row has none)."""
+    from geo_relight import solvers
+
+    rng = np.random.default_rng(4)
+    n = 120
+    mats = []
+    for _ in range(3):
+        a = sp.random(n, n, density=0.05, format="csr", random_state=rng)
+        a = (a + a.T + sp.identity(n)).tolil()
+        a[7, 7] = 0.0
+        a = a.tocsr()
+        a.eliminate_zeros()
+        mats.append(a)
+    big, pos = solvers.interleave3(mats, rng.random(n) + 0.1, return_diagonal=True)
+    diag = big.diagonal()
+    assert np.all(pos[[21, 22, 23]] == -1)  # pixel 7 has no diagonal entry in any block
+    have = pos >= 0
+    np.testing.assert_array_equal(big.data[pos[have]], diag[have])
+    row = np.repeat(np.arange(3 * n), np.diff(big.indptr))
+    np.testing.assert_array_equal(big.indices[pos[have]], row[pos[have]])
+
+
+def test_grid_multigrid_preconditions_a_biharmonic_grid_system():
+    """V-cycle PCG on (fidelity + biharmonic) of a 60x45 grid: the direct solution, in far fewer steps than Jacobi."""
+    import scipy.sparse.linalg as sla
+
+    from geo_relight import solvers
+
+    h, w = 45, 60
+    lap = sp.kronsum(sp.diags([-1, 2, -1], [-1, 0, 1], shape=(w, w)), sp.diags([-1, 2, -1], [-1, 0, 1], shape=(h, h)))
+    rng = np.random.default_rng(0)
+    a = (lap.T @ lap + sp.diags(1e-3 + 1e-2 * rng.random(h * w))).tocsr()
+    b = rng.standard_normal(h * w)
+    ref = sla.spsolve(a.tocsc(), b)
+    m = solvers.grid_multigrid(a, (h, w), coarse_pixels=200)
+    counts = {}
+    for name, pre in (("mg", m), ("jacobi", sp.diags(1.0 / a.diagonal()))):
+        k = [0]
+        x, info = sla.cg(a, b, rtol=1e-8, maxiter=5000, M=pre, callback=lambda _x, k=k: k.__setitem__(0, k[0] + 1))
+        assert info == 0
+        counts[name] = k[0]
+        np.testing.assert_allclose(x, ref, rtol=0, atol=1e-4 * np.abs(ref).max())
+    assert counts["mg"] * 5 < counts["jacobi"]
+    with pytest.raises(ValueError, match="grid"):
+        solvers.grid_multigrid(a, (h, w + 1))

@@ -359,3 +359,17 @@ def test_depth_filter_baselines_fill_filter_remask(name):
         f(depth[:, :49], mask[:, :49], rgb)
     with pytest.raises(ValueError, match="no valid pixel"):
         f(np.zeros_like(depth), mask, rgb)
+
+
+def test_depth_multigrid_solver_matches_jacobi(sphere_scene, sphere_result):
+    """The V-cycle preconditioner of the depth solves (large grids by default) gives the Jacobi-CG depth."""
+    sc = sphere_scene
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(depth_solver="multigrid"))
+    assert R.RefineConfig().depth_solver == "auto"
+    d = np.abs(res.depth - sphere_result.depth)[sc.mask]
+    assert d.max() < 1e-2 and d.mean() < 5e-4  # metres: both stop at rtol 1e-3 (a few mm at silhouettes)
+    e_mg = angular_error_deg(res.normals, sc.normals, sc.mask)
+    e_j = angular_error_deg(sphere_result.normals, sc.normals, sc.mask)
+    assert abs(e_mg - e_j) < 0.1
+    with pytest.raises(ValueError, match="depth_solver"):
+        R.RefineConfig(depth_solver="amg")
