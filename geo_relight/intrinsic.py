@@ -1014,6 +1014,7 @@ def decompose(
     m_s = (sp.identity(n, format="csr") - wn).tocsr()
     if cfg.gamma_nl <= 0 or not is_geo.any():
         m_nl = None
+    wl = lle_full = wl2 = wn2 = None  # memory: in m_s / m_nl now (the stage's peak is in the assembly below)
     timings["lle"] = time.perf_counter() - t1
 
     # --- reliable region N_b (eq. 22) -----------------------------------------
@@ -1025,6 +1026,7 @@ def decompose(
     t2 = time.perf_counter()
     ridge = 1e-6
     l_r = _laplacian(ra, rb, w_rs, n)
+    del ra, rb, w_rs  # memory: in l_r
     l_s = (m_s.T @ sp.diags(1.0 - cbf) @ m_s).tocsr()
     del wn, avg
 
@@ -1034,6 +1036,7 @@ def decompose(
     if m_nl is not None:
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
+    del a, b, w_hs  # memory: in l_h
     dw = sp.diags(w_iw)
     a_rr = (dw + cfg.lambda_s * l_r + cfg.lambda_a * sp.diags(w_iw)).tocsr()  # + the absolute prior on rho
     a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
@@ -1132,7 +1135,7 @@ def decompose(
 
     t3 = time.perf_counter()
     solve = solvers.two_grid_solver(big, blocks, (h, w))
-    del big  # memory: the solver holds its float32 copy
+    del big, blocks  # memory: the solver holds its float32 copy and the inverted blocks
     if w_sh is None:
         x0 = None
         if shading_guide is not None:  # warm start at the guide: s = g, rho = i - g - h, h = h^ (or 0)
@@ -1158,6 +1161,7 @@ def decompose(
             sol = solve(rhs_it, x0, cfg.tol, int(cfg.maxiter), f"gray system (SH pass {it})").reshape(n, 3)
             if it < int(cfg.sh_iters):
                 t_sh = _sh_target(np.exp(ibar.ravel() - i0 - sol[:, 0]), normals, measured, cfg)
+    del solve  # memory: the solver's float32 matrix, smoother blocks and coarse LU
     timings["solve_gray"] = time.perf_counter() - t3
     t4 = time.perf_counter()
     jac = sp.diags(1.0 / a_chi.diagonal())

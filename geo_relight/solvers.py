@@ -41,7 +41,7 @@ def cg(a, b, x0, m, tol: float, maxiter: int, what: str) -> np.ndarray:
 
 _COARSE_PIXELS = 20000.0
 _COARSE_SINGLE = True  # the coarse LU in float32: half the memory, same iterations (a preconditioner)
-_CHUNK = 1 << 21  # entries per piece of interleave3
+_CHUNK = 1 << 19  # entries per piece of interleave3 (its int64 temporaries: ~6 x 4 MB at a time)
 
 
 def n_threads() -> int:
@@ -141,7 +141,7 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal
     for j, m_ in enumerate(mats):
         lower = np.zeros(n, dtype=np.int64)  # entries left of the pixel's own 3x3 block
         has_diag = np.zeros(n, dtype=bool)
-        step = max(1, _CHUNK // max(1, int(rl[:, j].mean())))  # ~2M entries at a time: bounded temporaries
+        step = max(1, _CHUNK // max(1, int(rl[:, j].mean())))  # _CHUNK entries at a time: bounded temporaries
         for r0 in range(0, n, step):
             r1 = min(n, r0 + step)
             e0, e1 = int(m_.indptr[r0]), int(m_.indptr[r1])
