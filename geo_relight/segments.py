@@ -357,12 +357,13 @@ def segment_scene(
         if d < 0:  # the camera (origin) on the positive side: the normal faces it
             nrm, d = -nrm, -d
         on = valid & (labels < 0) & (np.abs(pts @ nrm + d) < config.plane_threshold) & (n @ nrm > cos_max)
-        n_cc, cc = cv2.connectedComponents(on.astype(np.uint8), connectivity=8)
-        for c in range(1, n_cc):
+        n_cc, cc, stats, _ = cv2.connectedComponentsWithStats(on.astype(np.uint8), connectivity=8)
+        # only components of min_px pixels or more are looked at (noisy depth gives thousands of specks)
+        for c in np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px) + 1:
             comp = cc == c
             # a flat patch of a curved surface (the cap of a sphere within the inlier distance of a tangent
             # plane) has normals fanning out to the acceptance angle; a real plane's agree up to noise
-            if comp.sum() >= min_px and np.median(n[comp] @ nrm) > cos_flat:
+            if np.median(n[comp] @ nrm) > cos_flat:
                 labels[comp] = len(kinds)
                 kinds.append("plane")
                 planes.append(np.r_[nrm, d])
@@ -373,12 +374,12 @@ def segment_scene(
     rest = valid & (labels < 0)
     if rest.sum() >= min_px and config.rest == "region":
         comp = _region_grow(rest, z, n, config)
-        for c in range(1, int(comp.max()) + 1):
+        sizes = np.bincount(comp.ravel())
+        for c in np.flatnonzero(sizes[1:] >= min_px) + 1:
             sel = comp == c
-            if sel.sum() >= min_px:
-                labels[sel] = len(kinds)
-                kinds.append("region")
-                planes.append(np.full(4, np.nan))
+            labels[sel] = len(kinds)
+            kinds.append("region")
+            planes.append(np.full(4, np.nan))
     elif rest.sum() >= min_px:
         rp = pts[rest].astype(np.float64)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rp))
@@ -392,12 +393,12 @@ def segment_scene(
             lab[near] = cl[j[near]]
             full = np.full((h, w), -1, np.int64)
             full[rest] = lab
-            for c in range(int(cl.max()) + 1 if cl.size else 0):
+            sizes = np.bincount(full[full >= 0].ravel(), minlength=int(cl.max()) + 1 if cl.size else 0)
+            for c in np.flatnonzero(sizes >= min_px):
                 comp = full == c
-                if comp.sum() >= min_px:
-                    labels[comp] = len(kinds)
-                    kinds.append("cluster")
-                    planes.append(np.full(4, np.nan))
+                labels[comp] = len(kinds)
+                kinds.append("cluster")
+                planes.append(np.full(4, np.nan))
     if config.max_extent_m is not None:
         labels, kinds, planes = _split_large(labels, kinds, planes, pts, config.max_extent_m, min_px)
     # drop what is still too small (a plane component cannot be, a cluster was checked) and renumber
