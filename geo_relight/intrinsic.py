@@ -337,9 +337,9 @@ class IntrinsicConfig:
         ``refit_kinds`` of :func:`estimate_room_light`.
     guide_residual : float
         ``beta``: the guide becomes ``g + beta G_sigma * (i - g - h - t_k)``,
-        the low-frequency part of what the fit leaves unexplained beyond one
-        albedo level ``t_k`` per chromaticity segment (texture lies above
-        ``sigma``); only for the fit's own guide, not for a given
+        the low-frequency part of what the fit leaves unexplained beyond an
+        albedo level ``t_k`` per chromaticity (``guide_levels``; texture lies
+        above ``sigma``); only for the fit's own guide, not for a given
         ``shading_guide``. Measured at 320x240, raw inputs, reflectance
         si-MSE / input-as-albedo, 0 -> 1: point-light seeds 0 / 1 / 2 0.391 /
         0.423 / 0.303 -> 0.342 / 0.323 / 0.284, two_lights seed 0 0.394 ->
@@ -350,6 +350,26 @@ class IntrinsicConfig:
         a 64-px-wide plane with 4-px blocks 2 % of the width let it in).
         0.01 / 0.04: seed 0 0.42 / 0.33, Sintel 0.0357 / 0.0324, with 3
         segments.
+    guide_levels : {"chroma", "segments"}
+        The albedo levels ``t`` that the guide residual removes before its
+        low-pass: ``"chroma"`` (default), the weighted mean of the residual
+        over pixels of similar rg chromaticity (a Gaussian of
+        ``guide_chroma_sigma`` in chromaticity, over the whole image;
+        :func:`_chroma_levels`); ``"segments"``, one level per k-means
+        chromaticity segment of the light fit (the default before
+        2026-12-15). Hard segments move with the data: a sunlit patch and
+        its shadow, or two similar hues, fall in one segment or in two
+        depending on the k-means, and with them the level. Tuning data
+        (seed 0 of every family, 320x240, raw inputs; Sintel at half size),
+        reflectance ratio point / sun / two_lights / lamp_wall and Sintel
+        albedo MSE: segments 0.310 / 0.726 / 0.347 / 0.055, 0.0373; chroma
+        sigma 0.01: 0.305 / 0.638 / 0.332 / 0.055, 0.0373; 0.02: 0.304 /
+        0.563 / 0.329 / 0.053, 0.0365; 0.03: 0.313 / 0.528 / 0.340 / 0.055,
+        0.0358; 0.05: 0.489 / 0.459 / 0.527 / 0.091; 0.1: 1.03 / 0.41 /
+        1.00 / 0.20 (wider kernels merge real albedo differences into the
+        shading). Evaluation: docs/notes/intrinsic_others_data.md.
+    guide_chroma_sigma : float
+        That Gaussian's standard deviation in rg chromaticity.
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -415,6 +435,8 @@ class IntrinsicConfig:
     image_shadows: bool = False
     aperture_lights: bool = False
     guide_blur: float = 0.005
+    guide_levels: str = "chroma"
+    guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
         for name in (
@@ -493,6 +515,11 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.absolute_sigma must be >= 0, got {self.absolute_sigma!r}")
         if not (np.isfinite(self.guide_blur) and self.guide_blur >= 0):
             raise ValueError(f"IntrinsicConfig.guide_blur must be >= 0, got {self.guide_blur!r}")
+        if self.guide_levels not in ("segments", "chroma"):
+            raise ValueError(
+                f"IntrinsicConfig.guide_levels must be 'segments' or 'chroma', got {self.guide_levels!r}")
+        if not (np.isfinite(self.guide_chroma_sigma) and self.guide_chroma_sigma > 0):
+            raise ValueError(f"IntrinsicConfig.guide_chroma_sigma must be > 0, got {self.guide_chroma_sigma!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
@@ -742,6 +769,30 @@ def _segment_levels(values: np.ndarray, weights: np.ndarray, labels: np.ndarray 
                                                                               1e-12)
         out[ok] = lv[labels[ok]]
     return out
+
+
+def _chroma_levels(values: np.ndarray, weights: np.ndarray, chroma: np.ndarray, sigma: float,
+                   bins: int = 64) -> np.ndarray:
+    """(n,) the weighted mean of ``values`` over pixels of similar chromaticity (a Gaussian of ``sigma``).
+
+    A soft, global version of :func:`_segment_levels`: a 2-D histogram over the rg chromaticity
+    (``bins`` per axis), blurred by ``sigma`` (chromaticity units) and read back bilinearly, like a
+    bilateral grid without the spatial axes. Same chromaticity is taken for the same albedo level,
+    with no hard cluster boundary to move with the data.
+    """
+    c = np.clip(np.asarray(chroma, np.float64).reshape(-1, 2), 0.0, 1.0 - 1e-9)
+    ij = (c * bins).astype(np.int64)
+    flat = ij[:, 0] * bins + ij[:, 1]
+    num = np.bincount(flat, weights * values, bins * bins).reshape(bins, bins)
+    den = np.bincount(flat, weights, bins * bins).reshape(bins, bins)
+    s = max(float(sigma) * bins, 0.5)
+    num = ndimage.gaussian_filter(num, s, mode="constant")
+    den = ndimage.gaussian_filter(den, s, mode="constant")
+    glob = float(np.sum(weights * values) / max(float(np.sum(weights)), 1e-300))
+    floor = 1e-6 * max(float(den.max()), 1e-300)
+    lv = np.where(den > floor, num / np.maximum(den, floor), glob)
+    coords = [c[:, 0] * bins - 0.5, c[:, 1] * bins - 0.5]
+    return ndimage.map_coordinates(lv, coords, order=1, mode="nearest")
 
 
 def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
@@ -1102,7 +1153,10 @@ def decompose(
             # what the fit leaves unexplained at low frequency, beyond one albedo level per segment, is
             # taken for shading: g += beta G_sigma * (i - g - h - level_k) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
-            res_ = (res_ - _segment_levels(res_, w_iw, lab)).reshape(h, w)
+            if cfg.guide_levels == "chroma":
+                res_ = (res_ - _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)).reshape(h, w)
+            else:
+                res_ = (res_ - _segment_levels(res_, w_iw, lab)).reshape(h, w)
             sig = max(cfg.guide_residual_sigma * w, 6.0)  # texture must lie above sigma: at least 6 px
             wgt = w_iw.reshape(h, w)
             u = ndimage.gaussian_filter(res_ * wgt, sig, mode="nearest") / np.maximum(

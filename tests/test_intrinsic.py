@@ -594,3 +594,37 @@ def test_low_frequency_absolute_prior_keeps_texture():
          for name, c in (("full", full), ("low", low))}
     e_const = si_mse(np.ones_like(p.albedo), p.albedo)
     assert e["full"] > 0.5 * e_const and e["low"] < 0.01 * e_const
+
+
+def test_chroma_levels_are_the_mean_over_similar_chromaticities():
+    """``_chroma_levels``: one level per well-separated chromaticity, the global mean within one."""
+    from geo_relight.intrinsic import _chroma_levels
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    group = rng.random(n) < 0.5
+    chroma = np.where(group[:, None], [0.45, 0.30], [0.25, 0.40]) + rng.normal(0, 0.004, (n, 2))
+    values = np.where(group, 1.0, 3.0) + rng.normal(0, 0.1, n)
+    weights = rng.uniform(0.5, 1.0, n)
+    lv = _chroma_levels(values, weights, chroma, 0.03)
+    for g in (True, False):
+        sel = group == g
+        want = np.sum(weights[sel] * values[sel]) / np.sum(weights[sel])
+        assert np.max(np.abs(lv[sel] - want)) < 0.02
+    # a pixel of zero weight does not move a level; one chromaticity gives the (weighted) global mean
+    w0 = weights.copy()
+    w0[0] = 0.0
+    v0 = values.copy()
+    v0[0] = 1e6
+    assert np.allclose(_chroma_levels(v0, w0, chroma, 0.03)[1:], _chroma_levels(values, w0, chroma, 0.03)[1:])
+    one = np.full((n, 2), 0.33) + rng.normal(0, 0.002, (n, 2))
+    assert np.allclose(_chroma_levels(values, weights, one, 0.03), np.sum(weights * values) / weights.sum(), atol=0.05)
+
+
+def test_guide_levels_are_checked():
+    from geo_relight.intrinsic import IntrinsicConfig
+
+    with pytest.raises(ValueError, match="guide_levels"):
+        IntrinsicConfig(guide_levels="kmeans")
+    with pytest.raises(ValueError, match="guide_chroma_sigma"):
+        IntrinsicConfig(guide_chroma_sigma=0.0)
