@@ -133,7 +133,8 @@ def joint_bilateral_depth(
 
 
 def lime_illumination(
-    rgb: np.ndarray, *, alpha: float = 0.15, sigma: float = 2.0, eps: float = 1e-3
+    rgb: np.ndarray, *, alpha: float = 0.15, sigma: float = 2.0, eps: float = 1e-3, solver: str = "two-grid",
+    rtol: float = 1e-2,
 ) -> np.ndarray:
     """LIME illumination map: max-RGB initial estimate refined by a structure-aware smoother.
 
@@ -148,6 +149,15 @@ def lime_illumination(
         (strategy III).
     eps : float
         The small ``epsilon`` of the weights (same units as ``rgb``).
+    solver : {'two-grid', 'exact'}
+        ``'two-grid'`` (default): two-grid preconditioned CG in float32
+        (:func:`lime_two_grid_solve`) to the relative residual ``rtol``;
+        ``'exact'``: the sparse direct solve (float64).
+    rtol : float
+        Relative residual at which ``'two-grid'`` stops (ignored by
+        ``'exact'``). At the default 1e-2 the enhanced images of
+        :func:`lime` differ from the exact solve's by at most 0.07/255
+        (PSNR >= 95 dB; docs/notes/speed.md).
 
     Returns
     -------
@@ -166,9 +176,11 @@ def lime_illumination(
     (Gaussian-weighted gradients; the Gaussian sums to one). Setting the
     gradient to zero gives the sparse SPD system
     ``(I + sum_d D_d^T diag(alpha W_d / (|D_d T_hat| + eps)) D_d) t = t_hat``
-    (forward differences, zero at the far border), solved with scipy's sparse
-    direct solver (SuperLU) in a nested-dissection order of the grid
-    (:func:`grid_nested_dissection`). Measured in one run at 640x480 on a
+    (forward differences, zero at the far border). ``solver='exact'`` solves
+    it with scipy's sparse direct solver (SuperLU) in a nested-dissection
+    order of the grid (:func:`grid_nested_dissection`); the default
+    two-grid CG is the multi-resolution preconditioned CG the paper proposes
+    for this system (§III-B), 2-4x faster. Measured in one run at 640x480 on a
     loaded 2-core machine: spsolve (COLAMD) 5.75 s, SuperLU with MMD 5.68 s,
     this order 2.65 s; Jacobi-preconditioned CG (float32, rtol 1e-3) 10.5 s;
     pyamg Ruge-Stuben 40 and pairwise aggregation 37 CG iterations, both
@@ -186,11 +198,25 @@ def lime_illumination(
     img = np.asarray(rgb, dtype=np.float64)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"rgb must have shape (H, W, 3), got {img.shape}")
-    for name, v in (("alpha", alpha), ("sigma", sigma), ("eps", eps)):
+    for name, v in (("alpha", alpha), ("sigma", sigma), ("eps", eps), ("rtol", rtol)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a positive number, got {v!r}")
+    if solver not in ("two-grid", "exact"):
+        raise ValueError(f"solver must be 'two-grid' or 'exact', got {solver!r}")
     h, w = img.shape[:2]
     t_hat = np.max(np.nan_to_num(img, nan=0.0), axis=2)
+    if solver == "two-grid" and min(h, w) >= 8:  # tinier images: the direct solve is instant
+        # the same couplings as the exact system below: forward differences, Gaussian-weighted
+        grads = (np.diff(t_hat, axis=1), np.diff(t_hat, axis=0))
+        couplings = []
+        for axis, grad in ((1, grads[0]), (0, grads[1])):
+            full = np.zeros((h, w))
+            full[(slice(None), slice(0, w - 1)) if axis == 1 else (slice(0, h - 1), slice(None))] = grad
+            weight = 1.0 / (np.abs(gaussian_filter(full, sigma, mode="nearest")) + eps)
+            a = alpha * weight / (np.abs(full) + eps)
+            couplings.append(a[:, :-1] if axis == 1 else a[:-1])
+        t, _ = lime_two_grid_solve(couplings[0], couplings[1], t_hat, rtol=rtol)
+        return t
     n = h * w
     idx = np.arange(n).reshape(h, w)
 
@@ -224,6 +250,187 @@ def lime_illumination(
     t = np.empty(n)
     t[p] = lu.solve(t_hat.ravel()[p])
     return t.reshape(h, w).astype(np.float32)
+
+
+def _five_point_matrix(diag: np.ndarray, cx: np.ndarray, cy: np.ndarray):
+    """CSR matrix of an (h, w) grid: ``diag`` on the diagonal, ``-cx`` to the right / ``-cy`` to the lower neighbour."""
+    import scipy.sparse as sp
+
+    h, w = diag.shape
+    right = np.zeros((h, w), np.float64)
+    right[:, :-1] = cx
+    right = -right.ravel()[:-1]
+    down = -np.asarray(cy, np.float64).ravel()
+    return sp.diags([diag.ravel().astype(np.float64), right, right, down, down], [0, 1, -1, w, -w],
+                    shape=(h * w, h * w), format="csr")
+
+
+def lime_two_grid_solve(
+    cx: np.ndarray, cy: np.ndarray, b: np.ndarray, *, rtol: float = 1e-2, maxiter: int = 200, factor: int = 3
+) -> tuple[np.ndarray, int]:
+    """Solve ``(I + L) t = b`` on a pixel grid by two-grid preconditioned CG in float32.
+
+    Parameters
+    ----------
+    cx : (H, W - 1) float
+        Coupling of pixel (i, j) to (i, j + 1), > 0.
+    cy : (H - 1, W) float
+        Coupling of pixel (i, j) to (i + 1, j), > 0.
+    b : (H, W) float
+        Right-hand side.
+    rtol : float
+        CG stops at ``||b - A t|| <= rtol ||b||`` (recursive residual, float32).
+    maxiter : int
+        Most CG iterations.
+    factor : int
+        Side, in pixels, of the coarse grid's square aggregates.
+
+    Returns
+    -------
+    t : (H, W) float32
+    iterations : int
+
+    Notes
+    -----
+    ``L`` is the weighted graph Laplacian of the 4-neighbour grid, so the
+    matrix ``A = I + L`` is the 5-point system of LIME's illumination
+    (:func:`lime_illumination`). The preconditioner is one symmetric two-grid
+    cycle: block Jacobi with the tridiagonal part of ``A`` along the rows, then
+    along the columns (LAPACK ``spttrf``/``spttrs``, exact along the strongly
+    coupled rows and columns of flat regions, where point smoothers stall),
+    the Galerkin coarse problem ``P^T A P`` of ``factor x factor``
+    piecewise-constant aggregates (again ``diag(sizes) + L_c`` with the
+    crossing couplings summed) solved exactly by SuperLU in nested-dissection
+    order (in float32: it only preconditions), then the column and row solves
+    again. CG starts at 0. Written by
+    hand: pyamg's hierarchies (Ruge-Stuben, pairwise, smoothed aggregation)
+    needed 17-100 iterations and were slower than the direct solve.
+    """
+    from scipy.linalg import lapack
+    from scipy.sparse.linalg import splu
+
+    f32 = np.float32
+    cx = np.asarray(cx, f32)
+    cy = np.asarray(cy, f32)
+    b = np.asarray(b, f32)
+    h, w = b.shape
+    if cx.shape != (h, w - 1) or cy.shape != (h - 1, w):
+        raise ValueError(f"cx, cy must be ({h}, {w - 1}) and ({h - 1}, {w}), got {cx.shape} and {cy.shape}")
+    diag = np.ones((h, w), f32)
+    diag[:, :-1] += cx
+    diag[:, 1:] += cx
+    diag[:-1] += cy
+    diag[1:] += cy
+
+    # operators on flattened row-major images (contiguous slices): ex couples k and k + 1 (0 at the
+    # end of a row), cyf couples k and k + w
+    ex = np.zeros((h, w), f32)
+    ex[:, :-1] = cx
+    ex = ex.ravel()[:-1]
+    cyf = cy.ravel()
+    dg = diag.ravel()
+
+    def off_x(v):  # the row couplings of A times v
+        out = np.zeros_like(v)
+        out[:-1] -= ex * v[1:]
+        out[1:] -= ex * v[:-1]
+        return out
+
+    def off_y(v):  # the column couplings of A times v
+        out = np.zeros_like(v)
+        out[:-w] -= cyf * v[w:]
+        out[w:] -= cyf * v[:-w]
+        return out
+
+    def matvec(v):
+        out = dg * v
+        out[:-1] -= ex * v[1:]
+        out[1:] -= ex * v[:-1]
+        out[:-w] -= cyf * v[w:]
+        out[w:] -= cyf * v[:-w]
+        return out
+
+    # the rows (row-major) and the columns (column-major) as one tridiagonal matrix each: a row's
+    # last pixel has no coupling to the next row's first
+    lx_d, lx_e, info_x = lapack.spttrf(dg, -ex)
+    e = np.zeros((w, h), f32)
+    e[:, :-1] = -cy.T
+    ly_d, ly_e, info_y = lapack.spttrf(np.ascontiguousarray(diag.T).ravel(), e.ravel()[:-1])
+    if info_x or info_y:  # cannot happen: A is diagonally dominant with a positive diagonal
+        raise np.linalg.LinAlgError(f"line factorisation failed (info {info_x}, {info_y})")
+
+    def solve_x(r):
+        return lapack.spttrs(lx_d, lx_e, r)[0]
+
+    def solve_y(r):
+        z = lapack.spttrs(ly_d, ly_e, r.reshape(h, w).T.ravel())[0]
+        return z.reshape(w, h).T.ravel()
+
+    # Galerkin coarse problem: P^T (I + L) P = diag(aggregate sizes) + the Laplacian of the summed
+    # couplings that cross aggregate boundaries (the ones inside an aggregate cancel)
+    rs, cs = np.arange(0, h, factor), np.arange(0, w, factor)
+    hc, wc = rs.size, cs.size
+
+    def restrict(v):
+        v = v.reshape(h, w).astype(np.float64)
+        return np.add.reduceat(np.add.reduceat(v, rs, axis=0), cs, axis=1)
+
+    sizes = restrict(np.ones((h, w)))
+    ccx = np.add.reduceat(cx[:, factor - 1::factor].astype(np.float64), rs, axis=0)[:, : wc - 1]
+    ccy = np.add.reduceat(cy[factor - 1::factor].astype(np.float64), cs, axis=1)[: hc - 1]
+    cdiag = sizes.copy()
+    cdiag[:, :-1] += ccx
+    cdiag[:, 1:] += ccx
+    cdiag[:-1] += ccy
+    cdiag[1:] += ccy
+    order = grid_nested_dissection(hc, wc)
+    a_c = _five_point_matrix(cdiag, ccx, ccy)
+    lu = splu(a_c[order][:, order].tocsc().astype(f32), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    zc = np.empty(hc * wc, f32)
+
+    def coarse(r):
+        zc[order] = lu.solve(restrict(r).ravel()[order].astype(f32))
+        z = zc.reshape(hc, wc)
+        return np.repeat(np.repeat(z, factor, axis=0)[:h], factor, axis=1)[:, :w].ravel()
+
+    def precondition(r):
+        # with A = M_x + O_y = M_y + O_x (M the tridiagonal parts, O the rest), the residual after an
+        # exact row solve x = M_x^-1 r is -O_y x, after a column solve -O_x of its step
+        x = solve_x(r)
+        d = solve_y(-off_y(x))
+        x += d
+        r1 = -off_x(d)
+        d = coarse(r1)
+        x += d
+        r1 -= matvec(d)
+        d = solve_y(r1)
+        x += d
+        x += solve_x(-off_x(d))
+        return x
+
+    x = np.zeros(h * w, f32)
+    r = b.ravel().copy()
+    nb = float(np.linalg.norm(b))
+    if nb == 0.0:
+        return x, 0
+    z = precondition(r)
+    p = z.copy()
+    rz = float(np.vdot(r, z))
+    it = 0
+    for it in range(1, maxiter + 1):
+        q = matvec(p)
+        step = rz / float(np.vdot(p, q))
+        x += f32(step) * p
+        r -= f32(step) * q
+        if float(np.linalg.norm(r)) <= rtol * nb:
+            break
+        z = precondition(r)
+        rz_new = float(np.vdot(r, z))
+        p *= f32(rz_new / rz)
+        p += z
+        rz = rz_new
+    return x.reshape(h, w), it
 
 
 def grid_nested_dissection(h: int, w: int, leaf: int = 16) -> np.ndarray:
@@ -274,6 +481,7 @@ def lime(
     t_min: float = 1e-3,
     space: str = "srgb",
     denoise: float = 0.0,
+    solver: str = "two-grid",
 ) -> np.ndarray:
     """LIME low-light enhancement (Guo et al. 2016): ``I * T^(gamma - 1)``.
 
@@ -301,6 +509,8 @@ def lime(
         ``E_d`` are recomposed as ``E T + E_d (1 - T)`` (Guo et al. 2016,
         §III-D), ``T`` the refined illumination scaled to [0, 1], so the dark
         regions, whose noise the enhancement amplified most, are denoised most.
+    solver : {'two-grid', 'exact'}
+        How the illumination's system is solved (:func:`lime_illumination`).
 
     Returns
     -------
@@ -332,7 +542,7 @@ def lime(
         from geo_relight.io import linear_to_srgb
 
         img = linear_to_srgb(img)
-    t = lime_illumination(img, alpha=alpha, sigma=sigma, eps=eps)
+    t = lime_illumination(img, alpha=alpha, sigma=sigma, eps=eps, solver=solver)
     floor = t_min * max(float(np.max(img)), 1e-12)
     out = img * np.power(np.maximum(t, floor), gamma - 1.0)[..., None]
     if space == "srgb":  # decode with the sRGB curve extended above 1 (no clipping)

@@ -346,7 +346,7 @@ def test_lime_illumination_solves_its_sparse_system_exactly():
     from scipy.sparse.linalg import spsolve
 
     img = dim_textured_image()[:23, :37]
-    t = baselines.lime_illumination(img)
+    t = baselines.lime_illumination(img, solver="exact")
     h, w = t.shape
     t_hat = img.max(axis=2).astype(np.float64)
     lap = sp.csr_matrix((h * w, h * w))
@@ -362,6 +362,48 @@ def test_lime_illumination_solves_its_sparse_system_exactly():
     np.testing.assert_allclose(t, ref, rtol=1e-5, atol=1e-7)
     order = baselines.grid_nested_dissection(h, w)
     assert sorted(order.tolist()) == list(range(h * w))
+
+
+def test_lime_two_grid_solver_matches_the_exact_solve():
+    # known answer: the default two-grid CG against the direct solve of the same system, on an image
+    # with flat regions (strong couplings), edges and noise (weak ones), odd size (partial aggregates)
+    rng = np.random.default_rng(3)
+    img = dim_textured_image(61, 83)
+    img = np.clip(img * (1 + 0.3 * rng.standard_normal(img.shape[:2]))[..., None], 0, 1).astype(np.float32)
+    exact = baselines.lime_illumination(img, solver="exact")
+    fast = baselines.lime_illumination(img)
+    assert fast.dtype == np.float32 and fast.shape == exact.shape
+    assert np.abs(fast - exact).max() < 2e-3 * exact.max()
+    tight = baselines.lime_illumination(img, rtol=1e-5)
+    assert np.abs(tight - exact).max() < 1e-4 * exact.max()
+    # the enhanced images agree well below one 8-bit level
+    diff = baselines.lime(img) - baselines.lime(img, solver="exact")
+    assert np.abs(diff).max() < 0.2 / 255
+    # the solver itself on a tiny grid with couplings over 5 decades: the direct solution
+    from scipy.sparse.linalg import spsolve
+
+    cx = 10.0 ** rng.uniform(-1, 4, (9, 10))
+    cy = 10.0 ** rng.uniform(-1, 4, (8, 11))
+    b = rng.uniform(0, 1, (9, 11))
+    t, iters = baselines.lime_two_grid_solve(cx, cy, b, rtol=1e-6)
+    a = baselines._five_point_matrix(1.0 + _degree(cx, cy), cx, cy)
+    assert iters >= 1
+    np.testing.assert_allclose(t.ravel(), spsolve(a.tocsc(), b.ravel()), atol=1e-4)
+    with pytest.raises(ValueError, match="solver must be"):
+        baselines.lime_illumination(img, solver="cg")
+    with pytest.raises(ValueError, match="cx, cy must be"):
+        baselines.lime_two_grid_solve(cy, cx, b)
+
+
+def _degree(cx, cy):
+    """Sum of each grid pixel's couplings (the Laplacian's diagonal)."""
+    h, w = cx.shape[0], cy.shape[1]
+    deg = np.zeros((h, w))
+    deg[:, :-1] += cx
+    deg[:, 1:] += cx
+    deg[:-1] += cy
+    deg[1:] += cy
+    return deg
 
 
 def test_lime_gamma_one_is_identity():
