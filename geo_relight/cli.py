@@ -672,9 +672,75 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"geo-relight: warning: {message}", file=sys.stderr)
 
 
+_PLOTLY = "open3d.visualization.draw_plotly"
+
+
+def defer_open3d_plotly() -> bool:
+    """Keep ``import open3d`` from importing plotly and dash; True if the stand-in was installed.
+
+    ``open3d/__init__`` imports ``open3d.visualization``, which imports ``draw_plotly``, which imports
+    plotly and dash at module level: 0.5-0.8 s of every process that ray casts, of 0.8-1.6 s for all of
+    ``import open3d`` (``-X importtime``, docs/notes/speed.md). The CLI never draws with plotly. A stand-in
+    module takes ``draw_plotly``'s place in ``sys.modules``: its functions, and any other attribute
+    asked of it, load the real module on first use, so ``open3d.visualization.draw_plotly(...)`` works
+    as before, only later. Does nothing once open3d is imported, or if its layout is not the expected one.
+    Written by hand: Open3D has no switch for it.
+    """
+    import importlib.util
+    import types
+
+    if "open3d" in sys.modules or _PLOTLY in sys.modules:
+        return False
+    try:
+        spec = importlib.util.find_spec("open3d")  # finds the package without importing it
+    except (ImportError, ValueError):
+        return False
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    path = Path(next(iter(spec.submodule_search_locations))) / "visualization" / "draw_plotly.py"
+    if not path.is_file():
+        return False
+    stub = types.ModuleType(_PLOTLY, "Stand-in for open3d's draw_plotly: loads it on first use (geo_relight.cli).")
+    stub.__file__ = str(path)
+
+    def real():
+        mod = sys.modules.get(_PLOTLY)
+        if mod is not stub and mod is not None:
+            return mod
+        real_spec = importlib.util.spec_from_file_location(_PLOTLY, path)
+        mod = importlib.util.module_from_spec(real_spec)
+        sys.modules[_PLOTLY] = mod
+        try:
+            real_spec.loader.exec_module(mod)
+        except BaseException:
+            sys.modules[_PLOTLY] = stub
+            raise
+        return mod
+
+    def forward(name):
+        def call(*args, **kwargs):
+            return getattr(real(), name)(*args, **kwargs)
+
+        call.__name__ = call.__qualname__ = name
+        return call
+
+    for name in ("get_plotly_fig", "draw_plotly", "draw_plotly_server"):
+        setattr(stub, name, forward(name))
+    def attribute(name):  # PEP 562: anything else loads the real module (not the import system's dunders)
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(real(), name)
+
+    stub.__getattr__ = attribute
+    sys.modules[_PLOTLY] = stub
+    return True
+
+
 def main(argv=None) -> int:
     """Entry point of the ``geo-relight`` console script."""
     from .outputs import install_signal_handlers, restore_signal_handlers
+
+    defer_open3d_plotly()
 
     parser = build_parser()
     args = parser.parse_args(_join_vector_values(list(sys.argv[1:] if argv is None else argv)))

@@ -32,6 +32,9 @@ __all__ = [
     "scale_window",
     "depth_to_mesh",
     "depth_raycaster",
+    "depth_mesh_arrays",
+    "grid_triangles",
+    "raycasting_scene",
     "ambient_obscurance",
     "fill_depth_holes",
     "fill_nearest",
@@ -441,6 +444,30 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
     return out
 
 
+def grid_triangles(depth: np.ndarray, valid: np.ndarray, *, max_jump: float = 0.05) -> np.ndarray:
+    """(T, 3) int64 pixel-index triangles of :func:`depth_to_mesh` (vertex ``v * W + u`` is pixel (u, v)).
+
+    Each 2x2 quad gives the triangles ``(a, c, b)`` and ``(b, c, e)`` (``a`` top left, ``e`` bottom
+    right; facing the camera), kept when their three pixels are valid and their depth range is at
+    most ``max_jump`` times their nearest depth.
+    """
+    d = np.asarray(depth)
+    h, w = d.shape
+    idx = np.arange(h * w).reshape(h, w)
+    a, b, c, e = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    z = np.where(valid, d, np.nan).ravel()
+    tris = []
+    # Winding (a, c, b) with x right / y down gives normals toward -z, i.e. the camera.
+    for t in (np.stack([a, c, b], -1), np.stack([b, c, e], -1)):
+        t = t.reshape(-1, 3)
+        zt = z[t]
+        ok = np.all(np.isfinite(zt), axis=1)
+        zt = np.where(np.isfinite(zt), zt, 0)
+        ok &= (zt.max(1) - zt.min(1)) <= max_jump * np.where(ok, zt.min(1), 1)
+        tris.append(t[ok])
+    return np.concatenate(tris)
+
+
 def depth_to_mesh(depth, mask, intrinsics: Intrinsics, *, max_jump: float = 0.05, rgb=None):
     """Grid triangulation of the depth image, cut at depth discontinuities.
 
@@ -463,23 +490,10 @@ def depth_to_mesh(depth, mask, intrinsics: Intrinsics, *, max_jump: float = 0.05
 
     check_rgbd(rgb, depth, mask, intrinsics)
     d, m = _valid(depth, mask)
-    h, w = d.shape
     pts = backproject(d, intrinsics, m).reshape(-1, 3)
-    idx = np.arange(h * w).reshape(h, w)
-    a, b, c, e = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    z = np.where(m, d, np.nan).ravel()
-    tris = []
-    # Winding (a, c, b) with x right / y down gives normals toward -z, i.e. the camera.
-    for t in (np.stack([a, c, b], -1), np.stack([b, c, e], -1)):
-        t = t.reshape(-1, 3)
-        zt = z[t]
-        ok = np.all(np.isfinite(zt), axis=1)
-        zt = np.where(np.isfinite(zt), zt, 0)
-        ok &= (zt.max(1) - zt.min(1)) <= max_jump * np.where(ok, zt.min(1), 1)
-        tris.append(t[ok])
     mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(pts.astype(np.float64)),
-        o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)),
+        o3d.utility.Vector3iVector(grid_triangles(d, m, max_jump=max_jump).astype(np.int32)),
     )
     if rgb is not None:
         mesh.vertex_colors = o3d.utility.Vector3dVector(
@@ -513,18 +527,40 @@ def depth_raycaster(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics
     points : (H, W, 3) float32
         Camera-frame points of the filled depth.
     """
-    import open3d as o3d
+    pts, tris = depth_mesh_arrays(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=keep_triangle)
+    return raycasting_scene(pts, tris), pts
 
+
+def depth_mesh_arrays(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, *, max_jump: float = 0.05,
+                      keep_triangle=None) -> tuple[np.ndarray, np.ndarray]:
+    """The occluder mesh of :func:`depth_raycaster` as arrays, without Open3D.
+
+    Returns
+    -------
+    points : (H, W, 3) float32
+        Camera-frame points of the filled depth (the vertices).
+    triangles : (T, 3) uint32
+        :func:`grid_triangles` of the filled depth (its valid pixels are all pixels with a depth),
+        those ``keep_triangle`` keeps.
+    """
     filled = fill_depth_holes(depth, valid)
-    mesh = depth_to_mesh(filled, None, intrinsics, max_jump=max_jump)
+    d, m = _valid(filled, None)
     pts = backproject(filled, intrinsics)
-    tris = np.asarray(mesh.triangles)
+    tris = grid_triangles(d, m, max_jump=max_jump)
     if keep_triangle is not None:
         tris = tris[np.asarray(keep_triangle(pts, tris), dtype=bool)]
+    return pts, tris.astype(np.uint32)
+
+
+def raycasting_scene(points: np.ndarray, triangles: np.ndarray):
+    """``open3d.t.geometry.RaycastingScene`` of one triangle mesh ((N, 3) or (H, W, 3) vertices, (T, 3) indices)."""
+    import open3d as o3d
+
     rc = o3d.t.geometry.RaycastingScene()
-    if len(tris):
-        rc.add_triangles(o3d.core.Tensor(pts.reshape(-1, 3)), o3d.core.Tensor(tris.astype(np.uint32)))
-    return rc, pts
+    if len(triangles):
+        rc.add_triangles(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)),
+                         o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return rc
 
 
 def ambient_obscurance(scene, points: np.ndarray, normals: np.ndarray, *, n_rays: int = 32,

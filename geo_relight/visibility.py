@@ -59,6 +59,7 @@ __all__ = [
     "disk_samples",
     "shell_mask",
     "shadow_caster",
+    "caster_arrays",
     "cap_visibility",
     "point_visibility",
     "point_irradiance",
@@ -237,13 +238,27 @@ def shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump:
     points : (H, W, 3) float32
         Camera-frame points of the filled depth.
     """
-    from .geometry import depth_raycaster
+    from .geometry import raycasting_scene
+
+    pts, tris = caster_arrays(depth, valid, intrinsics, max_jump=max_jump, drop_shell=drop_shell)
+    return raycasting_scene(pts, tris), pts
+
+
+def caster_arrays(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump: float = MAX_JUMP,
+                  drop_shell: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh of :func:`shadow_caster` as arrays: (H, W, 3) float32 points, (T, 3) uint32 triangles.
+
+    What the caster costs besides Open3D's BVH (hole filling, triangulation, the shell's RANSAC); it
+    depends on the frame only, so :class:`ShadowCache` keeps it in a bundle's cache.
+    """
+    from .geometry import depth_mesh_arrays
 
     def off_shell(pts, tris):
         shell = shell_mask(pts, valid).reshape(-1)
         return ~np.all(shell[tris], axis=1)
 
-    return depth_raycaster(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=off_shell if drop_shell else None)
+    return depth_mesh_arrays(depth, valid, intrinsics, max_jump=max_jump,
+                             keep_triangle=off_shell if drop_shell else None)
 
 
 def _origins(points, normals, offset):
@@ -292,22 +307,25 @@ def cap_visibility(
         raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
     dirs, q = cap_samples(direction, radius_deg, int(n_samples))
     keep = q > 0
-    dirs, q = dirs[keep], q[keep].astype(np.float32)
+    dirs, q = dirs[keep].astype(np.float32), q[keep].astype(np.float32)
     p, n, origins = _origins(points, normals, offset)
     num = np.zeros(p.shape[0], np.float32)
     den = np.zeros(p.shape[0], np.float32)
     for j in range(0, len(dirs), _CHUNK):
         om = dirs[j : j + _CHUNK]
         wc = np.maximum(n @ om.T, 0.0) * q[j : j + _CHUNK]  # (P, k)
-        lit = np.nonzero(wc.max(axis=1) > 0)[0]
         den += wc.sum(axis=1)
-        if lit.size == 0:
+        # only the (point, direction) pairs above the horizon are traced: the others weigh 0
+        pix, k = np.nonzero(wc > 0)
+        if pix.size == 0:
             continue
-        rays = np.empty((lit.size, len(om), 6), np.float32)
-        rays[..., :3] = origins[lit, None]
-        rays[..., 3:] = om[None]
+        rays = np.empty((pix.size, 6), np.float32)
+        rays[:, :3] = origins[pix]
+        rays[:, 3:] = om[k]
         occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
-        num[lit] += np.where(occ, 0.0, wc[lit]).sum(axis=1)
+        lit = wc  # reused in place: wc of the unoccluded pairs (the sums are those of the full rows)
+        lit[pix[occ], k[occ]] = 0.0
+        num += lit.sum(axis=1)
     vis = np.zeros(p.shape[0], np.float32)
     pos = den > 0
     vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
@@ -553,21 +571,25 @@ class ShadowCache:
         self.store = store
         self._geometry_digest = None
 
+    def _geometry(self) -> str:
+        """Digest of ``depth``, ``valid``, ``normals`` and the intrinsics (computed once)."""
+        if self._geometry_digest is None:
+            from .cache import digest
+
+            k = self.intrinsics
+            self._geometry_digest = digest(self.depth, self.valid, self.normals,
+                                           np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], np.float64))
+        return self._geometry_digest
+
     def _stored_key(self, key: tuple) -> tuple[str, dict]:
         """Name and key of a light's visibility in :attr:`store`: the light, every setting, the geometry's digest."""
         import hashlib
         import json
 
-        from .cache import digest
-
-        if self._geometry_digest is None:
-            k = self.intrinsics
-            self._geometry_digest = digest(self.depth, self.valid, self.normals,
-                                           np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], np.float64))
         full = {"what": "visibility", "format": 1, "light": [key[0], list(key[1]), key[2]],
                 "cap_samples_n": self.cap_samples_n, "max_distance": self.max_distance,
                 "point_samples_n": self.point_samples_n, "drop_shell": self.drop_shell, "max_jump": self.max_jump,
-                "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry_digest}
+                "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry()}
         name = hashlib.blake2b(json.dumps(full, sort_keys=True).encode(), digest_size=10).hexdigest()
         return f"visibility-{name}", full
 
@@ -592,9 +614,35 @@ class ShadowCache:
         key = bool(distant) and self.drop_shell
         got = self._casters.get(key)
         if got is None:
-            rc, pts = shadow_caster(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump, drop_shell=key)
-            got = self._casters[key] = (rc, pts.reshape(-1, 3))
+            from .geometry import raycasting_scene
+
+            pts, tris = self._caster_arrays(key)
+            got = self._casters[key] = (raycasting_scene(pts, tris), pts.reshape(-1, 3))
         return got
+
+    def _caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`caster_arrays` of this frame, kept in :attr:`store` (points and triangles) if there is one."""
+        if self.store is None:
+            return caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
+                                 drop_shell=drop_shell)
+        import hashlib
+        import json
+
+        key = {"what": "caster", "format": 1, "max_jump": self.max_jump, "drop_shell": bool(drop_shell),
+               "geometry": self._geometry()}
+        name = "caster-" + hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=10).hexdigest()
+        h, w = self.shape
+        pts = self.store.load(name + "-points", key)
+        tris = self.store.load(name + "-triangles", key)
+        if (pts is not None and tris is not None and pts.shape == (h, w, 3) and pts.dtype == np.float32
+                and tris.dtype == np.uint32 and tris.ndim == 2 and tris.shape[1] == 3
+                and (tris.size == 0 or int(tris.max()) < h * w)):
+            return pts, tris
+        pts, tris = caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
+                                  drop_shell=drop_shell)
+        self.store.store(name + "-points", key, pts)
+        self.store.store(name + "-triangles", key, tris)
+        return pts, tris
 
     @property
     def points(self) -> np.ndarray:
