@@ -307,25 +307,36 @@ def cap_visibility(
         raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
     dirs, q = cap_samples(direction, radius_deg, int(n_samples))
     keep = q > 0
-    dirs, q = dirs[keep].astype(np.float32), q[keep].astype(np.float32)
+    dirs, q = np.ascontiguousarray(dirs[keep], np.float32), q[keep].astype(np.float32)
     p, n, origins = _origins(points, normals, offset)
     num = np.zeros(p.shape[0], np.float32)
     den = np.zeros(p.shape[0], np.float32)
+    # the cosine weights of every direction in one product, before any ray is cast (BLAS threads
+    # started next to Open3D's busy workers measured 3x slower); a chunk is a column slice of it
+    weights = np.maximum(n @ dirs.T, 0.0)
+    weights *= q
+    # one buffer for the rays of every chunk, gathered as 12-byte rows (fewer, larger copies than
+    # float by float; fresh 10-60 MB temporaries per chunk cost as much as the gathers in page faults)
+    width = min(_CHUNK, len(dirs))
+    rays = np.empty((p.shape[0] * width, 6), np.float32)
+    row3 = np.dtype((np.void, 12))
+    src = np.ascontiguousarray(origins).view(row3).ravel()
+    rays3 = rays.view(row3).reshape(-1, 2)
     for j in range(0, len(dirs), _CHUNK):
         om = dirs[j : j + _CHUNK]
-        wc = np.maximum(n @ om.T, 0.0) * q[j : j + _CHUNK]  # (P, k)
+        wc = np.ascontiguousarray(weights[:, j : j + _CHUNK])  # (P, k)
         den += wc.sum(axis=1)
         # only the (point, direction) pairs above the horizon are traced: the others weigh 0
-        pix, k = np.nonzero(wc > 0)
-        if pix.size == 0:
+        pair = np.flatnonzero(wc > 0)
+        m = pair.size
+        if m == 0:
             continue
-        rays = np.empty((pix.size, 6), np.float32)
-        rays[:, :3] = origins[pix]
-        rays[:, 3:] = om[k]
-        occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
-        lit = wc  # reused in place: wc of the unoccluded pairs (the sums are those of the full rows)
-        lit[pix[occ], k[occ]] = 0.0
-        num += lit.sum(axis=1)
+        pix, k = np.divmod(pair, len(om))
+        np.take(src, pix, out=rays3[:m, 0])
+        np.take(om.view(row3).ravel(), k, out=rays3[:m, 1])
+        occ = scene.test_occlusions(rays[:m], tnear=0.0, tfar=float(max_distance)).numpy()
+        wc.ravel()[pair[occ]] = 0.0  # now the weights of the unoccluded pairs; row sums as before
+        num += wc.sum(axis=1)
     vis = np.zeros(p.shape[0], np.float32)
     pos = den > 0
     vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
