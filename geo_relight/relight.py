@@ -343,10 +343,9 @@ class Relighter:
         self._detail = d
         self._detail_flat = d.reshape(-1)
         self._bands = _sh.lambert_bands(2)
-        filled = fill_normals(n, valid)
-        # (9, H W): coefficient-major, so one edit is a (C, 9) @ (9, H W) product (8 ms at 640 x 480)
-        self._basis_t = np.ascontiguousarray(_sh.sh_basis(filled.reshape(-1, 3), 2).T, dtype=np.float32)
-        self._normals_t = np.ascontiguousarray(filled.reshape(-1, 3).T, dtype=np.float32)  # (3, H W)
+        # (9, H W): coefficient-major, so one edit is a (C, 9) @ (9, H W) product (8 ms at 640 x 480);
+        # (3, H W) the filled normals
+        self._basis_t, self._normals_t = self._normal_basis(n, valid)
         self.exact_lights = bool(exact_lights)
         self.environment0 = np.repeat(_sh.irradiance_to_radiance(e[:9])[:, None], 3, axis=1)
         self.envmap_exposure = (
@@ -465,6 +464,30 @@ class Relighter:
             self._rh_dn = got
             self._rh_dn.setflags(write=False)
         return self._rh_dn
+
+    def _normal_basis(self, n: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(9, H W) SH basis and (3, H W) normals of :func:`fill_normals`, read from / kept in :attr:`cache`.
+
+        They are the same for every edit; building them costs a distance transform (and the
+        ``scipy.ndimage`` import) and the basis, 0.3-0.8 s of a relight process at 640 x 480.
+        """
+        key = entry = None
+        if self.cache is not None:
+            from . import __version__
+            from .cache import digest
+
+            key = {"what": "SH basis (l <= 2) and the filled normals", "format": 1, "geo_relight": __version__,
+                   "input": digest(n, valid)}
+            entry = self.cache.load("normal_basis", key)
+        size = valid.size
+        if entry is not None and entry.shape == (12, size) and entry.dtype == np.float32:
+            return np.ascontiguousarray(entry[:9]), np.ascontiguousarray(entry[9:])
+        filled = fill_normals(n, valid)
+        basis_t = np.ascontiguousarray(_sh.sh_basis(filled.reshape(-1, 3), 2).T, dtype=np.float32)
+        normals_t = np.ascontiguousarray(filled.reshape(-1, 3).T, dtype=np.float32)
+        if key is not None:
+            self.cache.store("normal_basis", key, np.concatenate([basis_t, normals_t]))
+        return basis_t, normals_t
 
     @staticmethod
     def _denoise_key(img: np.ndarray, strength: float) -> dict:

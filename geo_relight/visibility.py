@@ -578,6 +578,7 @@ class ShadowCache:
             raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
         self.point_t_min = float(point_t_min)
         self._casters: dict = {}
+        self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self.store = store
         self._geometry_digest = None
@@ -627,39 +628,55 @@ class ShadowCache:
         if got is None:
             from .geometry import raycasting_scene
 
-            pts, tris = self._caster_arrays(key)
+            pts, tris = self._arrays.pop(key, None) or self._caster_arrays(key)
             got = self._casters[key] = (raycasting_scene(pts, tris), pts.reshape(-1, 3))
         return got
 
     def _caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
         """:func:`caster_arrays` of this frame, kept in :attr:`store` (points and triangles) if there is one."""
+        got = self._arrays.get(drop_shell)
+        if got is None:
+            got = self._arrays[drop_shell] = self._load_caster_arrays(drop_shell)
+        return got
+
+    def _load_caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
         if self.store is None:
             return caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
                                  drop_shell=drop_shell)
         import hashlib
         import json
 
-        key = {"what": "caster", "format": 1, "max_jump": self.max_jump, "drop_shell": bool(drop_shell),
-               "geometry": self._geometry()}
-        name = "caster-" + hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=10).hexdigest()
+        from . import __version__
+
+        def entry(what, **extra):
+            key = {"what": what, "format": 1, "geo_relight": __version__, "geometry": self._geometry(), **extra}
+            text = json.dumps(key, sort_keys=True).encode()
+            return "caster-" + hashlib.blake2b(text, digest_size=10).hexdigest(), key
+
+        # the points (the filled depth) are the same for both casters; the triangles are not
+        points_entry = entry("caster points (filled depth)")
+        tris_entry = entry("caster triangles", max_jump=self.max_jump, drop_shell=bool(drop_shell))
         h, w = self.shape
-        pts = self.store.load(name + "-points", key)
-        tris = self.store.load(name + "-triangles", key)
+        pts = self.store.load(*points_entry)
+        tris = self.store.load(*tris_entry)
         if (pts is not None and tris is not None and pts.shape == (h, w, 3) and pts.dtype == np.float32
                 and tris.dtype == np.uint32 and tris.ndim == 2 and tris.shape[1] == 3
                 and (tris.size == 0 or int(tris.max()) < h * w)):
             return pts, tris
-        pts, tris = caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
-                                  drop_shell=drop_shell)
-        self.store.store(name + "-points", key, pts)
-        self.store.store(name + "-triangles", key, tris)
-        return pts, tris
+        pts_new, tris = caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
+                                      drop_shell=drop_shell)
+        if pts is None or pts.shape != pts_new.shape or pts.dtype != np.float32:
+            self.store.store(*points_entry, pts_new)
+        self.store.store(*tris_entry, tris)
+        return pts_new, tris
 
     @property
     def points(self) -> np.ndarray:
         """(H W, 3) float32 camera-frame points of the filled depth."""
         if self._casters:
             return next(iter(self._casters.values()))[1]
+        if self.store is not None:  # the caster's points: read from the store, kept for the caster
+            return self._caster_arrays(self.drop_shell)[0].reshape(-1, 3)
         from .geometry import backproject, fill_depth_holes
 
         return backproject(fill_depth_holes(self.depth, self.valid), self.intrinsics).reshape(-1, 3)
@@ -970,6 +987,7 @@ class GeometryShadows:
         self.drop_shell = bool(drop_shell)
         self.viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
         self._casters: dict = {}
+        self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self._shell = None
         self._origins = None

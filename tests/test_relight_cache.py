@@ -104,7 +104,10 @@ def test_cache_written_in_the_bundle_only_and_reused(bundle, edits, tmp_path):
     assert not [p for p in tmp_path.rglob("*") if "geo_relight-tmp" in p.name]
     scene = Scene.load(bundle)
     img = scene.relight(str(edits / "cap.json"))
-    assert scene._cache.hits == 2  # the denoised reflectance and the light's visibility, read back
+    # read back: the SH basis, the denoised reflectance, the light's visibility, and the caster's points
+    # and triangles (the points are the visibility's samples)
+    assert scene._cache.hits == 5
+    assert sum(n.startswith(f"{CACHE_DIR}/caster-") for n in new) == 3  # one points, triangles of 2 casters
     np.testing.assert_array_equal(img, Scene.load(bundle, cache=False).relight(str(edits / "cap.json")))
 
 
@@ -176,3 +179,37 @@ def test_cache_keeps_the_most_recently_used_entries(tmp_path):
     assert _files(tmp_path / CACHE_DIR) == ["e1.npz", "e3.npz", "notes.txt"]
     with pytest.raises(ValueError, match="max_entries"):
         ArrayCache(tmp_path, max_entries=0)
+
+
+def test_cached_caster_arrays_are_the_computed_ones(bundle, edits):
+    from geo_relight.visibility import ShadowCache, caster_arrays
+
+    assert main(["relight", str(bundle), "--edits", str(edits / "cap.json"), "--out",
+                 str(bundle.parent / "cap_caster.png")]) == 0
+    scene = Scene.load(bundle, cache=False)
+    r = scene.relighter
+    args = (r._depth, r._depth_valid, scene.intrinsics, r._normals_t.T)
+    stored = ShadowCache(*args, store=ArrayCache(bundle))
+    for drop_shell in (True, False):
+        pts, tris = stored._caster_arrays(drop_shell)
+        ref_pts, ref_tris = caster_arrays(r._depth, r._depth_valid, scene.intrinsics, drop_shell=drop_shell)
+        np.testing.assert_array_equal(pts, ref_pts)
+        np.testing.assert_array_equal(tris, ref_tris)
+    assert stored.store.hits >= 2  # the distant caster's points and triangles came from the bundle
+    np.testing.assert_array_equal(stored.points, ShadowCache(*args).points)
+
+
+def test_cli_defers_open3d_plotly_import():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from geo_relight.cli import defer_open3d_plotly\n"
+            "assert defer_open3d_plotly()\n"
+            "import open3d as o3d\n"
+            "assert 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
+            "fig = o3d.visualization.get_plotly_fig([o3d.geometry.TriangleMesh.create_box()])\n"
+            "assert type(fig).__name__ == 'Figure' and 'dash' in sys.modules\n"
+            "assert not defer_open3d_plotly()\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
