@@ -413,12 +413,13 @@ def lime_two_grid_solve(
     r = b.ravel().copy()
     nb = float(np.linalg.norm(b))
     if nb == 0.0:
-        return x, 0
+        return x.reshape(h, w), 0
     z = precondition(r)
     p = z.copy()
     rz = float(np.vdot(r, z))
-    it = 0
-    for it in range(1, maxiter + 1):
+    iterations = 0
+    while iterations < maxiter:
+        iterations += 1
         q = matvec(p)
         step = rz / float(np.vdot(p, q))
         x += f32(step) * p
@@ -430,7 +431,7 @@ def lime_two_grid_solve(
         p *= f32(rz_new / rz)
         p += z
         rz = rz_new
-    return x.reshape(h, w), it
+    return x.reshape(h, w), iterations
 
 
 def grid_nested_dissection(h: int, w: int, leaf: int = 16) -> np.ndarray:

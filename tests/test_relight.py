@@ -389,6 +389,8 @@ def test_lime_two_grid_solver_matches_the_exact_solve():
     a = baselines._five_point_matrix(1.0 + _degree(cx, cy), cx, cy)
     assert iters >= 1
     np.testing.assert_allclose(t.ravel(), spsolve(a.tocsc(), b.ravel()), atol=1e-4)
+    zero, n0 = baselines.lime_two_grid_solve(cx, cy, np.zeros_like(b))
+    assert n0 == 0 and zero.shape == b.shape and not zero.any()
     with pytest.raises(ValueError, match="solver must be"):
         baselines.lime_illumination(img, solver="cg")
     with pytest.raises(ValueError, match="cx, cy must be"):
