@@ -1,9 +1,11 @@
 """Edit-independent arrays of a scene bundle, cached in its ``cache/`` folder (issue 19).
 
 Every ``relight`` of a saved bundle needs results that do not depend on the
-edit: the denoised reflectance (two NL-means passes, about 1 s at 640x480)
-and the cast-shadow visibility of each light geometry (the depth-mesh caster
-and its rays, 1-3 s). :class:`ArrayCache` keeps them between processes, in
+edit: the denoised reflectance (two NL-means passes, about 1 s at 640x480),
+the filled normals and their SH basis (0.3-0.8 s with the ``scipy.ndimage``
+import), the shadow caster's mesh (points of the filled depth, triangles
+without the room shell: 0.4-0.9 s) and the cast-shadow visibility of each
+light geometry (its rays, 1-3 s). :class:`ArrayCache` keeps them between processes, in
 the bundle itself, so a script that relights one bundle many times pays for
 them once.
 

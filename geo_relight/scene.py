@@ -26,6 +26,8 @@ project read them):
 ``cache/*.npz``               created by ``relight`` (not by ``decompose``): edit-independent
                               arrays, each with the key it was computed for
                               (:mod:`geo_relight.cache`): ``denoised_reflectance.npz``,
+                              ``normal_basis.npz`` (filled normals, SH basis),
+                              ``caster-<hash>.npz`` (shadow-caster points, triangles),
                               ``visibility-<hash>.npz`` (one per light geometry); a
                               stale entry is recomputed, at most 64 entries are kept (least
                               recently used go first), the folder is safe to delete
