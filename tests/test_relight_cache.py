@@ -213,3 +213,20 @@ def test_cli_defers_open3d_plotly_import():
             "assert not defer_open3d_plotly()\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.parametrize("array", ["normals", "depth"])
+def test_normal_basis_and_caster_entries_follow_their_inputs(bundle, array):
+    # the SH basis is keyed by the normals and the mask, the caster's mesh by the depth: an edited bundle
+    # array must not be served the old entry
+    for light in (CAP, POINT):
+        Scene.load(bundle).relight(light)  # fills the cache
+    a = np.load(bundle / f"{array}.npy")
+    changed = a.copy()
+    changed[: a.shape[0] // 2] = changed[: a.shape[0] // 2][:, ::-1]  # mirror the top half
+    np.save(bundle / f"{array}.npy", changed)
+    for light in (CAP, POINT):
+        np.testing.assert_array_equal(Scene.load(bundle).relight(light),
+                                      Scene.load(bundle, cache=False).relight(light))
+        np.testing.assert_array_equal(Scene.load(bundle).relight(light),  # read back, still the new ones
+                                      Scene.load(bundle, cache=False).relight(light))
