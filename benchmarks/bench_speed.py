@@ -192,12 +192,15 @@ def _lime_rows(color: Path, out: Path) -> list[list]:
     from geo_relight import baselines, io
 
     rgb = io.read_color(color)
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        baselines.lime(rgb)
-        times.append(time.perf_counter() - t0)
-    rows.append(["baselines.lime (in process, median of 3)", "-", round(float(np.median(times)), 3), 0])
+    times: dict = {"two-grid": [], "exact": []}
+    for _ in range(3):  # alternating, so both see the same host load
+        for solver in times:
+            t0 = time.perf_counter()
+            baselines.lime(rgb, solver=solver)
+            times[solver].append(time.perf_counter() - t0)
+    for solver, label in (("two-grid", "default: two-grid CG"), ("exact", "solver='exact'")):
+        rows.append([f"baselines.lime, {label} (in process, median of 3)", "-",
+                     round(float(np.median(times[solver])), 3), 0])
     return rows
 
 
