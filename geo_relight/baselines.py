@@ -8,7 +8,11 @@ estimation. IEEE Transactions on Image Processing.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
+
+_log = logging.getLogger(__name__)
 
 # --- depth filters (issue 3) --------------------------------------------------------------------
 
@@ -180,7 +184,7 @@ def lime_illumination(
     it with scipy's sparse direct solver (SuperLU) in a nested-dissection
     order of the grid (:func:`grid_nested_dissection`); the default
     two-grid CG is the multi-resolution preconditioned CG the paper proposes
-    for this system (§III-B), 2-4x faster. Measured in one run at 640x480 on a
+    for this system (§III-B), 2-5x faster. Measured in one run at 640x480 on a
     loaded 2-core machine: spsolve (COLAMD) 5.75 s, SuperLU with MMD 5.68 s,
     this order 2.65 s; Jacobi-preconditioned CG (float32, rtol 1e-3) 10.5 s;
     pyamg Ruge-Stuben 40 and pairwise aggregation 37 CG iterations, both
@@ -215,8 +219,13 @@ def lime_illumination(
             weight = 1.0 / (np.abs(gaussian_filter(full, sigma, mode="nearest")) + eps)
             a = alpha * weight / (np.abs(full) + eps)
             couplings.append(a[:, :-1] if axis == 1 else a[:-1])
-        t, _ = lime_two_grid_solve(couplings[0], couplings[1], t_hat, rtol=rtol)
-        return t
+        # float32 keeps the identity's share of the diagonal only while the couplings stay well below
+        # 1 / float32 epsilon (at most alpha / eps^2 = 1.5e5 with the paper's values); beyond, solve exactly
+        if max(float(c.max(initial=0.0)) for c in couplings) <= _TWO_GRID_MAX_COUPLING:
+            t, iterations = lime_two_grid_solve(couplings[0], couplings[1], t_hat, rtol=rtol)
+            if iterations >= _TWO_GRID_MAXITER:
+                _log.warning("LIME: two-grid CG stopped at %d iterations before rtol %g", iterations, rtol)
+            return t
     n = h * w
     idx = np.arange(n).reshape(h, w)
 
@@ -252,6 +261,11 @@ def lime_illumination(
     return t.reshape(h, w).astype(np.float32)
 
 
+#: Largest coupling the float32 two-grid solve of :func:`lime_illumination` accepts (else: direct solve).
+_TWO_GRID_MAX_COUPLING = 1e6
+_TWO_GRID_MAXITER = 200
+
+
 def _five_point_matrix(diag: np.ndarray, cx: np.ndarray, cy: np.ndarray):
     """CSR matrix of an (h, w) grid: ``diag`` on the diagonal, ``-cx`` to the right / ``-cy`` to the lower neighbour."""
     import scipy.sparse as sp
@@ -266,7 +280,8 @@ def _five_point_matrix(diag: np.ndarray, cx: np.ndarray, cy: np.ndarray):
 
 
 def lime_two_grid_solve(
-    cx: np.ndarray, cy: np.ndarray, b: np.ndarray, *, rtol: float = 1e-2, maxiter: int = 200, factor: int = 3
+    cx: np.ndarray, cy: np.ndarray, b: np.ndarray, *, rtol: float = 1e-2, maxiter: int = _TWO_GRID_MAXITER,
+    factor: int = 3,
 ) -> tuple[np.ndarray, int]:
     """Solve ``(I + L) t = b`` on a pixel grid by two-grid preconditioned CG in float32.
 
@@ -316,6 +331,12 @@ def lime_two_grid_solve(
     h, w = b.shape
     if cx.shape != (h, w - 1) or cy.shape != (h - 1, w):
         raise ValueError(f"cx, cy must be ({h}, {w - 1}) and ({h - 1}, {w}), got {cx.shape} and {cy.shape}")
+    if int(factor) != factor or factor < 2 or min(h, w) < 2 * factor:
+        raise ValueError(f"factor must be an integer >= 2 with at least 2 aggregates per side, got {factor!r} "
+                         f"for {w}x{h}")
+    if not (np.isfinite(rtol) and rtol > 0) or int(maxiter) != maxiter or maxiter < 1:
+        raise ValueError(f"rtol must be > 0 and maxiter an integer >= 1, got {rtol!r}, {maxiter!r}")
+    factor = int(factor)
     diag = np.ones((h, w), f32)
     diag[:, :-1] += cx
     diag[:, 1:] += cx

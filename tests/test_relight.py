@@ -395,6 +395,11 @@ def test_lime_two_grid_solver_matches_the_exact_solve():
         baselines.lime_illumination(img, solver="cg")
     with pytest.raises(ValueError, match="cx, cy must be"):
         baselines.lime_two_grid_solve(cy, cx, b)
+    with pytest.raises(ValueError, match="factor must be"):
+        baselines.lime_two_grid_solve(cx, cy, b, factor=5)
+    # couplings beyond float32's reach (a tiny eps) fall back to the direct solve
+    np.testing.assert_array_equal(baselines.lime_illumination(img, eps=1e-6),
+                                  baselines.lime_illumination(img, eps=1e-6, solver="exact"))
 
 
 def _degree(cx, cy):
