@@ -59,6 +59,7 @@ __all__ = [
     "disk_samples",
     "shell_mask",
     "shadow_caster",
+    "caster_arrays",
     "cap_visibility",
     "point_visibility",
     "point_irradiance",
@@ -237,13 +238,27 @@ def shadow_caster(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump:
     points : (H, W, 3) float32
         Camera-frame points of the filled depth.
     """
-    from .geometry import depth_raycaster
+    from .geometry import raycasting_scene
+
+    pts, tris = caster_arrays(depth, valid, intrinsics, max_jump=max_jump, drop_shell=drop_shell)
+    return raycasting_scene(pts, tris), pts
+
+
+def caster_arrays(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump: float = MAX_JUMP,
+                  drop_shell: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh of :func:`shadow_caster` as arrays: (H, W, 3) float32 points, (T, 3) uint32 triangles.
+
+    What the caster costs besides Open3D's BVH (hole filling, triangulation, the shell's RANSAC); it
+    depends on the frame only, so :class:`ShadowCache` keeps it in a bundle's cache.
+    """
+    from .geometry import depth_mesh_arrays
 
     def off_shell(pts, tris):
         shell = shell_mask(pts, valid).reshape(-1)
         return ~np.all(shell[tris], axis=1)
 
-    return depth_raycaster(depth, valid, intrinsics, max_jump=max_jump, keep_triangle=off_shell if drop_shell else None)
+    return depth_mesh_arrays(depth, valid, intrinsics, max_jump=max_jump,
+                             keep_triangle=off_shell if drop_shell else None)
 
 
 def _origins(points, normals, offset):
@@ -292,22 +307,36 @@ def cap_visibility(
         raise ValueError(f"max_distance must be > 0 metres, got {max_distance!r}")
     dirs, q = cap_samples(direction, radius_deg, int(n_samples))
     keep = q > 0
-    dirs, q = dirs[keep], q[keep].astype(np.float32)
+    dirs, q = np.ascontiguousarray(dirs[keep], np.float32), q[keep].astype(np.float32)
     p, n, origins = _origins(points, normals, offset)
     num = np.zeros(p.shape[0], np.float32)
     den = np.zeros(p.shape[0], np.float32)
+    # the cosine weights of every direction in one product, before any ray is cast (BLAS threads
+    # started next to Open3D's busy workers measured 3x slower); a chunk is a column slice of it
+    weights = np.maximum(n @ dirs.T, 0.0)
+    weights *= q
+    # one buffer for the rays of every chunk, gathered as 12-byte rows (fewer, larger copies than
+    # float by float; fresh 10-60 MB temporaries per chunk cost as much as the gathers in page faults)
+    width = min(_CHUNK, len(dirs))
+    rays = np.empty((p.shape[0] * width, 6), np.float32)
+    row3 = np.dtype((np.void, 12))
+    src = np.ascontiguousarray(origins).view(row3).ravel()
+    rays3 = rays.view(row3).reshape(-1, 2)
     for j in range(0, len(dirs), _CHUNK):
         om = dirs[j : j + _CHUNK]
-        wc = np.maximum(n @ om.T, 0.0) * q[j : j + _CHUNK]  # (P, k)
-        lit = np.nonzero(wc.max(axis=1) > 0)[0]
+        wc = np.ascontiguousarray(weights[:, j : j + _CHUNK])  # (P, k)
         den += wc.sum(axis=1)
-        if lit.size == 0:
+        # only the (point, direction) pairs above the horizon are traced: the others weigh 0
+        pair = np.flatnonzero(wc > 0)
+        m = pair.size
+        if m == 0:
             continue
-        rays = np.empty((lit.size, len(om), 6), np.float32)
-        rays[..., :3] = origins[lit, None]
-        rays[..., 3:] = om[None]
-        occ = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
-        num[lit] += np.where(occ, 0.0, wc[lit]).sum(axis=1)
+        pix, k = np.divmod(pair, len(om))
+        np.take(src, pix, out=rays3[:m, 0])
+        np.take(om.view(row3).ravel(), k, out=rays3[:m, 1])
+        occ = scene.test_occlusions(rays[:m], tnear=0.0, tfar=float(max_distance)).numpy()
+        wc.ravel()[pair[occ]] = 0.0  # now the weights of the unoccluded pairs; row sums as before
+        num += wc.sum(axis=1)
     vis = np.zeros(p.shape[0], np.float32)
     pos = den > 0
     vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
@@ -549,25 +578,30 @@ class ShadowCache:
             raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
         self.point_t_min = float(point_t_min)
         self._casters: dict = {}
+        self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self.store = store
         self._geometry_digest = None
+
+    def _geometry(self) -> str:
+        """Digest of ``depth``, ``valid``, ``normals`` and the intrinsics (computed once)."""
+        if self._geometry_digest is None:
+            from .cache import digest
+
+            k = self.intrinsics
+            self._geometry_digest = digest(self.depth, self.valid, self.normals,
+                                           np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], np.float64))
+        return self._geometry_digest
 
     def _stored_key(self, key: tuple) -> tuple[str, dict]:
         """Name and key of a light's visibility in :attr:`store`: the light, every setting, the geometry's digest."""
         import hashlib
         import json
 
-        from .cache import digest
-
-        if self._geometry_digest is None:
-            k = self.intrinsics
-            self._geometry_digest = digest(self.depth, self.valid, self.normals,
-                                           np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], np.float64))
         full = {"what": "visibility", "format": 1, "light": [key[0], list(key[1]), key[2]],
                 "cap_samples_n": self.cap_samples_n, "max_distance": self.max_distance,
                 "point_samples_n": self.point_samples_n, "drop_shell": self.drop_shell, "max_jump": self.max_jump,
-                "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry_digest}
+                "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry()}
         name = hashlib.blake2b(json.dumps(full, sort_keys=True).encode(), digest_size=10).hexdigest()
         return f"visibility-{name}", full
 
@@ -592,15 +626,57 @@ class ShadowCache:
         key = bool(distant) and self.drop_shell
         got = self._casters.get(key)
         if got is None:
-            rc, pts = shadow_caster(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump, drop_shell=key)
-            got = self._casters[key] = (rc, pts.reshape(-1, 3))
+            from .geometry import raycasting_scene
+
+            pts, tris = self._arrays.pop(key, None) or self._caster_arrays(key)
+            got = self._casters[key] = (raycasting_scene(pts, tris), pts.reshape(-1, 3))
         return got
+
+    def _caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`caster_arrays` of this frame, kept in :attr:`store` (points and triangles) if there is one."""
+        got = self._arrays.get(drop_shell)
+        if got is None:
+            got = self._arrays[drop_shell] = self._load_caster_arrays(drop_shell)
+        return got
+
+    def _load_caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
+        if self.store is None:
+            return caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
+                                 drop_shell=drop_shell)
+        import hashlib
+        import json
+
+        from . import __version__
+
+        def entry(what, **extra):
+            key = {"what": what, "format": 1, "geo_relight": __version__, "geometry": self._geometry(), **extra}
+            text = json.dumps(key, sort_keys=True).encode()
+            return "caster-" + hashlib.blake2b(text, digest_size=10).hexdigest(), key
+
+        # the points (the filled depth) are the same for both casters; the triangles are not
+        points_entry = entry("caster points (filled depth)")
+        tris_entry = entry("caster triangles", max_jump=self.max_jump, drop_shell=bool(drop_shell))
+        h, w = self.shape
+        pts = self.store.load(*points_entry)
+        tris = self.store.load(*tris_entry)
+        if (pts is not None and tris is not None and pts.shape == (h, w, 3) and pts.dtype == np.float32
+                and tris.dtype == np.uint32 and tris.ndim == 2 and tris.shape[1] == 3
+                and (tris.size == 0 or int(tris.max()) < h * w)):
+            return pts, tris
+        pts_new, tris = caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
+                                      drop_shell=drop_shell)
+        if pts is None or pts.shape != pts_new.shape or pts.dtype != np.float32:
+            self.store.store(*points_entry, pts_new)
+        self.store.store(*tris_entry, tris)
+        return pts_new, tris
 
     @property
     def points(self) -> np.ndarray:
         """(H W, 3) float32 camera-frame points of the filled depth."""
         if self._casters:
             return next(iter(self._casters.values()))[1]
+        if self.store is not None:  # the caster's points: read from the store, kept for the caster
+            return self._caster_arrays(self.drop_shell)[0].reshape(-1, 3)
         from .geometry import backproject, fill_depth_holes
 
         return backproject(fill_depth_holes(self.depth, self.valid), self.intrinsics).reshape(-1, 3)
@@ -911,6 +987,7 @@ class GeometryShadows:
         self.drop_shell = bool(drop_shell)
         self.viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
         self._casters: dict = {}
+        self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self._shell = None
         self._origins = None
