@@ -553,6 +553,16 @@ def test_new_config_fields_are_checked():
             IntrinsicConfig(**kw)
 
 
+def _sym_without_one_diagonal(rng, n, density, row):
+    """A random symmetric sparse (n, n) matrix with a unit diagonal, except row ``row`` (no diagonal entry)."""
+    a = sp.random(n, n, density=density, format="csr", random_state=rng)
+    a = (a + a.T + sp.identity(n)).tolil()
+    a[row, row] = 0.0
+    a = a.tocsr()
+    a.eliminate_zeros()
+    return a
+
+
 @pytest.mark.parametrize("chunk", [1 << 21, 7])
 def test_interleave3_equals_kron_form(monkeypatch, chunk):
     """The interleaved gray matrix, built directly, is entry for entry the Kronecker form it replaced."""
@@ -561,14 +571,7 @@ def test_interleave3_equals_kron_form(monkeypatch, chunk):
     monkeypatch.setattr(solvers, "_CHUNK", chunk)
     rng = np.random.default_rng(3)
     n = 300
-    mats = []
-    for _ in range(3):
-        a = sp.random(n, n, density=0.03, format="csr", random_state=rng)
-        a = (a + a.T + sp.identity(n)).tolil()
-        a[5, 5] = 0.0  # a row without its diagonal entry
-        a = a.tocsr()
-        a.eliminate_zeros()
-        mats.append(a)
+    mats = [_sym_without_one_diagonal(rng, n, 0.03, 5) for _ in range(3)]
     c = rng.random(n) + 0.1
     unit = [sp.csr_matrix(([1.0], ([j], [j])), shape=(3, 3)) for j in range(3)]
     ref = (sum(sp.kron(m, u) for m, u in zip(mats, unit, strict=True))
@@ -602,14 +605,7 @@ def test_interleave3_diagonal_positions():
 
     rng = np.random.default_rng(4)
     n = 120
-    mats = []
-    for _ in range(3):
-        a = sp.random(n, n, density=0.05, format="csr", random_state=rng)
-        a = (a + a.T + sp.identity(n)).tolil()
-        a[7, 7] = 0.0
-        a = a.tocsr()
-        a.eliminate_zeros()
-        mats.append(a)
+    mats = [_sym_without_one_diagonal(rng, n, 0.05, 7) for _ in range(3)]
     big, pos = solvers.interleave3(mats, rng.random(n) + 0.1, return_diagonal=True)
     diag = big.diagonal()
     assert np.all(pos[[21, 22, 23]] == -1)  # pixel 7 has no diagonal entry in any block
