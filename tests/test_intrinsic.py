@@ -622,7 +622,10 @@ def test_grid_multigrid_preconditions_a_biharmonic_grid_system():
     from geo_relight import solvers
 
     h, w = 45, 60
-    lap = sp.kronsum(sp.diags([-1, 2, -1], [-1, 0, 1], shape=(w, w)), sp.diags([-1, 2, -1], [-1, 0, 1], shape=(h, h)))
+    def second_difference(k):
+        return sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(k, k))
+
+    lap = sp.kronsum(second_difference(w), second_difference(h))
     rng = np.random.default_rng(0)
     a = (lap.T @ lap + sp.diags(1e-3 + 1e-2 * rng.random(h * w))).tocsr()
     b = rng.standard_normal(h * w)
