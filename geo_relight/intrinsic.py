@@ -1157,8 +1157,8 @@ def decompose(
             g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
         g_log = (g_log - g_log.mean()).ravel()
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
-            # what the fit leaves unexplained at low frequency, beyond one albedo level per segment, is
-            # taken for shading: g += beta G_sigma * (i - g - h - level_k) (texture is above sigma)
+            # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
+            # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
             if cfg.guide_levels == "chroma":
                 res_ = (res_ - _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)).reshape(h, w)
