@@ -197,7 +197,6 @@ def lime_illumination(
     illumination map estimation. IEEE Transactions on Image Processing 26(2).
     """
     import scipy.sparse as sp
-    from scipy.ndimage import gaussian_filter
 
     img = np.asarray(rgb, dtype=np.float64)
     if img.ndim != 3 or img.shape[2] != 3:
@@ -210,15 +209,9 @@ def lime_illumination(
     h, w = img.shape[:2]
     t_hat = np.max(np.nan_to_num(img, nan=0.0), axis=2)
     if solver == "two-grid" and min(h, w) >= 8:  # tinier images: the direct solve is instant
-        # the same couplings as the exact system below: forward differences, Gaussian-weighted
-        grads = (np.diff(t_hat, axis=1), np.diff(t_hat, axis=0))
-        couplings = []
-        for axis, grad in ((1, grads[0]), (0, grads[1])):
-            full = np.zeros((h, w))
-            full[(slice(None), slice(0, w - 1)) if axis == 1 else (slice(0, h - 1), slice(None))] = grad
-            weight = 1.0 / (np.abs(gaussian_filter(full, sigma, mode="nearest")) + eps)
-            a = alpha * weight / (np.abs(full) + eps)
-            couplings.append(a[:, :-1] if axis == 1 else a[:-1])
+        # the couplings of the exact system below, without its far-border zeros
+        couplings = [_lime_couplings(t_hat, 1, alpha, sigma, eps)[:, :-1],
+                     _lime_couplings(t_hat, 0, alpha, sigma, eps)[:-1]]
         # float32 keeps the identity's share of the diagonal only while the couplings stay well below
         # 1 / float32 epsilon (at most alpha / eps^2 = 1.5e5 with the paper's values); beyond, solve exactly
         if max(float(c.max(initial=0.0)) for c in couplings) <= _TWO_GRID_MAX_COUPLING:
@@ -245,10 +238,7 @@ def lime_illumination(
     m = sp.identity(n, format="csr")
     for axis in (1, 0):
         d = diff_op(axis)
-        grad = (d @ t_hat.ravel()).reshape(h, w)
-        weight = 1.0 / (np.abs(gaussian_filter(grad, sigma, mode="nearest")) + eps)
-        a = alpha * weight / (np.abs(grad) + eps)
-        m = m + d.T @ sp.diags(a.ravel()) @ d
+        m = m + d.T @ sp.diags(_lime_couplings(t_hat, axis, alpha, sigma, eps).ravel()) @ d
     from scipy.sparse.linalg import splu
 
     # sparse Cholesky-like LU in a nested-dissection order of the pixel grid: the same system and the
@@ -259,6 +249,23 @@ def lime_illumination(
     t = np.empty(n)
     t[p] = lu.solve(t_hat.ravel()[p])
     return t.reshape(h, w).astype(np.float32)
+
+
+def _lime_couplings(t_hat: np.ndarray, axis: int, alpha: float, sigma: float, eps: float) -> np.ndarray:
+    """(H, W) ``alpha W_d / (|D_d T_hat| + eps)`` of :func:`lime_illumination` along ``axis`` (1: x, 0: y).
+
+    ``D_d`` the forward difference (zero at the far border), ``W_d = 1 / (|G_sigma * D_d T_hat| + eps)``
+    (strategy III).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    grad = np.zeros(t_hat.shape)
+    if axis == 1:
+        grad[:, :-1] = np.diff(t_hat, axis=1)
+    else:
+        grad[:-1] = np.diff(t_hat, axis=0)
+    weight = 1.0 / (np.abs(gaussian_filter(grad, sigma, mode="nearest")) + eps)
+    return alpha * weight / (np.abs(grad) + eps)
 
 
 #: Largest coupling the float32 two-grid solve of :func:`lime_illumination` accepts (else: direct solve).
