@@ -311,6 +311,10 @@ class IntrinsicConfig:
     aperture_lights : bool
         ``aperture_lights`` of :func:`estimate_room_light` (a sun through an
         opening that is not in the depth mesh).
+    masked_lights : bool
+        ``masked_lights`` of :func:`estimate_room_light` (a directional light
+        whose visibility is a free, smooth mask in [0, 1] fitted to the image
+        with its direction: occluders outside the depth mesh).
     lambda_a : float
         Weight of an absolute reflectance prior ``sum_p omega_iw (rho_p -
         t_k(p))^2`` drawing the gray log reflectance toward one level per
@@ -434,6 +438,7 @@ class IntrinsicConfig:
     guide_residual_sigma: float = 0.02
     image_shadows: bool = False
     aperture_lights: bool = False
+    masked_lights: bool = False
     guide_blur: float = 0.005
     guide_levels: str = "chroma"
     guide_chroma_sigma: float = 0.03
@@ -1007,7 +1012,7 @@ def decompose(
             max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
             shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
             aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
-            refit_kinds=bool(cfg.room_light_refit_kinds),
+            refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
         )
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():

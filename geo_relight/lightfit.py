@@ -144,12 +144,18 @@ class FittedLight(NamedTuple):
         A directional light whose visibility is not the depth mesh's but read
         from the image (a sun through an opening the camera does not see; see
         ``aperture_lights`` of :func:`estimate_room_light`).
+    visibility : (H, W) float32 or None
+        For a directional light found with ``masked_lights``: its free
+        visibility mask in [0, 1] at the input's size (the shadow of
+        occluders outside the depth mesh, a window frame behind the camera),
+        which multiplies the depth mesh's own cast shadows. None otherwise.
     """
 
     kind: str
     vector: np.ndarray
     intensity: float
     aperture: bool = False
+    visibility: np.ndarray | None = None
 
 
 
@@ -232,6 +238,13 @@ def estimate_room_light(
     min_gain: float = 0.02,
     weight_power: float = 0.0,
     refit_kinds: bool = False,
+    masked_lights: bool = False,
+    mask_cell: float = 0.05,
+    mask_smooth: float = 0.1,
+    mask_rounds: int = 3,
+    mask_recolour: bool = True,
+    mask_penalty: float = 1.0,
+    mask_binary: bool = True,
 ) -> RoomLight:
     """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
@@ -339,6 +352,27 @@ def estimate_room_light(
         would otherwise be placed where the mesh shadows most of the room.
         At full size its visibility is read from the image (as with
         ``image_shadows``).
+    masked_lights : bool
+        Also try, in each round, a *masked directional* light (at most one):
+        ``g = max(0, n.d) V_mesh(p, d) m(p)``, with ``m`` a free visibility
+        mask in [0, 1] for occluders outside the depth mesh (a window frame
+        behind the camera, trees or buildings off screen). ``m`` is bilinear
+        on a coarse grid of nodes ``mask_cell`` of the width apart and is
+        estimated from the image jointly with ``d`` by alternation (EM-like):
+        ``m`` starts as the samples at least 1.65 times brighter than the
+        current model (its lit patch), then ``mask_rounds`` times: search
+        ``d`` with ``m`` fixed, refit the powers and albedos (ALS), refit
+        ``m`` with the rest fixed by bounded, smoothness-regularised linear
+        least squares (:func:`scipy.optimize.lsq_linear`, bounds [0, 1];
+        weight ``mask_smooth`` on the squared differences of neighbouring
+        nodes, relative to the data's). The criterion counts ``3`` plus the
+        mask's effective parameters, the nodes strictly inside (0, 1) (those
+        at a bound are active constraints), so a mask that explains texture
+        must pay for it. Unlike ``aperture_lights`` its visibility at full
+        size is the fitted mask (times the mesh's), not read pixel by pixel.
+    mask_cell, mask_smooth, mask_rounds : float, float, int
+        Grid spacing (fraction of the width), smoothness weight and
+        alternation rounds of the masked light.
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -409,6 +443,12 @@ def estimate_room_light(
         raise ValueError(f"estimate_room_light: weight_power must be in [0, 2], got {weight_power!r}")
     if not (np.isfinite(shadow_softness) and shadow_softness >= 0):
         raise ValueError(f"estimate_room_light: shadow_softness must be >= 0, got {shadow_softness!r}")
+    if not (np.isfinite(mask_cell) and 0 < mask_cell <= 1):
+        raise ValueError(f"estimate_room_light: mask_cell must be in (0, 1], got {mask_cell!r}")
+    if not (np.isfinite(mask_smooth) and mask_smooth >= 0):
+        raise ValueError(f"estimate_room_light: mask_smooth must be >= 0, got {mask_smooth!r}")
+    if int(mask_rounds) != mask_rounds or mask_rounds < 1:
+        raise ValueError(f"estimate_room_light: mask_rounds must be an integer >= 1, got {mask_rounds!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
@@ -479,10 +519,19 @@ def estimate_room_light(
     yy = float(np.sum(w_rel * y * y))
 
     aperture = {"s": None}  # the image's lit mask on the samples, for a sun through an unseen opening
+    # the masked light's grid: bilinear weights of the samples (and of every pixel, for the output)
+    cell = max(2.0, float(mask_cell) * w)
+    nx, ny = int(np.ceil((w - 1) / cell)) + 1, int(np.ceil((h - 1) / cell)) + 1
+    interp_s = _bilinear_matrix(idx % w / cell, idx // w / cell, nx, ny)
+    masked = {"node": None, "all": None}  # the masked light's node values (nx * ny,) in the fit being scored
 
     def terms(kind, vecs, p_, n_):
         if kind == "point":
             return _point_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
+        if kind == "masked":  # max(0, n.d) times the free mask (all of its occlusion), on the samples or all pixels
+            d_ = np.asarray(vecs, np.float64).reshape(-1, 3)
+            m_ = (interp_s if p_ is p_s else interp_all()) @ masked["node"]
+            return np.maximum(d_ @ n_.T, 0.0) * m_[None]
         g = _directional_light_terms(scene, p_, n_, np.asarray(vecs, np.float64).reshape(-1, 3))
         if kind == "aperture":  # only on the samples: lit where the image is much brighter than the ambient fit
             g = g * aperture["s"][None]
@@ -555,6 +604,110 @@ def estimate_room_light(
         n_par = k + model["nb"] + n_lights_params
         return idx.size * np.log(max(loss, 1e-300) / idx.size) + n_par * np.log(idx.size)
 
+    def solve_mask(a, r, wts):
+        """Node values in [0, 1] minimising ``sum w (a m(p) - r)^2 + lam |D m|^2`` (bounded linear LS)."""
+        from scipy.optimize import lsq_linear
+
+        sw = np.sqrt(np.maximum(wts, 0.0))
+        a_mat = sp.diags(sw * a) @ interp_s
+        lam = float(mask_smooth) * float(a_mat.multiply(a_mat).sum()) / (nx * ny)
+        rows = sp.vstack([a_mat, np.sqrt(max(lam, 1e-12)) * _grid_differences(nx, ny)]).tocsr()
+        rhs = np.concatenate([sw * r, np.zeros(rows.shape[0] - a_mat.shape[0])])
+        node = lsq_linear(rows, rhs, bounds=(0.0, 1.0), lsmr_tol="auto").x
+        # effective parameters of the mask: the trace of the hat matrix of the penalised least squares on
+        # the nodes off the bounds (those at a bound are active constraints)
+        free = (node > 1e-3) & (node < 1 - 1e-3)
+        if not np.any(free):
+            return node, 0.0
+        ata = (a_mat.T @ a_mat).toarray()[np.ix_(free, free)]
+        dtd = (_grid_differences(nx, ny).T @ _grid_differences(nx, ny)).toarray()[np.ix_(free, free)]
+        dof = float(np.trace(np.linalg.solve(ata + lam * dtd + 1e-12 * np.eye(ata.shape[0]), ata)))
+        return node, dof
+
+    def resegment(m_pix):
+        """Chromaticity segments with the masked light's colour divided out (``m_pix`` its mask, fit size).
+
+        A sunlit patch has the light's colour: k-means of the raw chromaticity gives it segments of its own,
+        whose albedos then explain it (the mask and those albedos are not identifiable). The light's colour
+        relative to the rest, ``tau`` (log, per channel, luma-neutral), is the chromaticity step across the
+        mask's edges: medians of the lit and the unlit pixels within one grid cell of each other; the
+        chromaticity is clustered again with ``exp(m tau)`` divided out.
+        """
+        m_pix = m_pix.reshape(h, w)
+        lc = np.log(blur + eps) - np.log(blur @ LUMA_WEIGHTS + eps)[..., None]
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(cell) + 1, 2 * int(cell) + 1))
+        on, off = geo & (m_pix > 0.5), geo & (m_pix < 0.1)
+        on_b = on & (cv2.dilate(off.astype(np.uint8), disk) > 0)
+        off_b = off & (cv2.dilate(on.astype(np.uint8), disk) > 0)
+        tau = np.zeros(3)
+        if on_b.sum() >= 20 and off_b.sum() >= 20:
+            step = max(float(np.median(m_pix[on_b]) - np.median(m_pix[off_b])), 1e-3)
+            tau = (np.median(lc[on_b], axis=0) - np.median(lc[off_b], axis=0)) / step
+        tau = tau - float(tau @ LUMA_WEIGHTS)
+        corr = blur / np.exp(m_pix[..., None] * tau)
+        ch2 = ((corr[..., :2] + eps) / (corr.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)[flat_geo]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
+            _, lab2 = kmeans2(ch2, k_c, minit="++", seed=np.random.default_rng(seed))
+        sf = np.full(h * w, -1)
+        sf[flat_geo] = lab2
+        si, sg = np.unique(sf[idx], return_inverse=True)
+        k2 = int(sg.max()) + 1
+        oh = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), sg)), shape=(idx.size, k2))
+        return tau, (sf, si, sg, k2, oh)
+
+    def search_masked(components, model, base, rng):
+        """Direction and free mask of a masked directional light on top of ``components`` (alternation).
+
+        With ``mask_recolour`` the segments are redone from each round's mask (:func:`resegment`) and stay
+        changed: the caller restores them if the light is not kept.
+        """
+        nonlocal seg_full, seg_ids, seg, k, onehot
+        # the lit patch: samples x 1.65 brighter than the search's base (a constant ambient x AO in the first
+        # round) with one level per segment; an order-2 ambient would already explain part of a sunlit floor
+        r0 = np.log(np.maximum(y, 1e-12)) - np.log(np.maximum(base, 1e-12))
+        lev = np.array([np.median(r0[seg == j]) if np.any(seg == j) else 0.0 for j in range(k)])
+        lit = (r0 - lev[seg] > 0.5).astype(np.float64)
+        masked["node"], free = solve_mask(np.ones(idx.size), lit, np.ones(idx.size))
+        vec, e, tr, tau = None, np.inf, None, np.zeros(3)
+        for _ in range(int(mask_rounds)):
+            if mask_recolour:
+                tau, (seg_full, seg_ids, seg, k, onehot) = resegment(interp_all() @ masked["node"])
+            vec, e = search("masked", base, rng)
+            tr = fit(components + [("masked", vec)])
+            if float(tr["theta"][-1]) <= 0:
+                break
+            masked["node"], free = update_mask(vec, tr)
+        if mask_binary:
+            # a hard mask (lit / not lit nodes, bilinear in between) is described by its edges: a chain code
+            # of log 3 nats per node edge on the boundary plus log(nodes) per connected piece; the criterion's
+            # units are 2 nats (N log(L / N) ~ -2 log-likelihood), in parameters of log N each
+            on = (masked["node"] > 0.5).reshape(ny, nx)
+            masked["node"] = on.ravel().astype(np.float64)
+            edges = int(np.sum(on[:, 1:] != on[:, :-1]) + np.sum(on[1:] != on[:-1]))
+            pieces = int(ndimage.label(on)[1] + ndimage.label(~on)[1])
+            free = 2.0 * (edges * np.log(3.0) + pieces * np.log(nx * ny)) / np.log(idx.size)
+        tr = fit(components + [("masked", vec)])
+        log.debug("masked light: tau %s", np.round(tau, 3).tolist())
+        return vec, e, tr, masked["node"], free + (2.0 if mask_recolour else 0.0)
+
+    def interp_all():
+        if masked.get("all") is None:
+            pix = np.arange(h * w)
+            masked["all"] = _bilinear_matrix(pix % w / cell, pix // w / cell, nx, ny)
+        return masked["all"]
+
+    def update_mask(vec, tr):
+        """The masked light's nodes refitted with its direction, power, the albedos and the rest fixed."""
+        power = float(tr["theta"][-1])
+        other = tr["basis"] @ tr["theta"] - power * tr["basis"][:, -1]
+        rho_s = tr["rho"][seg]
+        node, dof = solve_mask(rho_s * power * np.maximum(n_s @ vec, 0.0), y - rho_s * other, w_rel)
+        top = float(node.max())
+        # the gauge of P m: the mask reaches 1 (fully visible somewhere); the next ALS rescales P
+        return (node / top if top > 1e-6 else node), dof
+
     lo, hi = np.percentile(pts[flat_geo], 2, axis=0), np.percentile(pts[flat_geo], 98, axis=0)
     lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
     components: list = []
@@ -587,17 +740,42 @@ def estimate_room_light(
             extra = 4 if kind == "point" else 3  # position and power; direction (2) and power
             tr = fit(components + [(kind, vec)])
             trials.append((bic(tr, n_par + extra, clip), kind, vec, tr, extra))
+        node_m, recoloured = None, None
+        if masked_lights and not any(kd == "masked" for kd, _ in components):
+            recoloured = (seg_full, seg_ids, seg, k, onehot)
+            # the masked light is always refitted and scored beside the other kinds' best: its search energy
+            # (a free mask) is lower by construction, so it must not displace them in the ranking
+            vec_m, _, tr_m, node_m, free_m = search_masked(components, model, base,
+                                                           np.random.default_rng([seed, round_, 99]))
+            if vec_m is not None:
+                extra_m = 3 + float(mask_penalty) * free_m
+                trials.append((bic(tr_m, n_par + extra_m, clip), "masked", vec_m, tr_m, extra_m))
+                log.debug("masked light: d %s, P %.3g, %.1f parameters for %d nodes, criterion %.1f (others %s)",
+                          np.round(vec_m, 2).tolist(), float(tr_m["theta"][-1]), free_m, nx * ny, trials[-1][0],
+                          [(t[1], round(float(t[0]), 1)) for t in trials[:-1]])
         trial_score, kind, vec, trial, extra = min(trials, key=lambda t: t[0])
         selection.append((f"+{kind}", trial_score))
+        if recoloured is not None and not (kind == "masked" and trial_score < score - float(min_gain) * idx.size):
+            seg_full, seg_ids, seg, k, onehot = recoloured  # the segments of the masked trial go with it
         if not trial_score < score - float(min_gain) * idx.size:
+            if not any(kd == "masked" for kd, _ in components):
+                masked["node"] = None
             break
+        if kind == "masked":
+            masked["node"] = node_m
+        elif not any(kd == "masked" for kd, _ in components):
+            masked["node"] = None
         components, model, score, n_par = components + [(kind, vec)], trial, trial_score, n_par + extra
     theta, nb = model["theta"], model["nb"]
     irr = np.zeros(9)
     irr[:nb] = bands[:nb] * theta[:nb]  # the fit's unknowns are radiance (basis Y_lm A_l): E_lm = A_l L_lm
     powers = [float(v) for v in theta[nb:]]
-    lights = [FittedLight("directional" if kind == "aperture" else kind, np.asarray(vec, np.float64), pw,
-                          kind == "aperture") for (kind, vec), pw in zip(components, powers, strict=True)]
+    vis_m = None  # the masked light's mask on every pixel (fit size)
+    if masked["node"] is not None:
+        vis_m = np.clip(interp_all() @ masked["node"], 0.0, 1.0)
+    lights = [FittedLight("directional" if kind in ("aperture", "masked") else kind, np.asarray(vec, np.float64),
+                          pw, kind == "aperture", vis_m.reshape(h, w).astype(np.float32) if kind == "masked" else None)
+              for (kind, vec), pw in zip(components, powers, strict=True)]
     # key light first: the largest mean contribution over the samples
     contrib = [pw * float(np.mean(model["basis"][:, nb + i])) for i, pw in enumerate(powers)]
     lights = [lights[i] for i in np.argsort(contrib)[::-1]]
@@ -615,6 +793,8 @@ def estimate_room_light(
     per_light = []
     for lt in lights:
         g = terms(lt.kind, lt.vector, pts, nrm)[0]
+        if lt.visibility is not None:  # the masked light: its free mask is all of its visibility
+            g = np.maximum(nrm @ lt.vector, 0.0) * lt.visibility.ravel()
         if lt.kind == "point":
             g0 = _point_irradiance(pts, nrm, lt.vector).astype(np.float64)
         else:
@@ -665,6 +845,10 @@ def estimate_room_light(
         labels = cv2.resize(labels, (w_full, h_full), interpolation=cv2.INTER_NEAREST)
         up = lambda a: np.exp(cv2.resize(np.log(a), (w_full, h_full), interpolation=cv2.INTER_LINEAR))  # noqa: E731
         s_all, s_free, shadow = up(s_all), up(s_free), np.minimum(up(shadow), 1.0)
+    if f > 1:
+        lights = [lt if lt.visibility is None else lt._replace(visibility=np.clip(cv2.resize(
+            lt.visibility, (w_full, h_full), interpolation=cv2.INTER_LINEAR), 0.0, 1.0).astype(np.float32))
+            for lt in lights]
     first_point = next((lt for lt in lights if lt.kind == "point"), None)
     log.info("light fit: %s; chosen %s", [(d, round(float(v), 1)) for d, v in selection],
              [(lt.kind, np.round(lt.vector, 2).tolist(), round(lt.intensity, 3)) for lt in lights])
@@ -680,6 +864,27 @@ def estimate_room_light(
         selection=tuple(selection),
         labels=labels,
     )
+
+
+def _bilinear_matrix(gx: np.ndarray, gy: np.ndarray, nx: int, ny: int) -> sp.csr_matrix:
+    """(P, nx * ny) bilinear interpolation weights of points ``(gx, gy)`` (grid units) on an ``nx x ny`` grid."""
+    gx = np.clip(np.asarray(gx, np.float64), 0.0, nx - 1.0)
+    gy = np.clip(np.asarray(gy, np.float64), 0.0, ny - 1.0)
+    x0 = np.minimum(np.floor(gx).astype(np.int64), nx - 2) if nx > 1 else np.zeros(gx.size, np.int64)
+    y0 = np.minimum(np.floor(gy).astype(np.int64), ny - 2) if ny > 1 else np.zeros(gy.size, np.int64)
+    fx, fy = gx - x0, gy - y0
+    x1, y1 = np.minimum(x0 + 1, nx - 1), np.minimum(y0 + 1, ny - 1)
+    rows = np.repeat(np.arange(gx.size), 4)
+    cols = np.stack([y0 * nx + x0, y0 * nx + x1, y1 * nx + x0, y1 * nx + x1], axis=1).ravel()
+    vals = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(gx.size, nx * ny))
+
+
+def _grid_differences(nx: int, ny: int) -> sp.csr_matrix:
+    """Differences of horizontally and vertically neighbouring nodes of an ``nx x ny`` grid (row-major)."""
+    ex = sp.diags([-np.ones(nx - 1), np.ones(nx - 1)], [0, 1], shape=(nx - 1, nx))
+    ey = sp.diags([-np.ones(ny - 1), np.ones(ny - 1)], [0, 1], shape=(ny - 1, ny))
+    return sp.vstack([sp.kron(sp.identity(ny), ex), sp.kron(ey, sp.identity(nx))]).tocsr()
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:

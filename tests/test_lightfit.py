@@ -54,12 +54,55 @@ def test_sun_through_an_unseen_window_is_found():
     assert np.mean(fit.shadow[sc.key_shadow] < 0.7) > 0.8 and np.mean(fit.shadow[sc.key_lit] < 0.7) < 0.4
 
 
+def test_sun_with_an_unseen_occluder_is_a_masked_light():
+    # the same room: with masked_lights the sun's visibility is a free mask fitted with its direction (the
+    # window frame is not in the depth mesh). Measured 2026-12-15: the mask > 1/2 on 0.92 of the truly lit
+    # pixels and 0.01 of the shadowed ones; the fit's shadow < 0.7 on 0.92 of the true shadow and 0.003 of
+    # the lit pixels (the aperture light: 0.99 and 0.29); the direction is 25 degrees off (a free mask
+    # leaves it identified only by the lit faces' relative brightness)
+    sc = make_room_scene(0, 160, 120, family="sun", noise=False, textured=False)
+    fit = estimate_room_light(sc.rgb, sc.depth_clean, sc.mask, sc.normals, sc.intrinsics, normal_window=None,
+                              clusters=3, masked_lights=True)
+    masked = [lt for lt in fit.lights if lt.visibility is not None]
+    assert len(masked) == 1 and masked[0].kind == "directional" and not masked[0].aperture
+    vis = masked[0].visibility
+    assert vis.shape == sc.mask.shape and vis.min() >= 0 and vis.max() <= 1
+    assert np.mean(vis[sc.key_lit] > 0.5) > 0.85 and np.mean(vis[sc.key_shadow] > 0.5) < 0.05
+    assert np.mean(fit.shadow[sc.key_shadow] < 0.7) > 0.8 and np.mean(fit.shadow[sc.key_lit] < 0.7) < 0.05
+    angle = np.degrees(np.arccos(np.clip(masked[0].vector @ sc.lights[0].direction, -1, 1)))
+    assert angle < 35
+
+
+def test_masked_light_is_rejected_without_a_lit_patch():
+    # the textured plane under the SH environment alone: the mask's cost (its boundary's description
+    # length) keeps the criterion from explaining the checker by a masked light
+    p = make_plane(1.5, width=128, height=96, checker=True)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    fit = estimate_room_light(p.rgb, p.depth, p.mask, n, p.intrinsics, masked_lights=True)
+    assert fit.lights == ()
+
+
+def test_mask_grid_helpers_known_answers():
+    from geo_relight.lightfit import _bilinear_matrix, _grid_differences
+
+    nx, ny = 5, 4
+    node = np.add.outer(2.0 * np.arange(ny), 0.5 * np.arange(nx)).ravel()  # linear in x and y: exact
+    gx, gy = np.array([0.0, 1.25, 3.5, 4.0, 7.0]), np.array([0.0, 2.5, 1.0, 3.0, -1.0])  # last: clipped
+    got = _bilinear_matrix(gx, gy, nx, ny) @ node
+    np.testing.assert_allclose(got, 2.0 * np.clip(gy, 0, ny - 1) + 0.5 * np.clip(gx, 0, nx - 1))
+    d = _grid_differences(nx, ny)
+    assert d.shape == ((nx - 1) * ny + nx * (ny - 1), nx * ny)
+    np.testing.assert_allclose(d @ np.ones(nx * ny), 0.0)  # a constant mask has no roughness
+    np.testing.assert_allclose(np.sort(np.unique(np.abs(d @ node))), [0.5, 2.0])
+
+
 def test_light_fit_arguments_are_checked():
     sc = make_room_scene(0, 64, 48, noise=False)
     args = (sc.rgb, sc.depth, sc.mask, sc.normals, sc.intrinsics)
     for kw, name in (({"max_lights": -1}, "max_lights"), ({"kinds": ("spot",)}, "kinds"),
                      ({"shadow_softness": -0.1}, "shadow_softness"), ({"weight_power": 3.0}, "weight_power"),
-                     ({"weight_power": float("nan")}, "weight_power")):
+                     ({"weight_power": float("nan")}, "weight_power"), ({"mask_cell": 0.0}, "mask_cell"),
+                     ({"mask_smooth": -1.0}, "mask_smooth"), ({"mask_rounds": 0}, "mask_rounds")):
         with pytest.raises(ValueError, match=name):
             estimate_room_light(*args, **kw)
     assert LIGHT_KINDS == ("point", "directional")
