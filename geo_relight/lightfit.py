@@ -108,7 +108,8 @@ class RoomLight(NamedTuple):
         :func:`geo_relight.intrinsic.decompose`.
     selection : tuple of (str, float)
         The models tried, in order, and their Bayesian information criterion
-        (``"ambient"``, then ``"+point"`` / ``"+directional"``); the last
+        (``"ambient"``, then ``"+point"`` / ``"+directional"`` /
+        ``"+aperture"`` / ``"+masked"``); the last
         one tried that did not lower it was rejected.
     labels : (H, W) int32
         The chromaticity segment of each pixel (one free albedo each in the
@@ -148,7 +149,8 @@ class FittedLight(NamedTuple):
         For a directional light found with ``masked_lights``: its free
         visibility mask in [0, 1] at the input's size (the shadow of
         occluders outside the depth mesh, a window frame behind the camera),
-        which multiplies the depth mesh's own cast shadows. None otherwise.
+        all of its visibility (the term is ``P max(0, n.d) visibility``).
+        None otherwise.
     """
 
     kind: str
@@ -354,25 +356,48 @@ def estimate_room_light(
         ``image_shadows``).
     masked_lights : bool
         Also try, in each round, a *masked directional* light (at most one):
-        ``g = max(0, n.d) V_mesh(p, d) m(p)``, with ``m`` a free visibility
-        mask in [0, 1] for occluders outside the depth mesh (a window frame
-        behind the camera, trees or buildings off screen). ``m`` is bilinear
-        on a coarse grid of nodes ``mask_cell`` of the width apart and is
-        estimated from the image jointly with ``d`` by alternation (EM-like):
-        ``m`` starts as the samples at least 1.65 times brighter than the
-        current model (its lit patch), then ``mask_rounds`` times: search
-        ``d`` with ``m`` fixed, refit the powers and albedos (ALS), refit
-        ``m`` with the rest fixed by bounded, smoothness-regularised linear
-        least squares (:func:`scipy.optimize.lsq_linear`, bounds [0, 1];
-        weight ``mask_smooth`` on the squared differences of neighbouring
-        nodes, relative to the data's). The criterion counts ``3`` plus the
-        mask's effective parameters, the nodes strictly inside (0, 1) (those
-        at a bound are active constraints), so a mask that explains texture
-        must pay for it. Unlike ``aperture_lights`` its visibility at full
-        size is the fitted mask (times the mesh's), not read pixel by pixel.
+        ``g = max(0, n.d) m(p)``, with ``m`` a free visibility mask in
+        [0, 1] that stands for all of its occlusion, including occluders
+        outside the depth mesh (a window frame behind the camera, trees or
+        buildings off screen). The mesh's own shadows are not used: with them
+        the search preferred directions whose mesh shadows carve out the lit
+        patch (as the plain directional light does). ``m`` is bilinear on a
+        grid of nodes ``mask_cell`` of the width apart and is fitted with
+        ``d`` by alternation: ``m`` starts as the samples at least 1.65 times
+        brighter than the search's base with one level per segment (the lit
+        patch), then ``mask_rounds`` times: (``mask_recolour``) the segments
+        are redone with the light's colour divided out, ``d`` is searched
+        with ``m`` fixed, the powers and albedos refitted (ALS), and ``m``
+        refitted with the rest fixed by bounded, smoothness-regularised
+        linear least squares (:func:`scipy.optimize.lsq_linear`, bounds
+        [0, 1], weight ``mask_smooth`` on squared differences of neighbouring
+        nodes relative to the data's; the gauge of ``P m`` fixed by
+        ``max m = 1``). The light is then scored by the same criterion as the
+        other kinds, the mask's cost included, and always refitted beside
+        the other kinds' best (its search energy is lower by construction).
+        Its visibility is in ``FittedLight.visibility``.
     mask_cell, mask_smooth, mask_rounds : float, float, int
         Grid spacing (fraction of the width), smoothness weight and
         alternation rounds of the masked light.
+    mask_binary : bool
+        Threshold the fitted nodes at 1/2 (a hard shadow, bilinear between
+        nodes) and cost the mask by its description length: a chain code of
+        ``log 3`` nats per node edge on its boundary plus ``log(nodes)`` per
+        connected piece, in the criterion's units. Otherwise the mask stays
+        continuous and costs the trace of the hat matrix of its penalised
+        least squares over the nodes off the bounds; with the default grid
+        that was 130-240 parameters and the criterion never kept the light,
+        even the true sun of a noise-free room.
+    mask_recolour : bool
+        The light's colour relative to the rest (log, per channel,
+        luma-neutral) is read from the chromaticity step across the mask's
+        edges (median over pairs of a lit pixel and its nearest unlit one on
+        the same surface) and divided out before the chromaticity is
+        clustered again; 2 more parameters. Without it a sunlit patch has
+        segments of its own (warm sun, bluish sky) whose albedos explain it.
+    mask_penalty : float
+        Factor on the mask's cost in the criterion (1: the criterion as
+        stated; for experiments).
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -447,6 +472,8 @@ def estimate_room_light(
         raise ValueError(f"estimate_room_light: mask_cell must be in (0, 1], got {mask_cell!r}")
     if not (np.isfinite(mask_smooth) and mask_smooth >= 0):
         raise ValueError(f"estimate_room_light: mask_smooth must be >= 0, got {mask_smooth!r}")
+    if not (np.isfinite(mask_penalty) and mask_penalty >= 0):
+        raise ValueError(f"estimate_room_light: mask_penalty must be >= 0, got {mask_penalty!r}")
     if int(mask_rounds) != mask_rounds or mask_rounds < 1:
         raise ValueError(f"estimate_room_light: mask_rounds must be an integer >= 1, got {mask_rounds!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
@@ -630,19 +657,23 @@ def estimate_room_light(
         A sunlit patch has the light's colour: k-means of the raw chromaticity gives it segments of its own,
         whose albedos then explain it (the mask and those albedos are not identifiable). The light's colour
         relative to the rest, ``tau`` (log, per channel, luma-neutral), is the chromaticity step across the
-        mask's edges: medians of the lit and the unlit pixels within one grid cell of each other; the
-        chromaticity is clustered again with ``exp(m tau)`` divided out.
+        mask's edges: the median over pairs of a lit pixel and its nearest unlit one, within one grid cell
+        and on the same surface (normals within 18 degrees, depths within 5 %), so that most pairs share
+        an albedo; the chromaticity is clustered again with ``exp(m tau)`` divided out.
         """
         m_pix = m_pix.reshape(h, w)
         lc = np.log(blur + eps) - np.log(blur @ LUMA_WEIGHTS + eps)[..., None]
-        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(cell) + 1, 2 * int(cell) + 1))
         on, off = geo & (m_pix > 0.5), geo & (m_pix < 0.1)
-        on_b = on & (cv2.dilate(off.astype(np.uint8), disk) > 0)
-        off_b = off & (cv2.dilate(on.astype(np.uint8), disk) > 0)
         tau = np.zeros(3)
-        if on_b.sum() >= 20 and off_b.sum() >= 20:
-            step = max(float(np.median(m_pix[on_b]) - np.median(m_pix[off_b])), 1e-3)
-            tau = (np.median(lc[on_b], axis=0) - np.median(lc[off_b], axis=0)) / step
+        if on.any() and off.any():
+            dist, (qi, qj) = ndimage.distance_transform_edt(~off, return_indices=True)
+            n_img, z_img = nrm.reshape(h, w, 3), pts[:, 2].reshape(h, w)
+            pair = on & (dist <= cell)
+            pair &= np.sum(n_img * n_img[qi, qj], axis=2) > 0.95
+            pair &= np.abs(z_img - z_img[qi, qj]) < 0.05 * np.maximum(z_img, 1e-6)
+            if pair.sum() >= 20:
+                step = np.maximum(m_pix[pair] - m_pix[qi[pair], qj[pair]], 0.4)
+                tau = np.median((lc[pair] - lc[qi[pair], qj[pair]]) / step[:, None], axis=0)
         tau = tau - float(tau @ LUMA_WEIGHTS)
         corr = blur / np.exp(m_pix[..., None] * tau)
         ch2 = ((corr[..., :2] + eps) / (corr.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)[flat_geo]
