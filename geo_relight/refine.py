@@ -67,6 +67,7 @@ __all__ = [
     "estimate_albedo",
     "estimate_beta",
     "refine_depth",
+    "shading_normals",
 ]
 
 log = logging.getLogger(__name__)
@@ -241,6 +242,22 @@ class RefineConfig:
         degrees; on spheres and cylinders 4.97, 5.61, 6.15, 10.85; their
         normal-gradient energy / the truth's 0.86, 0.99, 1.19, 9.4).
         Details in ``docs/notes/normals_facets.md``.
+    normal_shading : float
+        Weight ``w`` of the local-ratio shading correction of the output
+        normals (:func:`shading_normals`); 0 (default) leaves them as the
+        side-window planes give them. It acts on the output normals, where
+        the shading term of the depth update does not reach (its gain on the
+        per-pixel normals of the depth is averaged away by the windowed
+        planes, ``docs/notes/normals_facets.md``). 10 was the best on seed 0
+        (320x240 and 640x480); it is not the default because its margin over
+        the refinement without shading was negative on one evaluation seed.
+    normal_shading_sigma : float
+        Standard deviation of the Gaussian window of :func:`shading_normals`'
+        local fit, pixels of a 640-wide image (scaled by ``W / 640``; 12).
+    normal_shading_r2 : float
+        A pixel is corrected only where that local fit explains at least this
+        fraction of the variance of ``log S`` in its window (0.8), i.e. where
+        shading and not albedo or shadows drives the structure image.
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -296,6 +313,9 @@ class RefineConfig:
     output_normals: str = "side_window"
     normal_window: float = 12.0
     normal_blend: float | None = 0.5
+    normal_shading: float = 0.0
+    normal_shading_sigma: float = 12.0
+    normal_shading_r2: float = 0.8
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
@@ -312,7 +332,7 @@ class RefineConfig:
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0, got {v!r}")
         for name in ("lambda_rho", "lambda_beta1", "lambda_beta2", "lambda_d1", "lambda_d2", "data_scale",
-                     "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump"):
+                     "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump", "normal_shading"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and >= 0, got {v!r}")
@@ -326,7 +346,9 @@ class RefineConfig:
                              f"got {self.albedo_normals!r}")
         if self.output_normals not in ("side_window", "pca"):
             raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
-        for name in ("prefilter_window", "normal_window"):
+        if not 0 <= self.normal_shading_r2 <= 1:
+            raise ValueError(f"RefineConfig.normal_shading_r2 must be in [0, 1], got {self.normal_shading_r2!r}")
+        for name in ("prefilter_window", "normal_window", "normal_shading_sigma"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0 pixels, got {v!r}")
@@ -838,6 +860,155 @@ def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig 
     return x.reshape(h, w)
 
 
+# --- shading correction of the output normals ------------------------------------------------------
+
+# Constants of shading_normals, chosen with it on make_room_scene seed 0 (docs/notes/normals_facets.md).
+_SN_RIDGE = 0.01  # ridge on the local light vector a1, times the window's weight
+_SN_EDGE = 0.05  # |grad log S| per pixel from which a pixel is taken as an albedo or shadow edge
+_SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corrected
+
+
+def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarray, valid: np.ndarray, *,
+                    weight: float = 10.0, sigma: float = 6.0, min_r2: float = 0.8,
+                    edge_jump: float = 0.03) -> np.ndarray:
+    """Correct normals by the local shading ratio of the structure image (a shading term on the output normals).
+
+    Parameters
+    ----------
+    structure : (H, W) float
+        Structure image ``S`` (:func:`rtv_smooth`), > 0 where it is used.
+    normals : (H, W, 3) float
+        Unit normals to correct (the refinement's side-window normals), zero where invalid.
+    depth : (H, W) float
+        Depth (any unit) of those normals: surfaces are split at relative jumps above ``edge_jump``.
+    valid : (H, W) bool
+        Pixels to use and correct.
+    weight : float
+        ``w`` of the data term below (> 0); larger corrects more.
+    sigma : float
+        Standard deviation in pixels of the Gaussian window of the local fit.
+    min_r2 : float
+        Pixels whose local fit explains less than this fraction of the variance of ``log S`` in the
+        window are not corrected.
+    edge_jump : float
+        Relative depth jump separating two surfaces (as ``RefineConfig.edge_jump``).
+
+    Returns
+    -------
+    normals : (H, W, 3) float32
+        Unit, zero where ``normals`` was; changed only at corrected pixels.
+
+    Notes
+    -----
+    A ratio form of the shading model of eq. (5): inside a window where the albedo, the light's
+    direction and its intensity (fall-off) are nearly constant, ``S = rho H(N)`` gives
+    ``log S(q) ~ a0(p) + a1(p) . N(q)`` with ``a0`` absorbing ``log rho`` and the intensity and ``a1``
+    the local light direction over the shading level, so the unknown albedo, light intensity and
+    fall-off cancel. Per pixel ``p``:
+
+    1. ``(a0, a1)`` by Gaussian-weighted least squares over the pixels of ``p``'s own surface
+       (4-connected without a depth jump) that are not edges (``|grad log S| >= 0.05`` per pixel or a
+       depth jump, dilated by ``sigma / 6``), with a ridge ``0.01 sum g`` on ``a1``; ``R^2`` of that fit.
+    2. The residual ``r = log S - a0 - a1 . N`` is what the normal at ``p`` mispredicts at the scale of
+       the window; ``a1`` is fitted on the window, so the low-frequency model mismatch of a global
+       SH-1 (fall-off, ambient occlusion, the light's direction changing across the room) is gone.
+    3. ``delta = argmin w' (g . delta - r)^2 + |delta|^2`` with ``g`` the part of ``a1`` tangent to
+       ``N`` and ``w' = w R^2`` where ``R^2 >= min_r2`` (else 0): ``delta = w' r g / (w' |g|^2 + 1)``,
+       smoothed by a normalised Gaussian of ``sigma / 6`` px over the used pixels; ``N + delta``,
+       normalised.
+
+    The ``R^2`` gate is what keeps planes and textured surfaces unchanged: there the normals barely
+    vary inside a window, so they explain little of ``log S`` and the ridge holds ``a1`` near 0.
+    Written by hand: no library fits a per-pixel local shading model. Measured on
+    ``make_room_scene`` in ``docs/notes/normals_facets.md``.
+    """
+    import cv2
+    from scipy import ndimage
+    from scipy.sparse.csgraph import connected_components
+
+    s = _check_image(structure, "structure")
+    n0 = np.asarray(normals, dtype=np.float64)
+    if n0.shape != s.shape + (3,):
+        raise ValueError(f"normals must have shape {s.shape + (3,)}, got {n0.shape}")
+    z = np.asarray(depth, dtype=np.float64)
+    if z.shape != s.shape:
+        raise ValueError(f"depth must have shape {s.shape}, got {z.shape}")
+    vm = np.asarray(valid)
+    if vm.shape != s.shape or vm.dtype != bool:
+        raise ValueError(f"valid must be a bool array of shape {s.shape}, got {vm.dtype} {vm.shape}")
+    for name, val in (("weight", weight), ("sigma", sigma)):
+        if not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {val!r}")
+    if not 0 <= min_r2 <= 1:
+        raise ValueError(f"min_r2 must be in [0, 1], got {min_r2!r}")
+    h, w = s.shape
+    z = np.where(np.isfinite(z), z, 0.0)
+    v = vm & (z > 0) & (np.linalg.norm(n0, axis=-1) > 0.5) & (s > 0)
+    out = np.where(v[..., None], n0, np.asarray(normals, dtype=np.float64)).astype(np.float32)
+    if v.sum() < _SN_MIN_PIXELS:
+        return out
+    t = np.log(np.maximum(s, 1e-3))
+    # surfaces: 4-neighbour links without a relative depth jump
+    ex, ey = _edge_links(z, edge_jump)
+    lx = (ex[:, :-1] > 0) & v[:, :-1] & v[:, 1:]
+    ly = (ey[:-1] > 0) & v[:-1] & v[1:]
+    jump = np.zeros((h, w), bool)
+    jump[:, :-1] |= ~lx
+    jump[:, 1:] |= ~lx
+    jump[:-1] |= ~ly
+    jump[1:] |= ~ly
+    gy, gx = np.gradient(t)
+    dil = max(1, int(round(sigma / 6.0)))
+    gate = v & ~ndimage.binary_dilation((np.hypot(gx, gy) >= _SN_EDGE) | (jump & v), iterations=dil)
+    idx = np.arange(h * w).reshape(h, w)
+    rows = np.concatenate([idx[:, :-1][lx], idx[:-1][ly]])
+    cols = np.concatenate([idx[:, 1:][lx], idx[1:][ly]])
+    graph = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(h * w, h * w))
+    _, lab = connected_components(graph, directed=False)
+    lab = np.where(v, lab.reshape(h, w) + 1, 0)
+    # per-pixel moments of b = (1, N) and t over the Gaussian window, inside each surface
+    b = np.concatenate([np.ones((h, w, 1)), n0], -1)
+    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
+    chans = np.stack([b[..., i] * b[..., j] for i, j in pairs] + [b[..., i] * t for i in range(4)] + [t * t], -1)
+    a = np.zeros((h, w, 4))
+    r2 = np.zeros((h, w))
+    pad = int(math.ceil(3 * sigma)) + 1
+    lab_c, counts = np.unique(lab[lab > 0], return_counts=True)
+    objs = ndimage.find_objects(lab)
+    for k in lab_c[counts >= _SN_MIN_PIXELS]:
+        sl = objs[k - 1]
+        y0, y1 = max(0, sl[0].start - pad), min(h, sl[0].stop + pad)
+        x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
+        own = lab[y0:y1, x0:x1] == k
+        m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
+        mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
+                        for c in range(chans.shape[-1])], -1)[own]
+        mm = np.zeros((len(mom), 4, 4))
+        for c, (i, j) in enumerate(pairs):
+            mm[:, i, j] = mm[:, j, i] = mom[:, c]
+        vt = mom[:, 10:14]
+        stt = mom[:, 14]
+        m00 = np.maximum(mm[:, 0, 0], 1e-12)
+        reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+        ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+        ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
+        sst = stt - vt[:, 0] ** 2 / m00
+        a[y0:y1, x0:x1][own] = ak
+        r2[y0:y1, x0:x1][own] = np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)
+    r = t - a[..., 0] - np.sum(a[..., 1:] * n0, -1)
+    g = a[..., 1:] - np.sum(a[..., 1:] * n0, -1, keepdims=True) * n0
+    wp = weight * np.where(gate & (r2 >= min_r2) & (r2 > 0), r2, 0.0)
+    delta = (wp * r / (wp * np.sum(g * g, -1) + 1.0))[..., None] * g
+    ss = sigma / 6.0
+    norm = cv2.GaussianBlur(gate.astype(np.float64), (0, 0), ss)
+    delta = np.stack([cv2.GaussianBlur(np.ascontiguousarray(delta[..., c]), (0, 0), ss) for c in range(3)], -1)
+    delta = np.where(gate[..., None], delta / np.maximum(norm, 1e-6)[..., None], 0.0)
+    n = n0 + delta
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    out[gate] = n[gate]
+    return out
+
+
 # --- depth update (Or-El et al. 2015) --------------------------------------------------------------
 
 
@@ -1033,7 +1204,8 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        of the refined depth (:func:`geo_relight.geometry.side_window_normals`,
        ``output_normals``, ``normal_window``, ``normal_blend``), or by
        :func:`geo_relight.geometry.estimate_normals`, the Open3D estimator
-       of the raw normals.
+       of the raw normals; with ``normal_shading > 0`` then corrected by the
+       local shading ratio (:func:`shading_normals`).
 
     What does the work (mean over seeds 1-3 of ``make_room_scene``,
     640x480, tuned on seed 0; ``benchmarks/bench_refine.py``, run of
@@ -1161,6 +1333,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
                                       blend=config.normal_blend)
     else:
         normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
+    if config.normal_shading > 0:
+        normals = shading_normals(structure, normals, z_m, m_out & (z_m > 0), weight=config.normal_shading,
+                                  sigma=config.normal_shading_sigma * w / 640.0, min_r2=config.normal_shading_r2,
+                                  edge_jump=config.edge_jump)
     timings["normals"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all
     log.debug("refine_depth %dx%d timings %s", w, h, {k: round(v, 3) for k, v in timings.items()})
