@@ -38,6 +38,9 @@ BILATERAL = {"diameter": 31, "sigma_color": 1.0, "sigma_space": 5.0}
 TARGET_RATIO = 0.75
 TARGET_FULL_S = 10.0
 TARGET_RTV_S = 1.5
+#: ``RefineConfig.normal_shading`` of the option column (the local-ratio shading correction of the output
+#: normals, off by default; 30 was the best on seed 0, ``docs/notes/normals_facets.md``).
+NORMAL_SHADING = 30.0
 
 
 def _normals_png(path: Path, normals_list) -> None:
@@ -101,15 +104,17 @@ def _rooms(out_dir: Path):
         e_pre = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(n_outer=0), **kw).normals, sc)
         n_noshade = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(data_scale=0.0), **kw).normals
         e_noshade = _err(n_noshade, sc)
+        n_nsh = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_shading=NORMAL_SHADING), **kw).normals
+        e_nsh = _err(n_nsh, sc)
         # facets: the normals before 2026-12-14 (argmin of the side windows, 16 px; shading term as printed)
         n_argmin = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_blend=None, normal_window=16.0,
                                                                           data_scale=1.0, albedo_normals="depth"),
                                   **kw).normals
-        c_raw, c_ref, c_noshade, c_argmin = (_curved(n, sc, cm) for n in (res.normals_raw, res.normals, n_noshade,
-                                                                            n_argmin))
+        c_raw, c_ref, c_noshade, c_argmin, c_nsh = (_curved(n, sc, cm) for n in (res.normals_raw, res.normals,
+                                                                                   n_noshade, n_argmin, n_nsh))
         curved.append([f"{seed} (tuning)" if seed == TUNE_SEED else str(seed), int(cm.sum()), c_raw[0], c_argmin[0],
-                       c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_raw[1], c_argmin[1], c_noshade[1], c_ref[1],
-                       _err(n_argmin, sc)])
+                       c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_nsh[0], c_noshade[0] - c_nsh[0], c_raw[1],
+                       c_argmin[1], c_noshade[1], c_ref[1], c_nsh[1], _err(n_argmin, sc)])
         e_uniform = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(noise_adaptive=False), **kw).normals,
                          sc)
         e_gauss = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="gaussian"), **kw).normals, sc)
@@ -118,14 +123,14 @@ def _rooms(out_dir: Path):
         e_pca = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(output_normals="pca"), **kw).normals, sc)
         e_old = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="bilateral", output_normals="pca"),
                                     **kw).normals, sc)
-        ablation.append([label, e_nopre, e_gauss, e_bil, e_pca, e_old, e_pre, e_uniform, e_noshade, e_ref])
+        ablation.append([label, e_nopre, e_gauss, e_bil, e_pca, e_old, e_pre, e_uniform, e_noshade, e_ref, e_nsh])
         if seed == EVAL_SEEDS[0]:
             _normals_png(out_dir / f"refine_room{seed}_normals.png", [sc.normals, res.normals_raw, n_gf, res.normals])
         log.info("room %d: raw %.2f gf %.2f jb %.2f refined %.2f", seed, e_raw, e_gf, e_jb, e_ref)
     ev = [r for r in rows if not str(r[0]).endswith("(tuning)")]
     mean = ["mean of " + ",".join(map(str, EVAL_SEEDS))] + [float(np.mean([r[i] for r in ev])) for i in range(1, 6)]
     ab_ev = [r for r in ablation if not str(r[0]).endswith("(tuning)")]
-    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 10)]
+    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 11)]
     cu_ev = [r for r in curved if not str(r[0]).endswith("(tuning)")]
     cu_mean = ["mean of eval seeds", int(np.sum([r[1] for r in cu_ev]))] + [
         float(np.mean([r[i] for r in cu_ev])) for i in range(2, len(curved[0]))]
@@ -148,7 +153,8 @@ def _texture_copy():
 
     rows = []
     strong = R.RefineConfig(data_scale=1e2, lambda_rho=1e4, tau=10.0)
-    for name, cfg in (("default", R.RefineConfig()), ("shading-dominant, constant rho", strong)):
+    for name, cfg in (("default", R.RefineConfig()), ("shading-dominant, constant rho", strong),
+                      (f"default + normal_shading {NORMAL_SHADING:g}", R.RefineConfig(normal_shading=NORMAL_SHADING))):
         res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg)
         luma = R.luminance(sc.rgb) / res.intensity_scale
         naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg, structure=luma)
@@ -235,10 +241,12 @@ def run(out_dir: Path) -> str:
         " instead of the side-window planes; Open3D PCA output normals instead of side-window ones; both"
         " (bilateral + PCA, the defaults before 2026-12-13); prefilter only (no depth update, `n_outer=0`);"
         " uniform fidelity (`noise_adaptive=False`); depth update without the shading term (`data_scale=0`);"
-        " full method.",
+        f" full method; full method plus the shading correction of the output normals (`normal_shading="
+        f"{NORMAL_SHADING:g}`, an option, off by default).",
         "",
         table(["seed", "no prefilter", "gaussian prefilter", "bilateral prefilter", "PCA normals",
-               "bilateral + PCA", "prefilter only", "uniform fidelity", "no shading", "full"], ablation),
+               "bilateral + PCA", "prefilter only", "uniform fidelity", "no shading", "full",
+               "full + normal shading"], ablation),
         "",
         "Curved surfaces (facets): the pixels with depth on spheres and cylinder sides, from the ground truth"
         " (`geometry_ids`, `primitives[i].kind`), eroded by 2 px (`curved_mask`). Mean angular error (degrees)"
@@ -247,14 +255,18 @@ def run(out_dir: Path) -> str:
         " it, over-smoothing lowers it). `argmin`: the output normals before 2026-12-14 (the winning side"
         " window alone, 16 px, shading term on forward-difference normals at weight 1; its image-wide error"
         " in the last column); `no shading`: the defaults with `data_scale=0`; `shading gain`: `no shading`"
-        " minus `full`, the §3.1 shading term's margin on curved surfaces.",
+        " minus `full`, the §3.1 shading term's margin on curved surfaces; `+ normal shading`: the defaults with"
+        f" the option `normal_shading={NORMAL_SHADING:g}` (`refine.shading_normals`, a local-ratio shading"
+        " correction of the output normals), its margin over `no shading` (no shading term of either kind).",
         "",
         table(["seed", "curved px", "err raw", "err argmin", "err no shading", "err full", "shading gain",
-               "energy raw", "energy argmin", "energy no shading", "energy full", "argmin, whole image"], curved),
+               "err + normal shading", "its gain", "energy raw", "energy argmin", "energy no shading", "energy full",
+               "energy + normal shading", "argmin, whole image"], curved),
         "",
         "Texture copy on a checkerboard plane (320x240, 3 cm cells, dim, noisy depth; 12 px border excluded):"
         " normal errors (degrees) and the correlation of the depth error with the albedo, for the RTV"
-        " structure image vs a naive refinement fed the raw luma.",
+        " structure image vs a naive refinement fed the raw luma. The normal-shading option changes the"
+        " normals only, so its texture copy shows in the normal errors, not in the depth correlation.",
         "",
         table(["config", "raw err", "RTV err", "naive err", "corr RTV", "corr naive"], tex),
         "",

@@ -248,9 +248,12 @@ class RefineConfig:
         side-window planes give them. It acts on the output normals, where
         the shading term of the depth update does not reach (its gain on the
         per-pixel normals of the depth is averaged away by the windowed
-        planes, ``docs/notes/normals_facets.md``). 10 was the best on seed 0
-        (320x240 and 640x480); it is not the default because its margin over
-        the refinement without shading was negative on one evaluation seed.
+        planes, ``docs/notes/normals_facets.md``). 30 was the best on seed 0
+        (mean normal error on spheres and cylinders at 640x480 5.19 -> 4.81
+        degrees, over the image 2.881 -> 2.880); it is not the default
+        because over the evaluation seeds 1-3 it cost 0.01-0.03 degrees over
+        the image and its margin on the curved surfaces over the refinement
+        without any shading term was negative on seed 2.
     normal_shading_sigma : float
         Standard deviation of the Gaussian window of :func:`shading_normals`'
         local fit, pixels of a 640-wide image (scaled by ``W / 640``; 12).
@@ -863,7 +866,7 @@ def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig 
 # --- shading correction of the output normals ------------------------------------------------------
 
 # Constants of shading_normals, chosen with it on make_room_scene seed 0 (docs/notes/normals_facets.md).
-_SN_RIDGE = 0.01  # ridge on the local light vector a1, times the window's weight
+_SN_RIDGE = 1e-6  # ridge on the local light vector a1 (times the window weight): conditioning only
 _SN_EDGE = 0.05  # |grad log S| per pixel from which a pixel is taken as an albedo or shadow edge
 _SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corrected
 

@@ -317,6 +317,9 @@ def test_refine_depth_rejects_bad_inputs(which, value, exc, match):
         ({"normal_blend": float("inf")}, ValueError, "normal_blend"),
         ({"prefilter_window": 0}, ValueError, "prefilter_window"),
         ({"normal_window": float("nan")}, ValueError, "normal_window"),
+        ({"normal_shading": -1.0}, ValueError, "normal_shading"),
+        ({"normal_shading_r2": 2.0}, ValueError, "normal_shading_r2"),
+        ({"normal_shading_sigma": 0.0}, ValueError, "normal_shading_sigma"),
         ({"n_outer": -1}, ValueError, "n_outer"),
         ({"rtv": {"lam": 1}}, TypeError, "RTVConfig"),
     ],
@@ -373,3 +376,84 @@ def test_depth_multigrid_solver_matches_jacobi(sphere_scene, sphere_result):
     assert abs(e_mg - e_j) < 0.1
     with pytest.raises(ValueError, match="depth_solver"):
         R.RefineConfig(depth_solver="amg")
+
+
+# --- shading correction of the output normals (shading_normals) ------------------------------------
+
+
+def _lit_sphere(h=96, w=128, r=0.4):
+    """Orthographic sphere normals and a structure image that follows the local ratio model exactly."""
+    y, x = np.mgrid[:h, :w]
+    xn = (x - (w - 1) / 2) / (r * h)
+    yn = (y - (h - 1) / 2) / (r * h)
+    rr = xn**2 + yn**2
+    inside = rr < 0.95
+    n = np.stack([xn, yn, -np.sqrt(np.clip(1 - rr, 0, None))], -1) * inside[..., None]
+    s = np.where(inside, np.exp(-1.0 + n @ np.array([0.3, -0.4, -0.6])), 0.0)  # log S = a0 + a1 . N
+    return n, s, np.where(inside, 1.5, 0.0), inside
+
+
+def test_shading_normals_keeps_normals_that_explain_the_shading():
+    n, s, depth, inside = _lit_sphere()
+    out = R.shading_normals(s, n, depth, inside, weight=30.0, sigma=6.0)
+    assert out.dtype == np.float32 and out.shape == n.shape
+    assert np.all(out[~inside] == 0)
+    ang = np.degrees(np.arccos(np.clip(np.sum(out * n, -1)[inside], -1, 1)))
+    assert ang.max() < 0.1, ang.max()  # measured 0.017 degrees
+
+
+def test_shading_normals_corrects_normals_toward_the_shading():
+    """Normals perturbed at a scale below the window, the shading of the true ones: the error falls."""
+    from scipy import ndimage
+
+    n, s, depth, inside = _lit_sphere()
+    yy, xx = np.mgrid[: n.shape[0], : n.shape[1]]
+    t1 = np.cross(n, [0.0, 0.0, 1.0])
+    t1 /= np.maximum(np.linalg.norm(t1, axis=-1, keepdims=True), 1e-9)
+    pert = n + 0.06 * np.sin(2 * np.pi * xx / 9)[..., None] * t1 + 0.06 * np.cos(2 * np.pi * yy / 11)[..., None] * (
+        np.cross(n, t1))
+    pert = np.where(inside[..., None], pert / np.maximum(np.linalg.norm(pert, axis=-1, keepdims=True), 1e-9), 0.0)
+    m = ndimage.binary_erosion(inside, iterations=4)
+    e_in = angular_error_deg(pert, n, m)
+    e_out = angular_error_deg(R.shading_normals(s, pert, depth, inside, weight=30.0, sigma=6.0), n, m)
+    assert e_out < 0.8 * e_in, (e_out, e_in)  # measured 2.36 vs 3.29 degrees (one direction per pixel is seen)
+
+
+def test_shading_normals_in_refinement_no_texture_copy_and_sphere_gain(checker_plane, sphere_scene, sphere_result):
+    """On the checkerboard plane the option leaves the RTV path's normals as they are (a raw-luma structure
+    image would make it copy the checker); on the sphere scene it lowers the sphere's error."""
+    from scipy import ndimage
+
+    sc = checker_plane
+    on = R.RefineConfig(normal_shading=30.0)
+    base = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on, structure=base.structure)
+    change = np.degrees(np.arccos(np.clip(np.sum(base.normals * res.normals, -1)[sc.mask], -1, 1)))
+    assert change.max() < 0.2, change.max()  # measured 0.02
+    naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on,
+                           structure=R.luminance(sc.rgb) / base.intensity_scale)
+    e_naive = angular_error_deg(naive.normals, sc.normals, sc.mask)
+    assert e_naive > angular_error_deg(res.normals, sc.normals, sc.mask) + 0.1, e_naive  # 1.52 vs 1.23
+    sc, dflt = sphere_scene, sphere_result
+    sph = ndimage.binary_erosion((sc.geometry_ids == 1) & sc.mask, iterations=2)
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on, structure=dflt.structure)
+    e_on, e_off = angular_error_deg(res.normals, sc.normals, sph), angular_error_deg(dflt.normals, sc.normals, sph)
+    assert e_on < e_off - 0.05, (e_on, e_off)  # measured 1.89 vs 2.10 degrees
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"weight": 0.0}, "weight must be finite and > 0"),
+        ({"sigma": -1.0}, "sigma must be finite and > 0"),
+        ({"min_r2": 1.5}, r"min_r2 must be in \[0, 1\]"),
+    ],
+)
+def test_shading_normals_rejects_bad_parameters(kwargs, match):
+    n, s, depth, inside = _lit_sphere(24, 32)
+    with pytest.raises(ValueError, match=match):
+        R.shading_normals(s, n, depth, inside, **kwargs)
+    with pytest.raises(ValueError, match="normals must have shape"):
+        R.shading_normals(s, n[:, :-1], depth, inside)
+    with pytest.raises(ValueError, match="valid must be a bool array"):
+        R.shading_normals(s, n, depth, inside.astype(float))
