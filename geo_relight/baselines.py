@@ -288,7 +288,7 @@ def _five_point_matrix(diag: np.ndarray, cx: np.ndarray, cy: np.ndarray):
 
 def lime_two_grid_solve(
     cx: np.ndarray, cy: np.ndarray, b: np.ndarray, *, rtol: float = 1e-2, maxiter: int = _TWO_GRID_MAXITER,
-    factor: int = 3,
+    factor: int = 3, strength: float = 0.01,
 ) -> tuple[np.ndarray, int]:
     """Solve ``(I + L) t = b`` on a pixel grid by two-grid preconditioned CG in float32.
 
@@ -305,7 +305,12 @@ def lime_two_grid_solve(
     maxiter : int
         Most CG iterations.
     factor : int
-        Side, in pixels, of the coarse grid's square aggregates.
+        Side, in pixels, of the square blocks the coarse grid's aggregates are cut from.
+    strength : float
+        A coupling ``c_pq`` is strong when ``c_pq >= strength sqrt(a_pp a_qq)``
+        (the classical AMG strength measure); each block is split into the
+        connected components of its strong couplings, so that no aggregate
+        straddles an edge of the image. 0 keeps whole blocks.
 
     Returns
     -------
@@ -320,15 +325,20 @@ def lime_two_grid_solve(
     cycle: block Jacobi with the tridiagonal part of ``A`` along the rows, then
     along the columns (LAPACK ``spttrf``/``spttrs``, exact along the strongly
     coupled rows and columns of flat regions, where point smoothers stall),
-    the Galerkin coarse problem ``P^T A P`` of ``factor x factor``
-    piecewise-constant aggregates (again ``diag(sizes) + L_c`` with the
-    crossing couplings summed) solved exactly by SuperLU in nested-dissection
-    order (in float32: it only preconditions), then the column and row solves
-    again. CG starts at 0. Written by
+    the Galerkin coarse problem ``P^T A P`` of piecewise-constant aggregates
+    (``diag(sizes) + L_c`` with the crossing couplings summed) solved exactly
+    by SuperLU in the nested-dissection order of the blocks (in float32: it
+    only preconditions), then the column and row solves again. CG starts at 0.
+    The aggregates are the ``factor x factor`` blocks split along their weak
+    couplings (``strength``): whole blocks that straddle an image edge tie
+    the two sides together, and the noisy real frames needed 22-26 iterations
+    with them against 10-13 with the split (docs/notes/speed.md). Written by
     hand: pyamg's hierarchies (Ruge-Stuben, pairwise, smoothed aggregation)
     needed 17-100 iterations and were slower than the direct solve.
     """
+    import scipy.sparse as sp
     from scipy.linalg import lapack
+    from scipy.sparse.csgraph import connected_components
     from scipy.sparse.linalg import splu
 
     f32 = np.float32
@@ -341,6 +351,8 @@ def lime_two_grid_solve(
     if int(factor) != factor or factor < 2 or min(h, w) < 2 * factor:
         raise ValueError(f"factor must be an integer >= 2 with at least 2 aggregates per side, got {factor!r} "
                          f"for {w}x{h}")
+    if not (np.isfinite(strength) and strength >= 0):
+        raise ValueError(f"strength must be a number >= 0, got {strength!r}")
     if not (np.isfinite(rtol) and rtol > 0) or int(maxiter) != maxiter or maxiter < 1:
         raise ValueError(f"rtol must be > 0 and maxiter an integer >= 1, got {rtol!r}, {maxiter!r}")
     factor = int(factor)
@@ -394,33 +406,36 @@ def lime_two_grid_solve(
         z = lapack.spttrs(ly_d, ly_e, r.reshape(h, w).T.ravel())[0]
         return z.reshape(w, h).T.ravel()
 
-    # Galerkin coarse problem: P^T (I + L) P = diag(aggregate sizes) + the Laplacian of the summed
-    # couplings that cross aggregate boundaries (the ones inside an aggregate cancel)
-    rs, cs = np.arange(0, h, factor), np.arange(0, w, factor)
-    hc, wc = rs.size, cs.size
-
-    def restrict(v):
-        v = v.reshape(h, w).astype(np.float64)
-        return np.add.reduceat(np.add.reduceat(v, rs, axis=0), cs, axis=1)
-
-    sizes = restrict(np.ones((h, w)))
-    ccx = np.add.reduceat(cx[:, factor - 1::factor].astype(np.float64), rs, axis=0)[:, : wc - 1]
-    ccy = np.add.reduceat(cy[factor - 1::factor].astype(np.float64), cs, axis=1)[: hc - 1]
-    cdiag = sizes.copy()
-    cdiag[:, :-1] += ccx
-    cdiag[:, 1:] += ccx
-    cdiag[:-1] += ccy
-    cdiag[1:] += ccy
-    order = grid_nested_dissection(hc, wc)
-    a_c = _five_point_matrix(cdiag, ccx, ccy)
-    lu = splu(a_c[order][:, order].tocsc().astype(f32), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
-    zc = np.empty(hc * wc, f32)
+    # aggregates: the factor x factor blocks, each split into the connected components of its strong
+    # couplings; numbered block by block in the blocks' nested-dissection order (fill-in as for a grid)
+    n = h * w
+    hb, wb = -(-h // factor), -(-w // factor)
+    block = (np.arange(h)[:, None] // factor) * wb + np.arange(w)[None, :] // factor
+    if strength > 0:
+        sx = (cx >= strength * np.sqrt(diag[:, :-1] * diag[:, 1:])) & (block[:, :-1] == block[:, 1:])
+        sy = (cy >= strength * np.sqrt(diag[:-1] * diag[1:])) & (block[:-1] == block[1:])
+        pix = np.arange(n).reshape(h, w)
+        g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
+                           (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
+                            np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
+        nc, comp = connected_components(g, directed=False)
+    else:
+        nc, comp = hb * wb, block.ravel()
+    rank = np.empty(hb * wb, np.int64)
+    rank[grid_nested_dissection(hb, wb)] = np.arange(hb * wb)
+    comp_block = np.empty(nc, np.int64)
+    comp_block[comp] = block.ravel()
+    number = np.empty(nc, np.int64)
+    number[np.lexsort((np.arange(nc), rank[comp_block]))] = np.arange(nc)
+    lab = number[comp]
+    # Galerkin coarse problem P^T (I + L) P: diag(aggregate sizes) + the Laplacian of the summed couplings
+    # that cross aggregates (the ones inside an aggregate cancel)
+    prol = sp.csr_matrix((np.ones(n), (np.arange(n), lab)), shape=(n, nc))
+    a_c = (prol.T @ _five_point_matrix(diag, cx, cy) @ prol).tocsc().astype(f32)
+    lu = splu(a_c, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
     def coarse(r):
-        zc[order] = lu.solve(restrict(r).ravel()[order].astype(f32))
-        z = zc.reshape(hc, wc)
-        return np.repeat(np.repeat(z, factor, axis=0)[:h], factor, axis=1)[:, :w].ravel()
+        return lu.solve(np.bincount(lab, weights=r, minlength=nc).astype(f32))[lab]
 
     def precondition(r):
         # with A = M_x + O_y = M_y + O_x (M the tridiagonal parts, O the rest), the residual after an

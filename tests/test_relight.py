@@ -402,6 +402,27 @@ def test_lime_two_grid_solver_matches_the_exact_solve():
                                   baselines.lime_illumination(img, eps=1e-6, solver="exact"))
 
 
+def test_lime_split_aggregates_follow_edges():
+    # rigid stripes 2 px wide (couplings 1e3 inside a stripe, 1e-3 across): every 3x3 block straddles
+    # a weak edge, so whole-block aggregates tie independent stripes together; the aggregates split
+    # along the weak couplings do not, and CG needs fewer iterations for the same (direct) answer
+    from scipy.sparse.linalg import spsolve
+
+    h, w = 48, 60
+    rng = np.random.default_rng(5)
+    cy = np.full((h - 1, w), 1e3)
+    cx = np.where((np.arange(w - 1) % 2) == 1, 1e-3, 1e3)[None, :].repeat(h, axis=0)
+    b = rng.uniform(0, 1, (h, w))
+    ref = spsolve(baselines._five_point_matrix(1.0 + _degree(cx, cy), cx, cy).tocsc(), b.ravel()).reshape(h, w)
+    t_split, n_split = baselines.lime_two_grid_solve(cx, cy, b, rtol=1e-5)
+    t_block, n_block = baselines.lime_two_grid_solve(cx, cy, b, rtol=1e-5, strength=0.0)
+    for t in (t_split, t_block):
+        assert np.abs(t - ref).max() < 1e-3 * np.abs(ref).max()
+    assert n_split < n_block
+    with pytest.raises(ValueError, match="strength must be"):
+        baselines.lime_two_grid_solve(cx, cy, b, strength=-1.0)
+
+
 def _degree(cx, cy):
     """Sum of each grid pixel's couplings (the Laplacian's diagonal)."""
     h, w = cx.shape[0], cy.shape[1]
