@@ -935,7 +935,9 @@ def decompose(
     * Solver: the gray system (3N unknowns, interleaved per pixel) by
       conjugate gradients with a symmetric two-grid preconditioner (3x3
       block-Jacobi smoothing, exact SuperLU coarse solve on piecewise-constant
-      ``f x f`` aggregates), assembled and factorised in float64, iterated in
+      ``f x f`` aggregates), its matrix an operator on the three blocks
+      (:class:`geo_relight.solvers.Interleaved3`: interleaving the 10 M entries
+      cost 1.2-1.9 s of the assembly at 640x480), iterated in
       float32 (halved the solve time at 640x480, same metrics); the matrix
       products and the block smoothing run on row blocks in a thread pool,
       bit-identical to one thread (seed 1 at 640x480 on 2 cores, four
@@ -1101,11 +1103,12 @@ def decompose(
         dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
     ).tocsr()
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
-    # the same matrix as sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I), with less memory
-    # (values in float32: the solver iterates in float32; the 3x3 blocks below keep float64 diagonals)
-    big, big_diag = solvers.interleave3((a_rr, a_ss, a_hh), w_iw, dtype=np.float32, return_diagonal=True)
+    # the matrix sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I) as an operator on its three
+    # blocks, never assembled (values in float32: the solver iterates in float32; the 3x3 blocks below
+    # keep float64 diagonals)
+    big = solvers.Interleaved3((a_rr, a_ss, a_hh), w_iw)
     if w_sh is not None and cfg.sh_init == "solve":
-        big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw, dtype=np.float32)
+        big_plain = solvers.Interleaved3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw)
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
     # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
     # to the image content, not to the overall exposure.
@@ -1140,11 +1143,7 @@ def decompose(
         h_log = np.log(np.clip(room_light.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
         in_shadow = nb & (h_log < np.log(0.9))
         d_h = cfg.shadow_prior * np.ones(n) - cfg.lambda_c * cfg.alpha * in_shadow
-        pos = big_diag[2::3]
-        if np.all(pos >= 0):  # in place (a_hh stores every diagonal entry: ridge > 0)
-            big.data[pos] += d_h.astype(big.dtype)
-        else:  # a sparse sum holds a float64 copy of big at the stage's memory peak
-            big = (big + sp.csr_matrix((d_h, (3 * np.arange(n) + 2, 3 * np.arange(n) + 2)), shape=big.shape)).tocsr()
+        big.add_diagonal(2, d_h)
         blocks[:, 2, 2] += d_h
         rhs_g[2::3] += cfg.shadow_prior * h_log
     lab = None if room_light is None or room_light.labels is None else room_light.labels.ravel()

@@ -2,7 +2,9 @@
 
 Nothing here knows the energy: :func:`two_grid_solver` solves any SPD system
 whose unknowns are interleaved 3 per pixel (``x[3 p + j]``), given its 3x3
-diagonal blocks; :class:`RowSplitMatrix` multiplies a CSR matrix on a thread
+diagonal blocks, either assembled (:func:`interleave3`) or as the operator of
+its three blocks (:class:`Interleaved3`, what the intrinsic stage uses: no
+assembly); :class:`RowSplitMatrix` multiplies a CSR matrix on a thread
 pool; :func:`pool` is the process-wide pool (recreated after ``fork``) that
 :func:`geo_relight.intrinsic.decompose` also uses to run the light fit beside
 the assembly.
@@ -20,8 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
-__all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "interleave3", "two_grid_solver",
-           "two_grid_solve", "grid_multigrid"]
+__all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "Interleaved3", "interleave3",
+           "two_grid_solver", "two_grid_solve", "grid_multigrid"]
 
 log = logging.getLogger("geo_relight.intrinsic")
 
@@ -167,6 +169,86 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal
     return (out, diag_pos) if return_diagonal else out
 
 
+class Interleaved3:
+    """The matrix of :func:`interleave3` as an operator: its three blocks and the coupling, never assembled.
+
+    ``(A @ x)[3 p + j] = (mats[j] @ x_j)[p] + coupling[p] sum_{i != j} x[3 p + i]``
+    with ``x_j = x[j::3]``: the same (3n, 3n) matrix as
+    ``interleave3(mats, coupling)``, multiplied without building its CSR
+    arrays (at 640x480 the intrinsic system's 10 M entries took 1.2-1.9 s to
+    interleave, more than a third of its assembly) and with the three
+    products on row blocks of a thread pool. Values are kept in ``dtype``
+    (float32: the solver iterates in float32); the result equals the
+    assembled matrix's product up to the order of the float32 sums.
+
+    Parameters
+    ----------
+    mats : sequence of three (n, n) sparse matrices
+    coupling : (n,) float
+    parts : int, optional
+        Row blocks per matrix (default :func:`n_threads`).
+    dtype : numpy dtype
+    """
+
+    def __init__(self, mats, coupling: np.ndarray, parts: int | None = None, dtype=np.float32):
+        mats = [sp.csr_matrix(m_) for m_ in mats]
+        n = mats[0].shape[0]
+        c = np.asarray(coupling, dtype=np.float64)
+        if len(mats) != 3 or any(m_.shape != (n, n) for m_ in mats) or c.shape != (n,):
+            raise ValueError("Interleaved3 needs three (n, n) matrices and an (n,) coupling")
+        self.n, self.dtype = n, np.dtype(dtype)
+        self.shape = (3 * n, 3 * n)
+        self.coupling = c.astype(self.dtype)
+        self._parts_per = n_threads() if parts is None else max(1, int(parts))
+        self.mats = [m_.astype(self.dtype) for m_ in mats]
+        self._split()
+
+    def _split(self):
+        self._parts = [(j, sl, _row_block(m_, sl, self.dtype))
+                       for j, m_ in enumerate(self.mats) for sl in row_slices(self.n, self._parts_per)]
+
+    def add_diagonal(self, j: int, d: np.ndarray) -> None:
+        """``mats[j] += diag(d)`` (a term that arrives after the assembly, e.g. the shadow prior)."""
+        self.mats[j] = (self.mats[j] + sp.diags(np.asarray(d, dtype=np.float64))).astype(self.dtype).tocsr()
+        self._split()
+
+    def matvec_planar(self, x: np.ndarray) -> np.ndarray:
+        """The product on planar vectors ``[x_0, x_1, x_2]`` (each (n,), contiguous): what the solver iterates on."""
+        n = self.n
+        x3 = np.asarray(x).reshape(3, n)
+        out = np.empty((3, n), dtype=np.result_type(self.dtype, x3.dtype))
+        c = self.coupling
+        c_total = c * (x3[0] + x3[1] + x3[2])
+
+        def part(item):
+            j, sl, block = item
+            o = out[j, sl]
+            o[:] = block @ x3[j]
+            o += c_total[sl]
+            o -= c[sl] * x3[j, sl]
+
+        in_parallel(part, self._parts)
+        return out.ravel()
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        """The product on interleaved vectors (``x[3 p + j]``), as :func:`interleave3`'s matrix."""
+        x = np.asarray(x)
+        return self.matvec_planar(np.ascontiguousarray(x.reshape(self.n, 3).T).ravel()).reshape(3, self.n).T.ravel()
+
+    def galerkin(self, aggregates: np.ndarray, n_coarse: int, dtype=None) -> sp.csr_matrix:
+        """``P^T A P`` for ``P = kron(Q, I_3)``, ``Q`` the (n, n_coarse) 0/1 map of pixels to ``aggregates``.
+
+        ``P^T A P = interleave3([Q^T mats[j] Q], Q^T coupling)``, because ``Q^T diag(c) Q`` is the
+        diagonal of the aggregates' summed couplings.
+        """
+        dtype = self.dtype if dtype is None else np.dtype(dtype)
+        q = sp.csr_matrix((np.ones(self.n, dtype=dtype), (np.arange(self.n), aggregates)), shape=(self.n, n_coarse))
+        qt = q.T.tocsr()
+        coarse = [(qt @ (m_.astype(dtype, copy=False) @ q)).tocsr() for m_ in self.mats]
+        c_sum = np.bincount(aggregates, weights=self.coupling.astype(np.float64), minlength=n_coarse)
+        return interleave3(coarse, c_sum, dtype=dtype)
+
+
 def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     """PCG solver of the interleaved gray system, two-grid preconditioned.
 
@@ -189,10 +271,16 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     agg_idx = ((np.arange(h)[:, None] // f) * wcn + (np.arange(w)[None, :] // f)).ravel()
     col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
     lu_dtype = np.float32 if _COARSE_SINGLE else np.float64
-    p = sp.csr_matrix((np.ones(3 * n, dtype=lu_dtype), (np.arange(3 * n), col)), shape=(3 * n, 3 * hc * wcn))
+    # An Interleaved3 operator is iterated on planar vectors (x_0, x_1, x_2: contiguous products, no
+    # gathers); an assembled matrix on interleaved ones. The coarse unknowns are interleaved in both.
+    planar = isinstance(big, Interleaved3)
+    rows = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel() if planar else np.arange(3 * n)
+    p = sp.csr_matrix((np.ones(3 * n, dtype=lu_dtype), (rows, col)), shape=(3 * n, 3 * hc * wcn))
     pt = p.T.tocsr()
-    # Galerkin operator in the LU's precision; big @ p first: ~f^2 fewer nonzeros than pt @ big
-    ac = (pt @ (big.astype(lu_dtype, copy=False) @ p)).tocsc()
+    if planar:  # the operator: its Galerkin matrix from the three blocks
+        ac = big.galerkin(agg_idx, hc * wcn, lu_dtype).tocsc()
+    else:  # Galerkin operator in the LU's precision; big @ p first: ~f^2 fewer nonzeros than pt @ big
+        ac = (pt @ (big.astype(lu_dtype, copy=False) @ p)).tocsc()
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     log.debug("two-grid: coarse %d unknowns, %d nonzeros, LU %d + %d", ac.shape[0], ac.nnz, lu.L.nnz, lu.U.nnz)
     binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
@@ -200,34 +288,44 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     # coarse factorisation (a preconditioner: same iteration counts, half the memory); a float32
     # ``big`` (interleave3(..., dtype=float32)) is iterated in place, its row blocks are views.
     threads = n_threads()
-    big = RowSplitMatrix(big, threads, np.float32)
+    matvec = big.matvec_planar if planar else RowSplitMatrix(big, threads, np.float32).__matmul__
     p = p.astype(np.float32)
     pt = pt.astype(np.float32)
     pixel_slices = row_slices(n, threads)
 
     def smooth(r):
-        r3, out = r.reshape(n, 3), np.empty((n, 3), np.float32)
+        if planar:
+            r3, out = r.reshape(3, n), np.empty((3, n), np.float32)
 
-        def part(sl):
-            np.einsum("nij,nj->ni", binv[sl], r3[sl], out=out[sl])
+            def part(sl):
+                np.einsum("nij,jn->in", binv[sl], r3[:, sl], out=out[:, sl])
+        else:
+            r3, out = r.reshape(n, 3), np.empty((n, 3), np.float32)
+
+            def part(sl):
+                np.einsum("nij,nj->ni", binv[sl], r3[sl], out=out[sl])
 
         in_parallel(part, pixel_slices)
         return out.ravel()
 
     def cycle(r):
         x = smooth(r)
-        x += p @ lu.solve((pt @ (r - big @ x)).astype(lu_dtype)).astype(np.float32)
-        x += smooth(r - big @ x)
+        x += p @ lu.solve((pt @ (r - matvec(x))).astype(lu_dtype)).astype(np.float32)
+        x += smooth(r - matvec(x))
         return x
 
-    m = sla.LinearOperator(big.shape, matvec=cycle, dtype=np.float32)
-    a_op = sla.LinearOperator(big.shape, matvec=big.__matmul__, dtype=np.float32)
+    m = sla.LinearOperator((3 * n, 3 * n), matvec=cycle, dtype=np.float32)
+    a_op = sla.LinearOperator((3 * n, 3 * n), matvec=matvec, dtype=np.float32)
+
+    def to_inner(v):  # interleaved -> the order iterated on
+        v = np.asarray(v, dtype=np.float32)
+        return np.ascontiguousarray(v.reshape(n, 3).T).ravel() if planar else v
 
     def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
-        rhs = np.asarray(rhs, dtype=np.float32)
-        if x0 is None:
-            x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32)
-        return cg(a_op, rhs, np.asarray(x0, dtype=np.float32), m, tol, maxiter, what).astype(np.float64)
+        rhs = to_inner(rhs)
+        x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32) if x0 is None else to_inner(x0)
+        x = cg(a_op, rhs, x0, m, tol, maxiter, what).astype(np.float64)
+        return x.reshape(3, n).T.ravel() if planar else x
 
     return solve
 

@@ -675,3 +675,57 @@ def test_guide_levels_are_checked():
         IntrinsicConfig(guide_levels="kmeans")
     with pytest.raises(ValueError, match="guide_chroma_sigma"):
         IntrinsicConfig(guide_chroma_sigma=0.0)
+
+
+def test_interleaved3_operator_matches_the_assembled_matrix():
+    """``Interleaved3``: product, planar product, added diagonal and Galerkin matrix equal ``interleave3``'s."""
+    from geo_relight import solvers
+
+    rng = np.random.default_rng(6)
+    n = 150
+    mats = [_sym_without_one_diagonal(rng, n, 0.05, 9) for _ in range(3)]
+    c = rng.random(n) + 0.1
+    op = solvers.Interleaved3(mats, c, parts=3, dtype=np.float64)
+    big = solvers.interleave3(mats, c)
+    x = rng.standard_normal(3 * n)
+    np.testing.assert_allclose(op @ x, big @ x, rtol=1e-12, atol=1e-12)
+    planar = np.ascontiguousarray(x.reshape(n, 3).T).ravel()
+    np.testing.assert_allclose(op.matvec_planar(planar), (big @ x).reshape(n, 3).T.ravel(), rtol=1e-12, atol=1e-12)
+    d = rng.random(n)
+    op.add_diagonal(2, d)
+    big = big + sp.diags(np.stack([np.zeros(n), np.zeros(n), d], 1).ravel())
+    np.testing.assert_allclose(op @ x, big @ x, rtol=1e-12, atol=1e-12)
+    agg = rng.integers(0, 20, n)
+    agg[:20] = np.arange(20)  # every aggregate used
+    q = sp.csr_matrix((np.ones(3 * n), (np.arange(3 * n), (3 * agg[:, None] + np.arange(3)).ravel())),
+                      shape=(3 * n, 60))
+    np.testing.assert_allclose(op.galerkin(agg, 20).toarray(), (q.T @ big @ q).toarray(), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="three"):
+        solvers.Interleaved3(mats[:2], c)
+
+
+def test_two_grid_solver_same_answer_on_operator_and_matrix():
+    """The two-grid PCG gives the same solution for the assembled matrix and the (planar) operator."""
+    from geo_relight import solvers
+
+    rng = np.random.default_rng(7)
+    h, w = 12, 15
+    n = h * w
+    ex = sp.diags([1.0, -1.0], [0, 1], shape=(w - 1, w))
+    ey = sp.diags([1.0, -1.0], [0, 1], shape=(h - 1, h))
+    grad = sp.vstack([sp.kron(sp.identity(h), ex), sp.kron(ey, sp.identity(w))])
+    lap = (grad.T @ grad).tocsr()  # 5-point grid Laplacian
+    wgt = rng.random(n) + 0.5
+    mats = [(sp.diags(wgt + 0.2) + k * lap).tocsr() for k in (1.0, 5.0, 0.5)]
+    big = solvers.interleave3(mats, wgt)
+    blocks = np.repeat(wgt[:, None, None], 3, axis=1).repeat(3, axis=2)
+    for j, m_ in enumerate(mats):
+        blocks[:, j, j] = m_.diagonal()
+    rhs = rng.standard_normal(3 * n)
+    x_mat = solvers.two_grid_solver(big.astype(np.float32), blocks, (h, w))(rhs, None, 1e-6, 200)
+    x_op = solvers.two_grid_solver(solvers.Interleaved3(mats, wgt), blocks, (h, w))(rhs, None, 1e-6, 200)
+    from scipy.sparse.linalg import spsolve
+
+    ref = spsolve(big.tocsc(), rhs)
+    for x in (x_mat, x_op):
+        assert np.abs(x - ref).max() < 1e-4 * np.abs(ref).max()
