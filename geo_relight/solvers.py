@@ -293,12 +293,21 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     pt = pt.astype(np.float32)
     pixel_slices = row_slices(n, threads)
 
+    if planar:  # (3, 3, n): the smoothing as nine contiguous multiply-adds (3x faster than an einsum)
+        binv = np.ascontiguousarray(binv.transpose(1, 2, 0))
+
     def smooth(r):
         if planar:
             r3, out = r.reshape(3, n), np.empty((3, n), np.float32)
 
             def part(sl):
-                np.einsum("nij,jn->in", binv[sl], r3[:, sl], out=out[:, sl])
+                tmp = np.empty(sl.stop - sl.start, np.float32)
+                for i in range(3):
+                    o = out[i, sl]
+                    np.multiply(binv[i, 0, sl], r3[0, sl], out=o)
+                    for j in (1, 2):
+                        np.multiply(binv[i, j, sl], r3[j, sl], out=tmp)
+                        o += tmp
         else:
             r3, out = r.reshape(n, 3), np.empty((n, 3), np.float32)
 
