@@ -251,9 +251,10 @@ class RefineConfig:
         planes, ``docs/notes/normals_facets.md``). 30 was the best on seed 0
         (mean normal error on spheres and cylinders at 640x480 5.19 -> 4.81
         degrees, over the image 2.881 -> 2.880); it is not the default
-        because over the evaluation seeds 1-3 it cost 0.01-0.03 degrees over
-        the image and its margin on the curved surfaces over the refinement
-        without any shading term was negative on seed 2.
+        because on the evaluation seeds 1-3 its margin on the curved
+        surfaces over the refinement without any shading term was negative
+        on seed 2 (-0.08 degrees; +0.38 and +0.53 on seeds 1 and 3), and over
+        the image it was not better than without it (mean 3.232 vs 3.230).
     normal_shading_sigma : float
         Standard deviation of the Gaussian window of :func:`shading_normals`'
         local fit, pixels of a 640-wide image (scaled by ``W / 640``; 12).
@@ -1224,7 +1225,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     (flat facets); the blended ones 7.5 and 2.7x. The shading term's
     margin there is 0.11 degrees on the tuning seed and -0.02 on average
     over seeds 1-3 (+0.10, -0.16, 0.00): it helps over the whole image, not
-    reliably on the curved surfaces (``docs/notes/normals_facets.md``).
+    reliably on the curved surfaces (``docs/notes/normals_facets.md``). The
+    option ``normal_shading = 30`` (:func:`shading_normals`) raises that margin
+    to +0.38, -0.08, +0.53 on seeds 1-3 at the same cost over the image
+    (3.232 vs 3.230); not the default because of seed 2.
     The colour-guided baselines reach 11.2 (guided filter) and 11.9 (joint
     bilateral).
 
