@@ -912,7 +912,7 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
 
     1. ``(a0, a1)`` by Gaussian-weighted least squares over the pixels of ``p``'s own surface
        (4-connected without a depth jump) that are not edges (``|grad log S| >= 0.05`` per pixel or a
-       depth jump, dilated by ``sigma / 6``), with a ridge ``0.01 sum g`` on ``a1``; ``R^2`` of that fit.
+       depth jump, dilated by ``sigma / 6``); ``R^2`` of that fit.
     2. The residual ``r = log S - a0 - a1 . N`` is what the normal at ``p`` mispredicts at the scale of
        the window; ``a1`` is fitted on the window, so the low-frequency model mismatch of a global
        SH-1 (fall-off, ambient occlusion, the light's direction changing across the room) is gone.
@@ -922,7 +922,10 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
        normalised.
 
     The ``R^2`` gate is what keeps planes and textured surfaces unchanged: there the normals barely
-    vary inside a window, so they explain little of ``log S`` and the ridge holds ``a1`` near 0.
+    vary inside a window and explain little of ``log S``. A ridge on ``a1`` would hold it near 0 there
+    too, but it shrinks ``a1`` on curved surfaces and the correction then reads the shrinkage as normal
+    error (0.01 changed the normals of an exactly shaded sphere by up to 1.7 degrees), so the ridge is
+    only a 1e-6 conditioning term.
     Written by hand: no library fits a per-pixel local shading model. Measured on
     ``make_room_scene`` in ``docs/notes/normals_facets.md``.
     """
