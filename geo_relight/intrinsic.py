@@ -292,6 +292,12 @@ class IntrinsicConfig:
     room_light_max_lights : int
         ``max_lights`` of :func:`estimate_room_light` (lights the model
         selection may add to the ambient).
+    room_light_max_width : int
+        ``max_width`` of :func:`estimate_room_light`: the fit works on the
+        image block-averaged to at most this width (its outputs are resized
+        back). 320 halves the fit's time at 640x480 (the stage's critical
+        path: it runs beside the assembly) with the same quality on the
+        tuning seeds 4-5 of every family and on Sintel (docs/notes/speed.md).
     room_light_kinds : tuple of str
         ``kinds`` of :func:`estimate_room_light` (``"point"``, ``"directional"``).
     shadow_prior : float
@@ -422,6 +428,7 @@ class IntrinsicConfig:
     room_light_ridge: float = 0.01
     room_light_normal_window: float | None = 16.0
     room_light_max_lights: int = 3
+    room_light_max_width: int = 320
     room_light_kinds: tuple = LIGHT_KINDS
     room_light_weight_power: float = 0.0
     room_light_refit_kinds: bool = False
@@ -494,6 +501,10 @@ class IntrinsicConfig:
         number = isinstance(w_, (int, float, np.integer, np.floating))
         if w_ is not None and not (number and np.isfinite(w_) and w_ > 0):
             raise ValueError(f"IntrinsicConfig.room_light_normal_window must be > 0 or None, got {w_!r}")
+        if int(self.room_light_max_width) != self.room_light_max_width or self.room_light_max_width < 16:
+            raise ValueError(
+                f"IntrinsicConfig.room_light_max_width must be an integer >= 16, got {self.room_light_max_width!r}"
+            )
         if int(self.room_light_max_lights) != self.room_light_max_lights or self.room_light_max_lights < 0:
             raise ValueError(
                 f"IntrinsicConfig.room_light_max_lights must be an integer >= 0, got {self.room_light_max_lights!r}"
@@ -1007,6 +1018,7 @@ def decompose(
             estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
             ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
             max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
+            max_width=int(cfg.room_light_max_width),
             shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
             aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
             refit_kinds=bool(cfg.room_light_refit_kinds),

@@ -546,6 +546,7 @@ def test_new_config_fields_are_checked():
     for kw, name in (({"shadow_prior": -1.0}, "shadow_prior"), ({"lambda_a": float("nan")}, "lambda_a"),
                      ({"room_light_kinds": ("sun",)}, "room_light_kinds"),
                      ({"room_light_max_lights": 1.5}, "room_light_max_lights"),
+                     ({"room_light_max_width": 8}, "room_light_max_width"),
                      ({"guide_residual_sigma": -0.1}, "guide_residual_sigma"),
                      ({"room_light_weight_power": -1.0}, "room_light_weight_power"),
                      ({"absolute_levels": "pixel"}, "absolute_levels"), ({"absolute_sigma": -0.1}, "absolute_sigma")):
@@ -729,3 +730,18 @@ def test_two_grid_solver_same_answer_on_operator_and_matrix():
     ref = spsolve(big.tocsc(), rhs)
     for x in (x_mat, x_op):
         assert np.abs(x - ref).max() < 1e-4 * np.abs(ref).max()
+
+
+def test_light_fit_at_a_lower_width_guides_the_full_size_split():
+    """``room_light_max_width`` below the image width: the fit runs block-averaged, its outputs at full size."""
+    from geo_relight.metrics import si_mse
+    from geo_relight.synthetic import make_room_scene
+
+    sc = make_room_scene(0, 160, 120)
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    full = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, IntrinsicConfig(room_light_max_width=160))
+    half = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, IntrinsicConfig(room_light_max_width=80))
+    assert half.room_light.shading.shape == (120, 160) and np.all(np.isfinite(half.reflectance))
+    assert not np.array_equal(half.room_light.shading, full.room_light.shading)  # the fit did run at 80 wide
+    e_in = si_mse(sc.rgb, sc.albedo, sc.mask)
+    assert si_mse(half.reflectance, sc.albedo, sc.mask) / e_in < 0.8  # still far better than the input
