@@ -292,6 +292,12 @@ class IntrinsicConfig:
     room_light_max_lights : int
         ``max_lights`` of :func:`estimate_room_light` (lights the model
         selection may add to the ambient).
+    room_light_max_width : int
+        ``max_width`` of :func:`estimate_room_light`: the fit works on the
+        image block-averaged to at most this width (its outputs are resized
+        back). 320 halves the fit's time at 640x480 (the stage's critical
+        path: it runs beside the assembly) with the same quality on the
+        tuning seeds 4-5 of every family and on Sintel (docs/notes/speed.md).
     room_light_kinds : tuple of str
         ``kinds`` of :func:`estimate_room_light` (``"point"``, ``"directional"``).
     shadow_prior : float
@@ -426,6 +432,7 @@ class IntrinsicConfig:
     room_light_ridge: float = 0.01
     room_light_normal_window: float | None = 16.0
     room_light_max_lights: int = 3
+    room_light_max_width: int = 320
     room_light_kinds: tuple = LIGHT_KINDS
     room_light_weight_power: float = 0.0
     room_light_refit_kinds: bool = False
@@ -499,6 +506,10 @@ class IntrinsicConfig:
         number = isinstance(w_, (int, float, np.integer, np.floating))
         if w_ is not None and not (number and np.isfinite(w_) and w_ > 0):
             raise ValueError(f"IntrinsicConfig.room_light_normal_window must be > 0 or None, got {w_!r}")
+        if int(self.room_light_max_width) != self.room_light_max_width or self.room_light_max_width < 16:
+            raise ValueError(
+                f"IntrinsicConfig.room_light_max_width must be an integer >= 16, got {self.room_light_max_width!r}"
+            )
         if int(self.room_light_max_lights) != self.room_light_max_lights or self.room_light_max_lights < 0:
             raise ValueError(
                 f"IntrinsicConfig.room_light_max_lights must be an integer >= 0, got {self.room_light_max_lights!r}"
@@ -940,7 +951,9 @@ def decompose(
     * Solver: the gray system (3N unknowns, interleaved per pixel) by
       conjugate gradients with a symmetric two-grid preconditioner (3x3
       block-Jacobi smoothing, exact SuperLU coarse solve on piecewise-constant
-      ``f x f`` aggregates), assembled and factorised in float64, iterated in
+      ``f x f`` aggregates), its matrix an operator on the three blocks
+      (:class:`geo_relight.solvers.Interleaved3`: interleaving the 10 M entries
+      cost 1.2-1.9 s of the assembly at 640x480), iterated in
       float32 (halved the solve time at 640x480, same metrics); the matrix
       products and the block smoothing run on row blocks in a thread pool,
       bit-identical to one thread (seed 1 at 640x480 on 2 cores, four
@@ -1010,6 +1023,7 @@ def decompose(
             estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
             ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
             max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
+            max_width=int(cfg.room_light_max_width),
             shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
             aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
             refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
@@ -1106,11 +1120,12 @@ def decompose(
         dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
     ).tocsr()
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
-    # the same matrix as sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I), with less memory
-    # (values in float32: the solver iterates in float32; the 3x3 blocks below keep float64 diagonals)
-    big, big_diag = solvers.interleave3((a_rr, a_ss, a_hh), w_iw, dtype=np.float32, return_diagonal=True)
+    # the matrix sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I) as an operator on its three
+    # blocks, never assembled (values in float32: the solver iterates in float32; the 3x3 blocks below
+    # keep float64 diagonals)
+    big = solvers.Interleaved3((a_rr, a_ss, a_hh), w_iw)
     if w_sh is not None and cfg.sh_init == "solve":
-        big_plain = solvers.interleave3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw, dtype=np.float32)
+        big_plain = solvers.Interleaved3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw)
     # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
     # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
     # to the image content, not to the overall exposure.
@@ -1145,11 +1160,7 @@ def decompose(
         h_log = np.log(np.clip(room_light.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
         in_shadow = nb & (h_log < np.log(0.9))
         d_h = cfg.shadow_prior * np.ones(n) - cfg.lambda_c * cfg.alpha * in_shadow
-        pos = big_diag[2::3]
-        if np.all(pos >= 0):  # in place (a_hh stores every diagonal entry: ridge > 0)
-            big.data[pos] += d_h.astype(big.dtype)
-        else:  # a sparse sum holds a float64 copy of big at the stage's memory peak
-            big = (big + sp.csr_matrix((d_h, (3 * np.arange(n) + 2, 3 * np.arange(n) + 2)), shape=big.shape)).tocsr()
+        big.add_diagonal(2, d_h)
         blocks[:, 2, 2] += d_h
         rhs_g[2::3] += cfg.shadow_prior * h_log
     lab = None if room_light is None or room_light.labels is None else room_light.labels.ravel()
