@@ -214,6 +214,21 @@ def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: n
     return theta, rho, float(np.sum(w * r * r))
 
 
+def _kmeans_labels(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """k-means++ labels of ``points`` (scipy ``kmeans2``), its empty-cluster warnings silenced.
+
+    ``k`` is at most the number of distinct points (the caller's check), so an empty cluster is
+    harmless: nothing wrong with the labels, nothing for the user to act on.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
+        _, lab = kmeans2(points, k, minit="++", seed=np.random.default_rng(seed))
+    return lab
+
+
 def estimate_room_light(
     rgb: np.ndarray,
     depth: np.ndarray,
@@ -450,7 +465,6 @@ def estimate_room_light(
     inputs).
     """
     import cv2
-    from scipy.cluster.vq import kmeans2
 
     from .geometry import ambient_obscurance, depth_raycaster
     from .sh import lambert_bands, sh_basis
@@ -513,10 +527,7 @@ def estimate_room_light(
     # a gray or one-coloured image has fewer distinct chromaticities than clusters: k-means++ would divide
     # by zero and leave clusters empty (warnings for the user, nothing wrong with the labels)
     k_c = max(1, min(int(clusters), len(np.unique(np.round(pts_c, 4), axis=0))))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
-        _, lab = kmeans2(pts_c, k_c, minit="++", seed=np.random.default_rng(seed))
+    lab = _kmeans_labels(pts_c, k_c, seed)
     seg_full = np.full(h * w, -1)
     seg_full[flat_geo] = lab
 
@@ -677,10 +688,7 @@ def estimate_room_light(
         tau = tau - float(tau @ LUMA_WEIGHTS)
         corr = blur / np.exp(m_pix[..., None] * tau)
         ch2 = ((corr[..., :2] + eps) / (corr.sum(axis=2) + 3 * eps)[..., None]).reshape(-1, 2)[flat_geo]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            warnings.filterwarnings("ignore", "One of the clusters is empty", UserWarning)
-            _, lab2 = kmeans2(ch2, k_c, minit="++", seed=np.random.default_rng(seed))
+        lab2 = _kmeans_labels(ch2, k_c, seed)
         sf = np.full(h * w, -1)
         sf[flat_geo] = lab2
         si, sg = np.unique(sf[idx], return_inverse=True)

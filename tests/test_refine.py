@@ -25,11 +25,12 @@ def _piecewise(h=48, w=64, amp=0.06, seed=0):
     return base, base + tex + 0.01 * rng.standard_normal((h, w))
 
 
-def _sphere_normals(h=64, w=64, r=0.45):
-    """Orthographic sphere: normal = unit position on the sphere, facing the camera (-z)."""
+def _sphere_normals(h=64, w=64, r=0.45, scale=None):
+    """Orthographic sphere of radius ``r scale`` px (``scale`` default ``w``): normal = unit position, facing -z."""
     y, x = np.mgrid[:h, :w]
-    xn = (x - (w - 1) / 2) / (r * w)
-    yn = (y - (h - 1) / 2) / (r * w)
+    scale = w if scale is None else scale
+    xn = (x - (w - 1) / 2) / (r * scale)
+    yn = (y - (h - 1) / 2) / (r * scale)
     rr = xn**2 + yn**2
     inside = rr < 0.95
     nz = -np.sqrt(np.clip(1 - rr, 0, None))
@@ -383,12 +384,7 @@ def test_depth_multigrid_solver_matches_jacobi(sphere_scene, sphere_result):
 
 def _lit_sphere(h=96, w=128, r=0.4):
     """Orthographic sphere normals and a structure image that follows the local ratio model exactly."""
-    y, x = np.mgrid[:h, :w]
-    xn = (x - (w - 1) / 2) / (r * h)
-    yn = (y - (h - 1) / 2) / (r * h)
-    rr = xn**2 + yn**2
-    inside = rr < 0.95
-    n = np.stack([xn, yn, -np.sqrt(np.clip(1 - rr, 0, None))], -1) * inside[..., None]
+    n, inside = _sphere_normals(h, w, r, scale=h)
     s = np.where(inside, np.exp(-1.0 + n @ np.array([0.3, -0.4, -0.6])), 0.0)  # log S = a0 + a1 . N
     return n, s, np.where(inside, 1.5, 0.0), inside
 
