@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
 __all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "Interleaved3", "interleave3",
-           "two_grid_solver", "two_grid_solve", "grid_multigrid"]
+           "two_grid_solver", "grid_multigrid"]
 
 log = logging.getLogger("geo_relight.intrinsic")
 
@@ -107,21 +107,17 @@ def _row_block(a: sp.csr_matrix, sl: slice, dtype) -> sp.csr_matrix:
     return block
 
 
-def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal: bool = False):
+def interleave3(mats, coupling: np.ndarray, dtype=np.float64):
     """The (3n, 3n) CSR matrix with ``mats[j]`` on unknowns ``3 p + j`` and ``coupling`` between a pixel's three.
 
     Entry ``(3 p + i, 3 q + i)`` is ``mats[i][p, q]``, entry ``(3 p + i, 3 p + j)``
     for ``i != j`` is ``coupling[p]``: the matrix
     ``sum_j kron(mats[j], e_j e_j^T) + kron(diag(coupling), 1 1^T - I)`` entry
     for entry, written straight into its CSR arrays (rows sorted), one block
-    at a time. The Kronecker products and their sums held several copies of
-    the matrix at once (the intrinsic stage's peak memory at 640x480).
-    ``dtype`` is that of the values (``float32`` for a matrix only iterated
-    with, as :func:`two_grid_solver` does). With ``return_diagonal`` it also
-    returns the (3n,) positions in ``data`` of the diagonal entries (-1 where
-    a row has none), so a later diagonal term is added in place
-    (``out.data[pos] += d``) instead of by a sparse sum, which held a second
-    copy of the matrix in float64.
+    at a time (the Kronecker products and their sums held several copies of
+    the matrix at once). ``dtype`` is that of the values. The intrinsic
+    system itself is never assembled (:class:`Interleaved3`); this builds
+    its small Galerkin matrix (:meth:`Interleaved3.galerkin`).
     """
     mats = [sp.csr_matrix(m_) for m_ in mats]
     n = mats[0].shape[0]
@@ -139,7 +135,6 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal
     idx = np.int32 if nnz < 2**31 and 3 * n < 2**31 else np.int64
     indices = np.empty(nnz, dtype=idx)
     data = np.empty(nnz, dtype=dtype)
-    diag_pos = np.full(3 * n, -1, dtype=np.int64) if return_diagonal else None
     for j, m_ in enumerate(mats):
         lower = np.zeros(n, dtype=np.int64)  # entries left of the pixel's own 3x3 block
         has_diag = np.zeros(n, dtype=bool)
@@ -156,9 +151,6 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal
                     + np.where(col > row, 2, np.where(col == row, j, 0)))
             indices[dest] = 3 * col + j
             data[dest] = m_.data[e0:e1]
-            if diag_pos is not None:
-                on = col == row
-                diag_pos[3 * row[on] + j] = dest[on]
         for i in range(3):
             if i != j:
                 slot = indptr[3 * pix + j] + lower + (i if i < j else i - 1 + has_diag)
@@ -166,7 +158,7 @@ def interleave3(mats, coupling: np.ndarray, dtype=np.float64, *, return_diagonal
                 data[slot] = c
     out = sp.csr_matrix((data, indices, indptr.astype(idx)), shape=(3 * n, 3 * n))
     out.has_sorted_indices = True
-    return (out, diag_pos) if return_diagonal else out
+    return out
 
 
 class Interleaved3:
@@ -249,7 +241,7 @@ class Interleaved3:
         return interleave3(coarse, c_sum, dtype=dtype)
 
 
-def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
+def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
     """PCG solver of the interleaved gray system, two-grid preconditioned.
 
     Preconditioner: symmetric two-grid cycle (damped 3x3 block-Jacobi pre- and
@@ -258,61 +250,60 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     one aggregate per block and unknown); its Galerkin operator ``P^T A P`` is
     factorised once with SuperLU. ``f`` keeps the coarse grid under ~20k pixels.
 
-    Returns a function ``solve(rhs, x0=None, tol, maxiter)`` that reuses the
-    factorisation, so the outer SH iterations of :func:`geo_relight.intrinsic.decompose` (same matrix,
-    new right-hand side) pay the setup once.
+    Parameters
+    ----------
+    big : Interleaved3
+        The system's operator (its three blocks and their coupling).
+    blocks : (n, 3, 3) float
+        Each pixel's 3x3 diagonal block of the matrix.
+    shape : (H, W)
+        The pixel grid (``n = H W``).
+
+    Returns a function ``solve(rhs, x0=None, tol, maxiter)`` on interleaved
+    vectors (``x[3 p + j]``) that reuses the factorisation, so the outer SH
+    iterations of :func:`geo_relight.intrinsic.decompose` (same matrix, new
+    right-hand side) pay the setup once. CG itself iterates on planar vectors
+    (``x_0, x_1, x_2``): contiguous products, no gathers.
     """
     import scipy.sparse.linalg as sla
 
+    if not isinstance(big, Interleaved3):
+        raise TypeError(f"two_grid_solver: big must be an Interleaved3 operator, got {type(big).__name__}")
     h, w = shape
     n = h * w
     f = max(2, int(np.ceil(np.sqrt(n / _COARSE_PIXELS))))
     hc, wcn = -(-h // f), -(-w // f)
     agg_idx = ((np.arange(h)[:, None] // f) * wcn + (np.arange(w)[None, :] // f)).ravel()
+    # planar fine unknowns j n + p -> interleaved coarse unknowns 3 agg(p) + j
     col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
+    rows = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel()
     lu_dtype = np.float32 if _COARSE_SINGLE else np.float64
-    # An Interleaved3 operator is iterated on planar vectors (x_0, x_1, x_2: contiguous products, no
-    # gathers); an assembled matrix on interleaved ones. The coarse unknowns are interleaved in both.
-    planar = isinstance(big, Interleaved3)
-    rows = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel() if planar else np.arange(3 * n)
     p = sp.csr_matrix((np.ones(3 * n, dtype=lu_dtype), (rows, col)), shape=(3 * n, 3 * hc * wcn))
     pt = p.T.tocsr()
-    if planar:  # the operator: its Galerkin matrix from the three blocks
-        ac = big.galerkin(agg_idx, hc * wcn, lu_dtype).tocsc()
-    else:  # Galerkin operator in the LU's precision; big @ p first: ~f^2 fewer nonzeros than pt @ big
-        ac = (pt @ (big.astype(lu_dtype, copy=False) @ p)).tocsc()
+    ac = big.galerkin(agg_idx, hc * wcn, lu_dtype).tocsc()
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     log.debug("two-grid: coarse %d unknowns, %d nonzeros, LU %d + %d", ac.shape[0], ac.nnz, lu.L.nnz, lu.U.nnz)
-    binv = (0.6 * np.linalg.inv(blocks)).astype(np.float32)  # damped 3x3 block-Jacobi, (n, 3, 3)
-    # The iterations run in float32 (memory-bound matvecs, rtol >= 1e-5), and so does the
-    # coarse factorisation (a preconditioner: same iteration counts, half the memory); a float32
-    # ``big`` (interleave3(..., dtype=float32)) is iterated in place, its row blocks are views.
-    threads = n_threads()
-    matvec = big.matvec_planar if planar else RowSplitMatrix(big, threads, np.float32).__matmul__
+    # damped 3x3 block-Jacobi as (3, 3, n): the smoothing is nine contiguous multiply-adds (3x faster
+    # than an einsum over (n, 3, 3)). The iterations run in float32 (memory-bound products, rtol >=
+    # 1e-5), and so does the coarse factorisation (a preconditioner: same iteration counts, half the
+    # memory).
+    binv = np.ascontiguousarray((0.6 * np.linalg.inv(blocks)).astype(np.float32).transpose(1, 2, 0))
+    matvec = big.matvec_planar
     p = p.astype(np.float32)
     pt = pt.astype(np.float32)
-    pixel_slices = row_slices(n, threads)
-
-    if planar:  # (3, 3, n): the smoothing as nine contiguous multiply-adds (3x faster than an einsum)
-        binv = np.ascontiguousarray(binv.transpose(1, 2, 0))
+    pixel_slices = row_slices(n, n_threads())
 
     def smooth(r):
-        if planar:
-            r3, out = r.reshape(3, n), np.empty((3, n), np.float32)
+        r3, out = r.reshape(3, n), np.empty((3, n), np.float32)
 
-            def part(sl):
-                tmp = np.empty(sl.stop - sl.start, np.float32)
-                for i in range(3):
-                    o = out[i, sl]
-                    np.multiply(binv[i, 0, sl], r3[0, sl], out=o)
-                    for j in (1, 2):
-                        np.multiply(binv[i, j, sl], r3[j, sl], out=tmp)
-                        o += tmp
-        else:
-            r3, out = r.reshape(n, 3), np.empty((n, 3), np.float32)
-
-            def part(sl):
-                np.einsum("nij,nj->ni", binv[sl], r3[sl], out=out[sl])
+        def part(sl):
+            tmp = np.empty(sl.stop - sl.start, np.float32)
+            for i in range(3):
+                o = out[i, sl]
+                np.multiply(binv[i, 0, sl], r3[0, sl], out=o)
+                for j in (1, 2):
+                    np.multiply(binv[i, j, sl], r3[j, sl], out=tmp)
+                    o += tmp
 
         in_parallel(part, pixel_slices)
         return out.ravel()
@@ -326,22 +317,16 @@ def two_grid_solver(big: sp.csr_matrix, blocks: np.ndarray, shape):
     m = sla.LinearOperator((3 * n, 3 * n), matvec=cycle, dtype=np.float32)
     a_op = sla.LinearOperator((3 * n, 3 * n), matvec=matvec, dtype=np.float32)
 
-    def to_inner(v):  # interleaved -> the order iterated on
-        v = np.asarray(v, dtype=np.float32)
-        return np.ascontiguousarray(v.reshape(n, 3).T).ravel() if planar else v
+    def planar(v):  # interleaved -> planar
+        return np.ascontiguousarray(np.asarray(v, dtype=np.float32).reshape(n, 3).T).ravel()
 
     def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
-        rhs = to_inner(rhs)
-        x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32) if x0 is None else to_inner(x0)
+        rhs = planar(rhs)
+        x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32) if x0 is None else planar(x0)
         x = cg(a_op, rhs, x0, m, tol, maxiter, what).astype(np.float64)
-        return x.reshape(3, n).T.ravel() if planar else x
+        return x.reshape(3, n).T.ravel()
 
     return solve
-
-
-def two_grid_solve(big: sp.csr_matrix, rhs: np.ndarray, blocks: np.ndarray, shape, tol, maxiter) -> np.ndarray:
-    """One PCG solve with :func:`two_grid_solver` (coarse-grid initial guess)."""
-    return two_grid_solver(big, blocks, shape)(rhs, None, tol, maxiter)
 
 
 def _bilinear_1d(n: int) -> sp.csr_matrix:

@@ -600,22 +600,6 @@ def test_low_frequency_absolute_prior_keeps_texture():
     assert e["full"] > 0.5 * e_const and e["low"] < 0.01 * e_const
 
 
-def test_interleave3_diagonal_positions():
-    """``return_diagonal`` gives each row's diagonal slot in ``data`` (-1 where the row has none)."""
-    from geo_relight import solvers
-
-    rng = np.random.default_rng(4)
-    n = 120
-    mats = [_sym_without_one_diagonal(rng, n, 0.05, 7) for _ in range(3)]
-    big, pos = solvers.interleave3(mats, rng.random(n) + 0.1, return_diagonal=True)
-    diag = big.diagonal()
-    assert np.all(pos[[21, 22, 23]] == -1)  # pixel 7 has no diagonal entry in any block
-    have = pos >= 0
-    np.testing.assert_array_equal(big.data[pos[have]], diag[have])
-    row = np.repeat(np.arange(3 * n), np.diff(big.indptr))
-    np.testing.assert_array_equal(big.indices[pos[have]], row[pos[have]])
-
-
 def test_grid_multigrid_preconditions_a_biharmonic_grid_system():
     """V-cycle PCG on (fidelity + biharmonic) of a 60x45 grid: the direct solution, in far fewer steps than Jacobi."""
     import scipy.sparse.linalg as sla
@@ -705,8 +689,8 @@ def test_interleaved3_operator_matches_the_assembled_matrix():
         solvers.Interleaved3(mats[:2], c)
 
 
-def test_two_grid_solver_same_answer_on_operator_and_matrix():
-    """The two-grid PCG gives the same solution for the assembled matrix and the (planar) operator."""
+def test_two_grid_solver_gives_the_direct_solution():
+    """Two-grid PCG on the planar operator: the direct solution of the assembled matrix, on interleaved vectors."""
     from geo_relight import solvers
 
     rng = np.random.default_rng(7)
@@ -723,13 +707,14 @@ def test_two_grid_solver_same_answer_on_operator_and_matrix():
     for j, m_ in enumerate(mats):
         blocks[:, j, j] = m_.diagonal()
     rhs = rng.standard_normal(3 * n)
-    x_mat = solvers.two_grid_solver(big.astype(np.float32), blocks, (h, w))(rhs, None, 1e-6, 200)
-    x_op = solvers.two_grid_solver(solvers.Interleaved3(mats, wgt), blocks, (h, w))(rhs, None, 1e-6, 200)
+    solve = solvers.two_grid_solver(solvers.Interleaved3(mats, wgt), blocks, (h, w))
     from scipy.sparse.linalg import spsolve
 
     ref = spsolve(big.tocsc(), rhs)
-    for x in (x_mat, x_op):
-        assert np.abs(x - ref).max() < 1e-4 * np.abs(ref).max()
+    assert np.abs(solve(rhs, None, 1e-6, 200) - ref).max() < 1e-4 * np.abs(ref).max()
+    assert np.abs(solve(rhs, ref, 1e-6, 200) - ref).max() < 1e-4 * np.abs(ref).max()  # warm start
+    with pytest.raises(TypeError, match="Interleaved3"):
+        solvers.two_grid_solver(big, blocks, (h, w))
 
 
 def test_light_fit_at_a_lower_width_guides_the_full_size_split():
