@@ -560,7 +560,7 @@ def estimate_room_light(
     # the masked light's grid: bilinear weights of the samples (and of every pixel, for the output)
     cell = max(2.0, float(mask_cell) * w)
     nx, ny = int(np.ceil((w - 1) / cell)) + 1, int(np.ceil((h - 1) / cell)) + 1
-    interp_s = _bilinear_matrix(idx % w / cell, idx // w / cell, nx, ny)
+    interp_s = _bilinear_matrix(idx % w / cell, idx // w / cell, nx, ny) if masked_lights else None
     masked = {"node": None, "all": None}  # the masked light's node values (nx * ny,) in the fit being scored
 
     def terms(kind, vecs, p_, n_):
