@@ -271,7 +271,14 @@ class RefineConfig:
         with the viewing ray whose cosine is below this (depth edges,
         grazing surfaces where the linearisation breaks down).
     rtol : float
-        Relative residual of the CG solves of rho, beta and depth.
+        Relative residual of the CG solves of beta and depth.
+    rho_rtol : float
+        Relative residual of the CG solve of rho (eq. 10). 1e-2: its
+        Jacobi-CG needed 34-500 iterations (the cap) on the real frames at
+        1e-3 against 10-12 on the synthetic rooms, its time depending on the
+        content; at 1e-2 it needs 3-259, the refined normals move by
+        0.007-0.045 degrees on the real frames and the error against the
+        truth on rooms seeds 0-3 by at most 0.002 degrees (docs/notes/speed.md).
     noise_adaptive : bool
         Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
         with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
@@ -323,6 +330,7 @@ class RefineConfig:
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
+    rho_rtol: float = 1e-2
     noise_adaptive: bool = True
     noise_floor: float = 0.03
     depth_maxiter: int = 400
@@ -331,7 +339,7 @@ class RefineConfig:
     def __post_init__(self):
         if not isinstance(self.rtv, RTVConfig):
             raise TypeError(f"RefineConfig.rtv must be an RTVConfig, got {type(self.rtv).__name__}")
-        for name in ("tau", "sigma_s", "sigma_d", "rtol"):
+        for name in ("tau", "sigma_s", "sigma_d", "rtol", "rho_rtol"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0, got {v!r}")
@@ -795,7 +803,7 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     valid : (H, W) bool
         Pixels with a data term; ``W_s W_d`` is zero towards invalid pixels.
     config : RefineConfig
-        ``tau``, ``sigma_s``, ``sigma_d``, ``lambda_rho``.
+        ``tau``, ``sigma_s``, ``sigma_d``, ``lambda_rho``, ``rho_rtol``.
 
     Returns
     -------
@@ -825,7 +833,7 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     diag = dw + lam * np.asarray(r.multiply(r).sum(axis=0)).ravel()
     if x0 is None:
         x0 = np.where(v, s / np.where(np.abs(hh) > 1e-6, hh, 1.0), 1.0)
-    x = _cg(op, b, np.asarray(x0, np.float64).ravel(), config.rtol, maxiter=500, diag=diag)
+    x = _cg(op, b, np.asarray(x0, np.float64).ravel(), config.rho_rtol, maxiter=500, diag=diag)
     return x.reshape(h, w)
 
 

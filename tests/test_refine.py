@@ -322,6 +322,7 @@ def test_refine_depth_rejects_bad_inputs(which, value, exc, match):
         ({"normal_shading_r2": 2.0}, ValueError, "normal_shading_r2"),
         ({"normal_shading_sigma": 0.0}, ValueError, "normal_shading_sigma"),
         ({"n_outer": -1}, ValueError, "n_outer"),
+        ({"rho_rtol": 0.0}, ValueError, "rho_rtol"),
         ({"rtv": {"lam": 1}}, TypeError, "RTVConfig"),
     ],
 )
@@ -453,3 +454,18 @@ def test_shading_normals_rejects_bad_parameters(kwargs, match):
         R.shading_normals(s, n[:, :-1], depth, inside)
     with pytest.raises(ValueError, match="valid must be a bool array"):
         R.shading_normals(s, n, depth, inside.astype(float))
+
+
+def test_albedo_solve_tolerance_is_its_own():
+    """``rho_rtol`` sets the rho solve's tolerance only: a tight one gives the same albedo to within it."""
+    rng = np.random.default_rng(2)
+    h, w = 40, 50
+    s = np.clip(0.5 + 0.1 * rng.standard_normal((h, w)), 0.05, None)
+    s[:, 25:] *= 2.0  # an albedo edge
+    hh = np.full((h, w), 0.8)
+    depth = np.full((h, w), 1500.0)
+    valid = np.ones((h, w), bool)
+    loose = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(rho_rtol=1e-2))
+    tight = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(rho_rtol=1e-8))
+    assert np.abs(loose - tight).max() < 0.05 * np.abs(tight).max()
+    assert np.all(np.isfinite(loose)) and abs(np.median(tight[:, 30:]) / np.median(tight[:, :20]) - 2.0) < 0.2
