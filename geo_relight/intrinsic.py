@@ -295,9 +295,10 @@ class IntrinsicConfig:
     room_light_max_width : int
         ``max_width`` of :func:`estimate_room_light`: the fit works on the
         image block-averaged to at most this width (its outputs are resized
-        back). 320 halves the fit's time at 640x480 (the stage's critical
-        path: it runs beside the assembly) with the same quality on the
-        tuning seeds 4-5 of every family and on Sintel (docs/notes/speed.md).
+        back). 320: the fit runs beside the assembly and is the stage's
+        critical path at 640x480; at half the width it takes about half the
+        time for the same quality on the tuning rooms and on Sintel
+        (measurements in docs/notes/speed.md).
     room_light_kinds : tuple of str
         ``kinds`` of :func:`estimate_room_light` (``"point"``, ``"directional"``).
     shadow_prior : float

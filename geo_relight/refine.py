@@ -273,12 +273,11 @@ class RefineConfig:
     rtol : float
         Relative residual of the CG solves of beta and depth.
     rho_rtol : float
-        Relative residual of the CG solve of rho (eq. 10). 1e-2: its
-        Jacobi-CG needed 34-500 iterations (the cap) on the real frames at
-        1e-3 against 10-12 on the synthetic rooms, its time depending on the
-        content; at 1e-2 it needs 3-259, the refined normals move by
-        0.007-0.045 degrees on the real frames and the error against the
-        truth on rooms seeds 0-3 by at most 0.002 degrees (docs/notes/speed.md).
+        Relative residual of the CG solve of rho (eq. 10), 1e-2: on real
+        frames its Jacobi-CG is far stiffer than on the synthetic rooms (its
+        cost follows the content, not the pixel count), and the refined
+        normals hardly depend on the last digits of rho (measurements in
+        docs/notes/speed.md).
     noise_adaptive : bool
         Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
         with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
