@@ -1108,18 +1108,20 @@ def decompose(
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
     del a, b, w_hs  # memory: in l_h
-    dw = sp.diags(w_iw)
-    a_rr = (dw + cfg.lambda_s * l_r + cfg.lambda_a * sp.diags(w_iw)).tocsr()  # + the absolute prior on rho
-    a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
+    # the diagonal terms go into the stored diagonals (solvers.plus_diagonal: scipy's sparse "+" merges the
+    # whole matrix); same values, in the same order, as dw + lambda L + diag(...)
+    plus_diag = solvers.plus_diagonal
+    # a_rr carries the absolute prior on rho (lambda_a)
+    a_rr = plus_diag(plus_diag(cfg.lambda_s * l_r, w_iw, inplace=True), cfg.lambda_a * w_iw, inplace=True)
+    a_ss = plus_diag(plus_diag(cfg.lambda_s * cfg.gamma_s * l_s, w_iw, inplace=True), ridge, inplace=True)
     del l_s  # memory: in a_ss
     w_sh = None
     if cfg.lambda_sh > 0 and measured.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
         # global geometric shading prior: lambda_sh (1 - C_B) (s - log SH(n))^2 on pixels with normals
         w_sh = cfg.lambda_sh * measured.ravel() * (1.0 - cbf)
-        a_ss = (a_ss + sp.diags(w_sh)).tocsr()
-    a_hh = (
-        dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
-    ).tocsr()
+        a_ss = plus_diag(a_ss, w_sh, inplace=True)
+    a_hh = plus_diag(plus_diag(cfg.lambda_s * cfg.gamma_h * l_h, w_iw, inplace=True),
+                     cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge, inplace=True)
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
     # the matrix sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I) as an operator on its three
     # blocks, never assembled (values in float32: the solver iterates in float32; the 3x3 blocks below

@@ -865,7 +865,9 @@ def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig 
     ones_y = np.ones((h, w))
     ones_y[-1] = 0.0
     lap = _weighted_laplacian(ones_x, ones_y)
-    a = config.lambda_beta1 * lap + sp.diags(v.ravel().astype(np.float64) + config.lambda_beta2)
+    from .solvers import plus_diagonal
+
+    a = plus_diagonal(config.lambda_beta1 * lap, v.ravel().astype(np.float64) + config.lambda_beta2, inplace=True)
     b = np.where(v, r, 0.0).ravel()
     x = _cg(a.tocsr(), b, b / (1.0 + config.lambda_beta2), config.rtol, maxiter=500)
     return x.reshape(h, w)
@@ -1079,12 +1081,15 @@ def _laplacian_5pt(h: int, w: int) -> sp.csr_matrix:
 _MULTIGRID_PIXELS = 640 * 480 * 1.5  # "auto" depth solver: the V-cycle above this (RefineConfig.depth_solver)
 
 
-def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None, precond=None):
+def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, ltl, cx, cy, fid_w=None, precond=None):
     """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``.
 
-    Returns the new depth and the preconditioner used (``precond``, or the
-    V-cycle built on this step's matrix if the config asks for one), for the next step.
+    ``ltl`` is ``L_e^T L_e`` (the same for every step). Returns the new depth and the
+    preconditioner used (``precond``, or the V-cycle built on this step's matrix if the
+    config asks for one), for the next step.
     """
+    from .solvers import plus_diagonal
+
     h, w = z.shape
     n = h * w
     zu, zv = _fdiff(z)
@@ -1101,9 +1106,8 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid
     rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
     f = np.ones(n) if fid_w is None else fid_w.ravel()
     lam2 = cfg.lambda_d2 * (w / 640.0) ** 4  # the paper's weight is for 640-wide frames (see RefineConfig)
-    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + lam2 * (lap.T @ lap)
+    lhs = (plus_diagonal((a.T @ a).tocsr(), cfg.lambda_d1 * f, inplace=True) + lam2 * ltl).tocsr()
     rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
-    lhs = lhs.tocsr()
     multigrid = cfg.depth_solver == "multigrid" or (cfg.depth_solver == "auto" and n > _MULTIGRID_PIXELS)
     if precond is None and multigrid:
         from .solvers import grid_multigrid
@@ -1317,6 +1321,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     t = time.perf_counter()
     ex, ey = _edge_links(z_fill, config.edge_jump)
     lap = _weighted_laplacian(ex, ey)
+    ltl = (lap.T @ lap).tocsr()
     cx, cy = _diff_ops(h, w)
     z = z_fill.copy()
     z0 = z_fill
@@ -1337,7 +1342,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
         data_w = config.data_scale * (vx & (view > config.min_view_cos)).astype(np.float64)
-        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy,
+        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, ltl, cx, cy,
                                  fid_w, precond)
     timings["depth"] = time.perf_counter() - t
 

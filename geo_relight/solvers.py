@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
 __all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "Interleaved3", "interleave3",
-           "two_grid_solver", "grid_multigrid"]
+           "plus_diagonal", "two_grid_solver", "grid_multigrid"]
 
 log = logging.getLogger("geo_relight.intrinsic")
 
@@ -105,6 +105,32 @@ def _row_block(a: sp.csr_matrix, sl: slice, dtype) -> sp.csr_matrix:
                           shape=(sl.stop - sl.start, a.shape[1]), copy=False)
     block.has_sorted_indices = a.has_sorted_indices
     return block
+
+
+def plus_diagonal(m, d, *, inplace: bool = False) -> sp.csr_matrix:
+    """``m + diag(d)`` for a CSR matrix, added into its stored diagonal entries.
+
+    The same values as scipy's ``m + sp.diags(d)`` (each diagonal entry is one
+    addition either way), without its general sparse merge, which costs as
+    much as a product on the intrinsic and depth systems (0.3-0.4 s per stage at
+    640x480). Falls back to the merge when some diagonal entry is not stored.
+    ``inplace=True`` adds into ``m``'s own values (for a temporary such as
+    ``lambda * L``) when ``m`` is a canonical float64 CSR matrix.
+    """
+    n = m.shape[0]
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ValueError(f"plus_diagonal needs a square matrix, got {m.shape}")
+    d = np.broadcast_to(np.asarray(d, dtype=np.float64), (n,))
+    if not (sp.isspmatrix_csr(m) or isinstance(m, sp.csr_array)) or not m.has_canonical_format:
+        m, inplace = sp.csr_matrix(m, copy=True), True
+        m.sum_duplicates()
+    rows = np.repeat(np.arange(n), np.diff(m.indptr))
+    pos = np.flatnonzero(m.indices == rows)
+    if pos.size != n:
+        return (m + sp.diags(d)).tocsr()
+    out = m if inplace and m.dtype == np.float64 else m.astype(np.result_type(m.dtype, np.float64), copy=True)
+    out.data[pos] += d
+    return out
 
 
 def interleave3(mats, coupling: np.ndarray, dtype=np.float64):
@@ -233,12 +259,55 @@ class Interleaved3:
         ``P^T A P = interleave3([Q^T mats[j] Q], Q^T coupling)``, because ``Q^T diag(c) Q`` is the
         diagonal of the aggregates' summed couplings.
         """
+        return self.galerkin_and_prolonged(aggregates, n_coarse, dtype)[0]
+
+    def galerkin_and_prolonged(self, aggregates: np.ndarray, n_coarse: int, dtype=None):
+        """:meth:`galerkin` and the three ``mats[j] @ Q`` it is made of, ``(n, n_coarse)`` CSR each.
+
+        ``A P e`` is then ``mats[j] Q e_j + coupling * sum_{i != j} (Q e)_i`` per block ``j``: the
+        two-grid cycle updates ``A x`` after its coarse correction with these (a third to a sixth
+        of the fine blocks' nonzeros) instead of a second product with ``A``.
+        """
         dtype = self.dtype if dtype is None else np.dtype(dtype)
-        q = sp.csr_matrix((np.ones(self.n, dtype=dtype), (np.arange(self.n), aggregates)), shape=(self.n, n_coarse))
+        q = _aggregation_matrix(np.asarray(aggregates), n_coarse, dtype)
         qt = q.T.tocsr()
-        coarse = [(qt @ (m_.astype(dtype, copy=False) @ q)).tocsr() for m_ in self.mats]
+        mq = [(m_.astype(dtype, copy=False) @ q).tocsr() for m_ in self.mats]
+        coarse = [(qt @ m_).tocsr() for m_ in mq]
         c_sum = np.bincount(aggregates, weights=self.coupling.astype(np.float64), minlength=n_coarse)
-        return interleave3(coarse, c_sum, dtype=dtype)
+        return interleave3(coarse, c_sum, dtype=dtype), mq
+
+
+def _aggregation_matrix(aggregates: np.ndarray, n_coarse: int, dtype) -> sp.csr_matrix:
+    """The (n, n_coarse) 0/1 CSR matrix ``Q[p, aggregates[p]] = 1``, written straight into its arrays."""
+    n = aggregates.size
+    return sp.csr_matrix((np.ones(n, dtype=dtype), aggregates.astype(np.int32), np.arange(n + 1, dtype=np.int32)),
+                         shape=(n, n_coarse))
+
+
+def _inverse_3x3(b: np.ndarray) -> np.ndarray:
+    """Inverses of (n, 3, 3) matrices by the adjugate over the determinant.
+
+    By hand because ``numpy.linalg.inv`` loops LAPACK over the stack: 0.3 s for the
+    307k blocks of a 640x480 frame, about ten times this vectorised formula. The
+    blocks it serves (the two-grid smoother's diagonal blocks) are SPD and diagonally
+    dominant, so the determinant is far from 0.
+    """
+    a00, a01, a02 = b[:, 0, 0], b[:, 0, 1], b[:, 0, 2]
+    a10, a11, a12 = b[:, 1, 0], b[:, 1, 1], b[:, 1, 2]
+    a20, a21, a22 = b[:, 2, 0], b[:, 2, 1], b[:, 2, 2]
+    out = np.empty_like(b)
+    out[:, 0, 0] = a11 * a22 - a12 * a21
+    out[:, 1, 0] = a12 * a20 - a10 * a22
+    out[:, 2, 0] = a10 * a21 - a11 * a20
+    out[:, 0, 1] = a02 * a21 - a01 * a22
+    out[:, 1, 1] = a00 * a22 - a02 * a20
+    out[:, 2, 1] = a01 * a20 - a00 * a21
+    out[:, 0, 2] = a01 * a12 - a02 * a11
+    out[:, 1, 2] = a02 * a10 - a00 * a12
+    out[:, 2, 2] = a00 * a11 - a01 * a10
+    det = a00 * out[:, 0, 0] + a01 * out[:, 1, 0] + a02 * out[:, 2, 0]
+    out /= det[:, None, None]
+    return out
 
 
 def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
@@ -249,6 +318,11 @@ def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
     fields constant on ``f x f`` pixel blocks (piecewise-constant aggregation,
     one aggregate per block and unknown); its Galerkin operator ``P^T A P`` is
     factorised once with SuperLU. ``f`` keeps the coarse grid under ~20k pixels.
+    After the coarse correction ``x += P e`` the cycle updates ``A x`` by
+    ``A P e`` (:meth:`Interleaved3.galerkin_and_prolonged`: the blocks times
+    the aggregation, a third to a sixth of their nonzeros) instead of
+    multiplying by ``A`` again: two products with ``A`` per CG iteration, not
+    three, with the same iterates up to float32 rounding.
 
     Parameters
     ----------
@@ -275,22 +349,33 @@ def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
     hc, wcn = -(-h // f), -(-w // f)
     agg_idx = ((np.arange(h)[:, None] // f) * wcn + (np.arange(w)[None, :] // f)).ravel()
     # planar fine unknowns j n + p -> interleaved coarse unknowns 3 agg(p) + j
-    col = (3 * agg_idx[:, None] + np.arange(3)[None, :]).ravel()
-    rows = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel()
+    nc = hc * wcn
     lu_dtype = np.float32 if _COARSE_SINGLE else np.float64
-    p = sp.csr_matrix((np.ones(3 * n, dtype=lu_dtype), (rows, col)), shape=(3 * n, 3 * hc * wcn))
-    pt = p.T.tocsr()
-    ac = big.galerkin(agg_idx, hc * wcn, lu_dtype).tocsc()
+    # P^T as CSR straight from the aggregates: coarse row 3 a + j sums the planar fine entries j n + p, p in a
+    order = np.argsort(agg_idx, kind="stable")
+    pt_indptr = np.zeros(3 * nc + 1, dtype=np.int64)
+    counts = np.bincount(agg_idx, minlength=nc)
+    np.cumsum(np.repeat(counts, 3), out=pt_indptr[1:])
+    sorted_agg = agg_idx[order]
+    starts = np.searchsorted(sorted_agg, np.arange(nc))
+    pt_indices = np.empty(3 * n, dtype=np.int64)
+    for j in range(3):  # row 3 a + j holds the pixels of a (in pixel order), shifted by j n
+        dest = pt_indptr[3 * sorted_agg + j] + (np.arange(n) - starts[sorted_agg])
+        pt_indices[dest] = order + j * n
+    pt = sp.csr_matrix((np.ones(3 * n, dtype=np.float32), pt_indices.astype(np.int32), pt_indptr.astype(np.int32)),
+                       shape=(3 * nc, 3 * n))
+    ac, mq = big.galerkin_and_prolonged(agg_idx, nc, lu_dtype)
+    ac = ac.tocsc()
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     log.debug("two-grid: coarse %d unknowns, %d nonzeros, LU %d + %d", ac.shape[0], ac.nnz, lu.L.nnz, lu.U.nnz)
+    mq = [m_.astype(np.float32, copy=False) for m_ in mq]
+    coupling = big.coupling.astype(np.float32, copy=False)
     # damped 3x3 block-Jacobi as (3, 3, n): the smoothing is nine contiguous multiply-adds (3x faster
     # than an einsum over (n, 3, 3)). The iterations run in float32 (memory-bound products, rtol >=
     # 1e-5), and so does the coarse factorisation (a preconditioner: same iteration counts, half the
     # memory).
-    binv = np.ascontiguousarray((0.6 * np.linalg.inv(blocks)).astype(np.float32).transpose(1, 2, 0))
+    binv = np.ascontiguousarray((0.6 * _inverse_3x3(blocks)).astype(np.float32).transpose(1, 2, 0))
     matvec = big.matvec_planar
-    p = p.astype(np.float32)
-    pt = pt.astype(np.float32)
     pixel_slices = row_slices(n, n_threads())
 
     def smooth(r):
@@ -308,10 +393,27 @@ def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
         in_parallel(part, pixel_slices)
         return out.ravel()
 
+    def prolong(e):  # P e on planar vectors: each pixel takes its aggregate's three values
+        return np.ascontiguousarray(e.reshape(nc, 3)[agg_idx].T)  # (3, n)
+
+    def coarse_solve(r):
+        return lu.solve((pt @ r).astype(lu_dtype)).astype(np.float32)
+
     def cycle(r):
         x = smooth(r)
-        x += p @ lu.solve((pt @ (r - matvec(x))).astype(lu_dtype)).astype(np.float32)
-        x += smooth(r - matvec(x))
+        ax = matvec(x)
+        e = coarse_solve(r - ax)
+        pe = prolong(e)
+        x += pe.ravel()
+        # A x after the correction: A x_s + A P e, with A P e from the blocks' M_j Q (no second product with A)
+        ax3, e3, pe_total = ax.reshape(3, n), e.reshape(nc, 3), pe[0] + pe[1] + pe[2]
+
+        def part(j):
+            ax3[j] += mq[j] @ np.ascontiguousarray(e3[:, j])
+            ax3[j] += coupling * (pe_total - pe[j])
+
+        in_parallel(part, range(3))
+        x += smooth(r - ax)
         return x
 
     m = sla.LinearOperator((3 * n, 3 * n), matvec=cycle, dtype=np.float32)
@@ -322,7 +424,7 @@ def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
 
     def solve(rhs, x0=None, tol=3e-4, maxiter=400, what="gray system"):
         rhs = planar(rhs)
-        x0 = p @ lu.solve((pt @ rhs).astype(lu_dtype)).astype(np.float32) if x0 is None else planar(x0)
+        x0 = prolong(coarse_solve(rhs)).ravel() if x0 is None else planar(x0)
         x = cg(a_op, rhs, x0, m, tol, maxiter, what).astype(np.float64)
         return x.reshape(3, n).T.ravel()
 

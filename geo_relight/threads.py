@@ -21,7 +21,7 @@ import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap"]
+__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap", "background"]
 
 #: Environment variable that caps the library's threads.
 ENV = "GEO_RELIGHT_THREADS"
@@ -58,6 +58,7 @@ def n_threads(cap: int | None = None) -> int:
 
 _PREFIX = "geo_relight-worker"
 _POOL: ThreadPoolExecutor | None = None
+_BACKGROUND: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
 
@@ -72,8 +73,8 @@ def pool() -> ThreadPoolExecutor:
 
 def _forget_pool() -> None:
     # a forked child (multiprocessing, Dask workers) has no threads behind the parent's pool
-    global _POOL, _POOL_LOCK
-    _POOL, _POOL_LOCK = None, threading.Lock()
+    global _POOL, _POOL_LOCK, _BACKGROUND
+    _POOL, _POOL_LOCK, _BACKGROUND = None, threading.Lock(), None
 
 
 if hasattr(os, "register_at_fork"):
@@ -124,3 +125,37 @@ def imap(fn, items, ahead: int | None = None):
     finally:
         for fut in queue:
             fut.cancel()
+
+
+class _Deferred:
+    """A call made when its result is asked for (:func:`background` on one thread)."""
+
+    def __init__(self, fn, args, kwargs):
+        self._call = (fn, args, kwargs)
+        self._done = False
+        self._value = None
+
+    def result(self):
+        if not self._done:
+            fn, args, kwargs = self._call
+            self._value, self._done, self._call = fn(*args, **kwargs), True, None
+        return self._value
+
+
+def background(fn, *args, **kwargs):
+    """Start ``fn(*args, **kwargs)`` on a thread of its own, beside the pool; ``.result()`` waits for it.
+
+    For a whole step that the next one does not need (the lighting stage's
+    segmentation while the intrinsic stage runs): the pool's workers stay free
+    for :func:`in_parallel`, and the step's own parallel pieces run serially on
+    its thread. With one thread (``GEO_RELIGHT_THREADS=1``) or from a worker
+    thread the call is deferred to ``.result()``, i.e. runs where it used to.
+    Errors are raised by ``.result()``.
+    """
+    global _BACKGROUND
+    if _serial():
+        return _Deferred(fn, args, kwargs)
+    with _POOL_LOCK:
+        if _BACKGROUND is None:
+            _BACKGROUND = ThreadPoolExecutor(max_workers=1, thread_name_prefix=_PREFIX + "-background")
+        return _BACKGROUND.submit(fn, *args, **kwargs)

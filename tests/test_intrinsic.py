@@ -689,6 +689,56 @@ def test_interleaved3_operator_matches_the_assembled_matrix():
         solvers.Interleaved3(mats[:2], c)
 
 
+def test_prolonged_blocks_give_a_times_p():
+    """``galerkin_and_prolonged``: ``mats[j] Q e_j + c (sum_i (Q e)_i - (Q e)_j)`` is ``A P e``; ``P^T A P``."""
+    from geo_relight import solvers
+
+    rng = np.random.default_rng(8)
+    n, nc = 120, 15
+    mats = [_sym_without_one_diagonal(rng, n, 0.05, 9) for _ in range(3)]
+    c = rng.random(n) + 0.1
+    op = solvers.Interleaved3(mats, c, dtype=np.float64)
+    agg = rng.integers(0, nc, n)
+    agg[:nc] = np.arange(nc)
+    ac, mq = op.galerkin_and_prolonged(agg, nc)
+    q = sp.csr_matrix((np.ones(3 * n), (np.arange(3 * n), (3 * agg[:, None] + np.arange(3)).ravel())),
+                      shape=(3 * n, 3 * nc))
+    big = solvers.interleave3(mats, c)
+    e = rng.standard_normal(3 * nc)
+    qe = e.reshape(nc, 3)[agg]
+    ape = np.stack([mq[j] @ e.reshape(nc, 3)[:, j] + c * (qe.sum(1) - qe[:, j]) for j in range(3)], 1).ravel()
+    np.testing.assert_allclose(ape, big @ (q @ e), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ac.toarray(), (q.T @ big @ q).toarray(), rtol=1e-12, atol=1e-12)
+
+
+def test_plus_diagonal_equals_the_sparse_sum():
+    """``plus_diagonal``: the values of ``m + diags(d)``; a missing stored diagonal entry takes scipy's merge."""
+    from geo_relight import solvers
+
+    rng = np.random.default_rng(9)
+    m = _sym_without_one_diagonal(rng, 40, 0.1, 3)
+    d = rng.random(40)
+    np.testing.assert_array_equal(solvers.plus_diagonal(m, d).toarray(), (m + sp.diags(d)).toarray())  # fallback
+    full = (m + sp.identity(40)).tocsr()
+    before = full.toarray()
+    out = solvers.plus_diagonal(full, d)
+    np.testing.assert_array_equal(out.toarray(), (full + sp.diags(d)).toarray())
+    np.testing.assert_array_equal(full.toarray(), before)  # not in place unless asked
+    solvers.plus_diagonal(full, d, inplace=True)
+    np.testing.assert_array_equal(full.toarray(), out.toarray())
+    with pytest.raises(ValueError, match="square"):
+        solvers.plus_diagonal(sp.csr_matrix((3, 4)), np.ones(3))
+
+
+def test_inverse_3x3_matches_numpy():
+    from geo_relight.solvers import _inverse_3x3
+
+    rng = np.random.default_rng(10)
+    a = rng.standard_normal((500, 3, 3))
+    b = a @ a.transpose(0, 2, 1) + 3 * np.eye(3)
+    np.testing.assert_allclose(_inverse_3x3(b), np.linalg.inv(b), rtol=1e-10, atol=1e-12)
+
+
 def test_two_grid_solver_gives_the_direct_solution():
     """Two-grid PCG on the planar operator: the direct solution of the assembled matrix, on interleaved vectors."""
     from geo_relight import solvers

@@ -18,3 +18,24 @@ def test_bad_env_is_a_clear_error(monkeypatch, bad):
     monkeypatch.setenv(threads.ENV, bad)
     with pytest.raises(ValueError, match="GEO_RELIGHT_THREADS must be an integer >= 1"):
         threads.n_threads()
+
+
+def test_background_runs_beside_the_caller_and_defers_on_one_thread(monkeypatch):
+    import threading
+
+    monkeypatch.setenv(threads.ENV, "2")
+    main = threading.current_thread().name
+    job = threads.background(lambda a, b=0: (threading.current_thread().name, a + b), 1, b=2)
+    name, value = job.result()
+    assert value == 3 and name != main and name.startswith("geo_relight-worker")
+
+    def boom():
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        threads.background(boom).result()
+    monkeypatch.setenv(threads.ENV, "1")
+    calls = []
+    job = threads.background(lambda: calls.append(threading.current_thread().name) or len(calls))
+    assert calls == []  # deferred: nothing runs until the result is asked for
+    assert job.result() == 1 and job.result() == 1 and calls == [main]
