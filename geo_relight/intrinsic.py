@@ -664,8 +664,19 @@ def lle_weights(
 
     solvers.in_parallel(part, solvers.row_slices(m, max(solvers.n_threads(), -(-m // 65536))))
     w /= w.sum(axis=1, keepdims=True)
-    rows = np.repeat(np.arange(m), k)
-    return sp.csr_matrix((w.ravel(), (rows, nbr.ravel())), shape=(m, m))
+    # k entries per row: the CSR arrays directly (no COO conversion), columns sorted as tocsr() would
+    out = sp.csr_matrix((w.ravel(), nbr.ravel(), np.arange(0, m * k + 1, k)), shape=(m, m))
+    out.sort_indices()
+    return out
+
+
+def _lift_rows(m_: sp.csr_matrix, idx: np.ndarray, n: int) -> sp.csr_matrix:
+    """The (n, n) CSR matrix with ``m_[i, j]`` at ``(idx[i], idx[j])``, ``idx`` increasing."""
+    counts = np.zeros(n, dtype=np.int64)
+    counts[idx] = np.diff(m_.indptr)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    return sp.csr_matrix((m_.data, idx[m_.indices], indptr), shape=(n, n))
 
 
 # ----------------------------------------------------------------------------
@@ -1066,18 +1077,14 @@ def decompose(
         pts = backproject(depth, intrinsics, geo).astype(np.float64).reshape(n, 3)[geo_idx]
         nn = normals.reshape(n, 3)[geo_idx]
         nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
-        wl = lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale).tocoo()
-        lle_full = sp.coo_matrix(
-            (wl.data, (geo_idx[wl.row], geo_idx[wl.col])), shape=(n, n)
-        ).tocsr()
+        lle_full = _lift_rows(lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale),
+                              geo_idx, n)
         is_geo = np.zeros(n, dtype=bool)
         is_geo[geo_idx] = True
         wn = lle_full + sp.diags((~is_geo).astype(np.float64)) @ avg
         if cfg.gamma_nl > 0:
-            wl2 = lle_weights(
-                pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.nonlocal_normal_scale
-            ).tocoo()
-            wn2 = sp.coo_matrix((wl2.data, (geo_idx[wl2.row], geo_idx[wl2.col])), shape=(n, n)).tocsr()
+            wn2 = _lift_rows(lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg,
+                                         normal_scale=cfg.nonlocal_normal_scale), geo_idx, n)
             m_nl = (sp.diags(is_geo.astype(np.float64)) - wn2).tocsr()
     else:
         is_geo = np.zeros(n, dtype=bool)
@@ -1085,7 +1092,7 @@ def decompose(
     m_s = (sp.identity(n, format="csr") - wn).tocsr()
     if cfg.gamma_nl <= 0 or not is_geo.any():
         m_nl = None
-    wl = lle_full = wl2 = wn2 = None  # memory: in m_s / m_nl now (the stage's peak is in the assembly below)
+    lle_full = wn2 = None  # memory: in m_s / m_nl now (the stage's peak is in the assembly below)
     timings["lle"] = time.perf_counter() - t1
 
     # --- reliable region N_b (eq. 22) -----------------------------------------

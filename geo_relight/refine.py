@@ -1269,13 +1269,16 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
                       stacklevel=2)
     h, w = d_in.shape
 
-    # 1. structure image (eqs. 1-4)
+    # 1. structure image (eqs. 1-4), on a thread of its own while steps 2 and 4's normals (depth only) run
     t = time.perf_counter()
     luma = luminance(rgb)
     scale = float(np.percentile(luma[valid], 99)) if valid.any() else 1.0
     scale = scale if scale > 1e-8 else 1.0
+    rtv_job = None
     if structure is None:
-        structure = rtv_smooth(luma / scale, config.rtv).astype(np.float64)
+        from .threads import background
+
+        rtv_job = background(rtv_smooth, luma / scale, config.rtv)
     else:
         structure = _check_image(structure, "structure")
         if structure.shape != (h, w):
@@ -1295,6 +1298,20 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     z_fill = _prefilter(z_fill, valid, config)
     timings["fill"] = time.perf_counter() - t
 
+    # the normals of step 4 (they need the depth only)
+    t = time.perf_counter()
+    if config.albedo_normals == "side_window":
+        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
+                                    radius=scale_window(config.normal_window, w),
+                                    blend=config.normal_blend).astype(np.float64)
+    else:
+        n_cur = depth_to_normals(z_fill, intrinsics)
+    t_normals = time.perf_counter() - t
+    if rtv_job is not None:
+        t = time.perf_counter()
+        structure = rtv_job.result().astype(np.float64)
+        timings["rtv"] += time.perf_counter() - t  # what the stage waited for it (or ran it, on one thread)
+
     # 3. SH-1 lighting with rho = 1, beta = 0 (eq. 6)
     t = time.perf_counter()
     fit_mask = valid & (np.linalg.norm(normals_raw, axis=-1) > 0.5)
@@ -1303,13 +1320,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     timings["sh"] = time.perf_counter() - t
 
     # 4. rho (eq. 10) and beta on the current normals
-    t = time.perf_counter()
-    if config.albedo_normals == "side_window":
-        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
-                                    radius=scale_window(config.normal_window, w),
-                                    blend=config.normal_blend).astype(np.float64)
-    else:
-        n_cur = depth_to_normals(z_fill, intrinsics)
+    t = time.perf_counter() - t_normals
     shade = h0 + n_cur @ h1
     rho = estimate_albedo(structure, shade, z_fill, valid, config)
     timings["rho"] = time.perf_counter() - t

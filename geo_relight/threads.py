@@ -11,7 +11,10 @@ the cores.
 one step over it (NumPy, SciPy's sparse kernels, OpenCV and Open3D release
 the GIL in their C loops). Called from a pool thread they run serially, so a
 task on the pool (the intrinsic stage's light fit) can use them without
-waiting on its own pool.
+waiting on its own pool. :func:`background` runs a whole step that the next
+one does not need on a thread of its own (the structure image beside the
+depth fill, the segmentation beside the intrinsic stage, a new light's
+ray-casting scene beside the hole fill).
 """
 
 from __future__ import annotations
