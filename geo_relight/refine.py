@@ -278,6 +278,12 @@ class RefineConfig:
         cost follows the content, not the pixel count), and the refined
         normals hardly depend on the last digits of rho (measurements in
         docs/notes/speed.md).
+    rho_two_grid_after : int
+        Jacobi-CG iterations of the rho solve after which, not yet at
+        ``rho_rtol``, it goes on preconditioned by a two-grid cycle
+        (:func:`_rho_two_grid`): the rooms need 3-12 iterations, most real
+        frames 10-90, and a few (7-Scenes' kitchen: 259) far more; the
+        two-grid cycle bounds those. 0: the two-grid cycle from the start.
     noise_adaptive : bool
         Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
         with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
@@ -330,6 +336,7 @@ class RefineConfig:
     min_view_cos: float = 0.1
     rtol: float = 1e-3
     rho_rtol: float = 1e-2
+    rho_two_grid_after: int = 60
     noise_adaptive: bool = True
     noise_floor: float = 0.03
     depth_maxiter: int = 400
@@ -369,6 +376,9 @@ class RefineConfig:
             if not (np.isfinite(self.normal_blend) and 0 < self.normal_blend <= MAX_BLEND):
                 raise ValueError(f"RefineConfig.normal_blend must be None or a power in (0, {MAX_BLEND:g}], "
                                  f"got {self.normal_blend!r}")
+        if int(self.rho_two_grid_after) != self.rho_two_grid_after or self.rho_two_grid_after < 0:
+            raise ValueError(
+                f"RefineConfig.rho_two_grid_after must be an integer >= 0, got {self.rho_two_grid_after!r}")
         if int(self.n_outer) != self.n_outer or self.n_outer < 0:
             raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
         if not 0 < self.noise_floor <= 1:
@@ -449,8 +459,11 @@ def _weighted_laplacian(wx: np.ndarray, wy: np.ndarray) -> sp.csr_matrix:
 
 
 def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.ndarray | None = None,
-        dtype=np.float64, m=None, what: str = "solve") -> np.ndarray:
-    """CG warm-started at ``x0``, Jacobi-preconditioned unless ``m`` is given; ``dtype=float32`` halves the traffic."""
+        dtype=np.float64, m=None, what: str = "solve", converged: bool = False):
+    """CG warm-started at ``x0``, Jacobi-preconditioned unless ``m`` is given; ``dtype=float32`` halves the traffic.
+
+    Returns ``x``, or ``(x, reached rtol)`` with ``converged=True``.
+    """
     if m is None:
         if diag is None:
             diag = a.diagonal()
@@ -466,7 +479,7 @@ def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.nd
     log.debug("%s: %d CG iterations (n=%d)", what, count[0], b.size)
     if info > 0:
         log.debug("CG stopped at maxiter=%d before rtol=%g", maxiter, rtol)
-    return x
+    return (x, info == 0) if converged else x
 
 
 def _threaded(a: sp.csr_matrix):
@@ -815,14 +828,18 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     else 0 (eq. 8, with the minus sign the printed equation lacks),
     ``W_d = exp(-|D_p - D_q|^2 / (2 sigma_d^2))`` (eq. 9, D in mm). The
     normal equations ``(diag(H^2) + lambda_rho R^T R) rho = H S`` are solved
-    by Jacobi-CG with ``R^T R`` applied as two sparse products (never formed).
-    Outside ``valid`` the data term is replaced by a weak pull to 1.
+    by Jacobi-CG with ``R^T R`` applied as two sparse products (never formed);
+    if that has not reached ``rho_rtol`` after ``rho_two_grid_after``
+    iterations, CG goes on from there with the assembled matrix and the
+    two-grid preconditioner of :func:`_rho_two_grid`. Outside ``valid`` the
+    data term is replaced by a weak pull to 1.
     """
     s = np.asarray(structure, dtype=np.float64)
     hh = np.asarray(shading, dtype=np.float64)
     h, w = s.shape
     v = np.asarray(valid, dtype=bool)
-    r = _graph_operator(_pair_weights(s, np.asarray(depth_mm, np.float64), v, config), h, w)
+    weights = _pair_weights(s, np.asarray(depth_mm, np.float64), v, config)
+    r = _graph_operator(weights, h, w)
     rt = r.T.tocsr()
     dw = np.where(v, hh**2, 1e-3).ravel()
     b = np.where(v, hh * s, 1e-3).ravel()
@@ -832,8 +849,68 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     diag = dw + lam * np.asarray(r.multiply(r).sum(axis=0)).ravel()
     if x0 is None:
         x0 = np.where(v, s / np.where(np.abs(hh) > 1e-6, hh, 1.0), 1.0)
-    x = _cg(op, b, np.asarray(x0, np.float64).ravel(), config.rho_rtol, maxiter=500, diag=diag)
+    x0 = np.asarray(x0, np.float64).ravel()
+    first = min(int(config.rho_two_grid_after), _RHO_MAXITER)
+    x, done = x0, False
+    if first > 0:
+        x, done = _cg(op, b, x0, config.rho_rtol, maxiter=first, diag=diag, what="rho", converged=True)
+    if not done:
+        a, m = _rho_two_grid(r, rt, dw, lam, _pair_weights_grid(weights), (h, w))
+        x = _cg(a, b, x, config.rho_rtol, maxiter=_RHO_MAXITER - first, m=m, what="rho (two-grid)")
     return x.reshape(h, w)
+
+
+_RHO_MAXITER = 500
+
+
+def _pair_weights_grid(weights) -> tuple[np.ndarray, np.ndarray]:
+    """The 4-neighbour ``W_s W_d`` of :func:`_pair_weights`: to the right (H, W - 1) and below (H - 1, W)."""
+    by = {(dy, dx): wpq for dy, dx, wpq in weights}
+    return by[(0, 1)][:, :-1], by[(1, 0)][:-1, :]
+
+
+def _rho_two_grid(r, rt, dw, lam, couplings, shape, *, factor: int = 3, strength: float = 0.1, damping: float = 0.6):
+    """The assembled rho matrix ``A = diag(dw) + lam R^T R`` and a two-grid preconditioner of it.
+
+    Coarse space: piecewise-constant aggregates, the ``factor x factor`` pixel
+    blocks split into the connected components of their strong couplings
+    (``W_s W_d > strength`` between 4-neighbours), so that no aggregate
+    straddles a structure or depth edge (the aggregates of
+    :func:`geo_relight.baselines.lime_two_grid_solve`); Galerkin ``Q^T A Q``
+    factorised by SuperLU; damped Jacobi before and after (symmetric, an SPD
+    preconditioner). On the dumped rho systems (``rho_rtol`` 1e-2, from the
+    Jacobi-CG start): 7-Scenes' kitchen 259 -> 30 iterations, NYU rgb00000 36
+    -> 10, Sintel 0002 35 -> 9, at 3-4x the cost of a Jacobi iteration each
+    (docs/notes/speed.md). Written by hand for the reasons given there.
+    """
+    import scipy.sparse.linalg as spla_
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = shape
+    n = h * w
+    a = (sp.diags(dw) + lam * (rt @ r)).tocsr()
+    cx, cy = couplings
+    block = (np.arange(h)[:, None] // factor) * (-(-w // factor)) + np.arange(w)[None, :] // factor
+    sx = (cx > strength) & (block[:, :-1] == block[:, 1:])
+    sy = (cy > strength) & (block[:-1] == block[1:])
+    pix = np.arange(n).reshape(h, w)
+    g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
+                       (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
+                        np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
+    nc, lab = connected_components(g, directed=False)
+    q = sp.csr_matrix((np.ones(n), lab, np.arange(n + 1)), shape=(n, nc))
+    qt = q.T.tocsr()
+    lu = spla_.splu((qt @ a @ q).tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    dinv = damping / a.diagonal()
+
+    def cycle(res):
+        x = dinv * res
+        x += lu.solve(qt @ (res - a @ x))[lab]
+        x += dinv * (res - a @ x)
+        return x
+
+    log.debug("rho two-grid: %d aggregates of %d pixels", nc, n)
+    return a, spla_.LinearOperator((n, n), matvec=cycle, dtype=np.float64)
 
 
 def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig = RefineConfig()) -> np.ndarray:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from geo_relight import refine as R
 from geo_relight import sh
@@ -469,3 +470,31 @@ def test_albedo_solve_tolerance_is_its_own():
     tight = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(rho_rtol=1e-8))
     assert np.abs(loose - tight).max() < 0.05 * np.abs(tight).max()
     assert np.all(np.isfinite(loose)) and abs(np.median(tight[:, 30:]) / np.median(tight[:, :20]) - 2.0) < 0.2
+
+
+def test_albedo_two_grid_continuation_reaches_the_same_solution(caplog):
+    """A rho solve still short of ``rho_rtol`` after ``rho_two_grid_after`` Jacobi-CG steps goes on two-grid."""
+    import logging
+
+    rng = np.random.default_rng(3)
+    h, w = 48, 60
+    s = np.clip(0.5 + 0.05 * rng.standard_normal((h, w)), 0.05, None)
+    s[:, 30:] *= 2.0
+    hh = np.full((h, w), 0.05)  # a dim surface: weak data term, a stiff smoothness system
+    depth = np.full((h, w), 1500.0)
+    valid = np.ones((h, w), bool)
+    cfg = dict(rho_rtol=1e-6, lambda_rho=10.0)
+    r = R._graph_operator(R._pair_weights(s, depth, valid, R.RefineConfig(**cfg)), h, w)
+    from scipy.sparse.linalg import spsolve
+
+    exact = spsolve((sp.diags((hh**2).ravel()) + 10.0 * (r.T @ r)).tocsc(), (hh * s).ravel()).reshape(h, w)
+    jacobi = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(**cfg, rho_two_grid_after=500))
+    with caplog.at_level(logging.DEBUG, logger="geo_relight.refine"):
+        switched = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(**cfg, rho_two_grid_after=3))
+        from_start = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(**cfg, rho_two_grid_after=0))
+    assert any("rho (two-grid)" in m for m in caplog.messages)
+    for got in (switched, from_start):
+        assert np.abs(got - exact).max() < 1e-3 * np.abs(exact).max()
+    assert np.abs(jacobi - exact).max() > 1e-3 * np.abs(exact).max()  # 500 Jacobi-CG steps fall short here
+    with pytest.raises(ValueError, match="rho_two_grid_after"):
+        R.RefineConfig(rho_two_grid_after=-1)
