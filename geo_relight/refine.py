@@ -878,10 +878,11 @@ def _rho_two_grid(r, rt, dw, lam, couplings, shape, *, factor: int = 3, strength
     straddles a structure or depth edge (the aggregates of
     :func:`geo_relight.baselines.lime_two_grid_solve`); Galerkin ``Q^T A Q``
     factorised by SuperLU; damped Jacobi before and after (symmetric, an SPD
-    preconditioner). On the dumped rho systems (``rho_rtol`` 1e-2, from the
-    Jacobi-CG start): 7-Scenes' kitchen 259 -> 30 iterations, NYU rgb00000 36
-    -> 10, Sintel 0002 35 -> 9, at 3-4x the cost of a Jacobi iteration each
-    (docs/notes/speed.md). Written by hand for the reasons given there.
+    preconditioner). It cuts the iterations 3-9x on the real frames' rho
+    systems, but each costs 3-4 Jacobi-CG iterations and its set-up more, so
+    it pays only on the stiff ones (docs/notes/speed.md). Written by hand:
+    the split aggregates are LIME's (no library builds them), and pyamg's
+    hierarchies did not pay on these grid systems (ibid.).
     """
     import scipy.sparse.linalg as spla_
     from scipy.sparse.csgraph import connected_components
