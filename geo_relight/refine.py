@@ -323,6 +323,8 @@ class RefineConfig:
     output_normals: str = "side_window"
     normal_window: float = 12.0
     normal_blend: float | None = 0.5
+    data_confidence: float = 0.0
+    data_confidence_sigma: float = 12.0
     normal_shading: float = 0.0
     normal_shading_sigma: float = 12.0
     normal_shading_r2: float = 0.8
@@ -343,7 +345,8 @@ class RefineConfig:
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0, got {v!r}")
         for name in ("lambda_rho", "lambda_beta1", "lambda_beta2", "lambda_d1", "lambda_d2", "data_scale",
-                     "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump", "normal_shading"):
+                     "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump", "normal_shading",
+                     "data_confidence"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and >= 0, got {v!r}")
@@ -359,7 +362,7 @@ class RefineConfig:
             raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
         if not 0 <= self.normal_shading_r2 <= 1:
             raise ValueError(f"RefineConfig.normal_shading_r2 must be in [0, 1], got {self.normal_shading_r2!r}")
-        for name in ("prefilter_window", "normal_window", "normal_shading_sigma"):
+        for name in ("prefilter_window", "normal_window", "normal_shading_sigma", "data_confidence_sigma"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0 pixels, got {v!r}")
@@ -879,6 +882,76 @@ _SN_EDGE = 0.05  # |grad log S| per pixel from which a pixel is taken as an albe
 _SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corrected
 
 
+def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
+    """The local first-order fit ``log S ~ a0(p) + a1(p) . N`` of :func:`shading_normals` (steps 1).
+
+    Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W))``, ``gate`` the pixels
+    used (valid, off edges and depth jumps), ``mse`` the window-weighted mean squared residual of the
+    fit in ``log S`` (NaN off the fitted surfaces), or None when fewer than ``_SN_MIN_PIXELS`` pixels
+    are valid. ``R^2`` is 0 on surfaces smaller than that.
+    """
+    import cv2
+    from scipy import ndimage
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = s.shape
+    z = np.where(np.isfinite(z), z, 0.0)
+    v = vm & (z > 0) & (np.linalg.norm(n0, axis=-1) > 0.5) & (s > 0)
+    if v.sum() < _SN_MIN_PIXELS:
+        return None
+    t = np.log(np.maximum(s, 1e-3))
+    # surfaces: 4-neighbour links without a relative depth jump
+    ex, ey = _edge_links(z, edge_jump)
+    lx = (ex[:, :-1] > 0) & v[:, :-1] & v[:, 1:]
+    ly = (ey[:-1] > 0) & v[:-1] & v[1:]
+    jump = np.zeros((h, w), bool)
+    jump[:, :-1] |= ~lx
+    jump[:, 1:] |= ~lx
+    jump[:-1] |= ~ly
+    jump[1:] |= ~ly
+    gy, gx = np.gradient(t)
+    dil = max(1, int(round(sigma / 6.0)))
+    gate = v & ~ndimage.binary_dilation((np.hypot(gx, gy) >= _SN_EDGE) | (jump & v), iterations=dil)
+    idx = np.arange(h * w).reshape(h, w)
+    rows = np.concatenate([idx[:, :-1][lx], idx[:-1][ly]])
+    cols = np.concatenate([idx[:, 1:][lx], idx[1:][ly]])
+    graph = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(h * w, h * w))
+    _, lab = connected_components(graph, directed=False)
+    lab = np.where(v, lab.reshape(h, w) + 1, 0)
+    # per-pixel moments of b = (1, N) and t over the Gaussian window, inside each surface
+    b = np.concatenate([np.ones((h, w, 1)), n0], -1)
+    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
+    chans = np.stack([b[..., i] * b[..., j] for i, j in pairs] + [b[..., i] * t for i in range(4)] + [t * t], -1)
+    a = np.zeros((h, w, 4))
+    r2 = np.zeros((h, w))
+    mse = np.full((h, w), np.nan)
+    pad = int(math.ceil(3 * sigma)) + 1
+    lab_c, counts = np.unique(lab[lab > 0], return_counts=True)
+    objs = ndimage.find_objects(lab)
+    for k in lab_c[counts >= _SN_MIN_PIXELS]:
+        sl = objs[k - 1]
+        y0, y1 = max(0, sl[0].start - pad), min(h, sl[0].stop + pad)
+        x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
+        own = lab[y0:y1, x0:x1] == k
+        m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
+        mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
+                        for c in range(chans.shape[-1])], -1)[own]
+        mm = np.zeros((len(mom), 4, 4))
+        for c, (i, j) in enumerate(pairs):
+            mm[:, i, j] = mm[:, j, i] = mom[:, c]
+        vt = mom[:, 10:14]
+        stt = mom[:, 14]
+        m00 = np.maximum(mm[:, 0, 0], 1e-12)
+        reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+        ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+        ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
+        sst = stt - vt[:, 0] ** 2 / m00
+        a[y0:y1, x0:x1][own] = ak
+        r2[y0:y1, x0:x1][own] = np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)
+        mse[y0:y1, x0:x1][own] = np.maximum(ssr, 0.0) / m00
+    return t, a, r2, gate, mse
+
+
 def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarray, valid: np.ndarray, *,
                     weight: float = 10.0, sigma: float = 6.0, min_r2: float = 0.8,
                     edge_jump: float = 0.03) -> np.ndarray:
@@ -937,8 +1010,6 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
     ``make_room_scene`` in ``docs/notes/normals_facets.md``.
     """
     import cv2
-    from scipy import ndimage
-    from scipy.sparse.csgraph import connected_components
 
     s = _check_image(structure, "structure")
     n0 = np.asarray(normals, dtype=np.float64)
@@ -955,60 +1026,11 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
             raise ValueError(f"{name} must be finite and > 0, got {val!r}")
     if not 0 <= min_r2 <= 1:
         raise ValueError(f"min_r2 must be in [0, 1], got {min_r2!r}")
-    h, w = s.shape
-    z = np.where(np.isfinite(z), z, 0.0)
-    v = vm & (z > 0) & (np.linalg.norm(n0, axis=-1) > 0.5) & (s > 0)
-    out = np.where(v[..., None], n0, np.asarray(normals, dtype=np.float64)).astype(np.float32)
-    if v.sum() < _SN_MIN_PIXELS:
+    out = np.asarray(normals, dtype=np.float32).copy()
+    fit = _local_shading_fit(s, n0, z, vm, sigma, edge_jump)
+    if fit is None:
         return out
-    t = np.log(np.maximum(s, 1e-3))
-    # surfaces: 4-neighbour links without a relative depth jump
-    ex, ey = _edge_links(z, edge_jump)
-    lx = (ex[:, :-1] > 0) & v[:, :-1] & v[:, 1:]
-    ly = (ey[:-1] > 0) & v[:-1] & v[1:]
-    jump = np.zeros((h, w), bool)
-    jump[:, :-1] |= ~lx
-    jump[:, 1:] |= ~lx
-    jump[:-1] |= ~ly
-    jump[1:] |= ~ly
-    gy, gx = np.gradient(t)
-    dil = max(1, int(round(sigma / 6.0)))
-    gate = v & ~ndimage.binary_dilation((np.hypot(gx, gy) >= _SN_EDGE) | (jump & v), iterations=dil)
-    idx = np.arange(h * w).reshape(h, w)
-    rows = np.concatenate([idx[:, :-1][lx], idx[:-1][ly]])
-    cols = np.concatenate([idx[:, 1:][lx], idx[1:][ly]])
-    graph = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(h * w, h * w))
-    _, lab = connected_components(graph, directed=False)
-    lab = np.where(v, lab.reshape(h, w) + 1, 0)
-    # per-pixel moments of b = (1, N) and t over the Gaussian window, inside each surface
-    b = np.concatenate([np.ones((h, w, 1)), n0], -1)
-    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
-    chans = np.stack([b[..., i] * b[..., j] for i, j in pairs] + [b[..., i] * t for i in range(4)] + [t * t], -1)
-    a = np.zeros((h, w, 4))
-    r2 = np.zeros((h, w))
-    pad = int(math.ceil(3 * sigma)) + 1
-    lab_c, counts = np.unique(lab[lab > 0], return_counts=True)
-    objs = ndimage.find_objects(lab)
-    for k in lab_c[counts >= _SN_MIN_PIXELS]:
-        sl = objs[k - 1]
-        y0, y1 = max(0, sl[0].start - pad), min(h, sl[0].stop + pad)
-        x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
-        own = lab[y0:y1, x0:x1] == k
-        m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
-        mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
-                        for c in range(chans.shape[-1])], -1)[own]
-        mm = np.zeros((len(mom), 4, 4))
-        for c, (i, j) in enumerate(pairs):
-            mm[:, i, j] = mm[:, j, i] = mom[:, c]
-        vt = mom[:, 10:14]
-        stt = mom[:, 14]
-        m00 = np.maximum(mm[:, 0, 0], 1e-12)
-        reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
-        ak = np.linalg.solve(reg, vt[..., None])[..., 0]
-        ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
-        sst = stt - vt[:, 0] ** 2 / m00
-        a[y0:y1, x0:x1][own] = ak
-        r2[y0:y1, x0:x1][own] = np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)
+    t, a, r2, gate, _ = fit
     r = t - a[..., 0] - np.sum(a[..., 1:] * n0, -1)
     g = a[..., 1:] - np.sum(a[..., 1:] * n0, -1, keepdims=True) * n0
     wp = weight * np.where(gate & (r2 >= min_r2) & (r2 > 0), r2, 0.0)
@@ -1024,6 +1046,19 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
 
 
 # --- depth update (Or-El et al. 2015) --------------------------------------------------------------
+
+
+def _data_confidence(structure, normals, depth_mm, valid, cfg):
+    """Per-pixel confidence in [0, 1] of the depth update's shading term (``RefineConfig.data_confidence``)."""
+    h, w = structure.shape
+    fit = _local_shading_fit(structure, normals, depth_mm, valid, cfg.data_confidence_sigma * w / 640.0,
+                             cfg.edge_jump)
+    if fit is None:
+        return 1.0
+    mse = fit[4]
+    c2 = cfg.data_confidence**2
+    return np.where(np.isfinite(mse), c2 / (c2 + np.nan_to_num(mse)), 1.0)
+
 
 
 def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1332,11 +1367,14 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
         zm = z0 / 1000.0
         sig = kinect_sigma(np.maximum(zm, 0.4))  # Kinect axial noise, Nguyen et al. 2012
         fid_w = np.clip(kinect_sigma(1.0) ** 2 / sig**2, config.noise_floor, 1.0)  # 1 at z <= 1 m
+    conf = 1.0
+    if config.data_confidence > 0 and config.data_scale > 0:
+        conf = _data_confidence(structure, n_cur, z_fill, valid, config)
     precond = None  # a V-cycle (depth_solver) is built on the first step's matrix and reused
     for _ in range(int(config.n_outer)):
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
-        data_w = config.data_scale * (vx & (view > config.min_view_cos)).astype(np.float64)
+        data_w = config.data_scale * conf * (vx & (view > config.min_view_cos)).astype(np.float64)
         z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy,
                                  fid_w, precond)
     timings["depth"] = time.perf_counter() - t
