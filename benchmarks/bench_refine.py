@@ -41,6 +41,10 @@ TARGET_RTV_S = 1.5
 #: ``RefineConfig.normal_shading`` of the option column (the local-ratio shading correction of the output
 #: normals, off by default; 30 was the best on seed 0, ``docs/notes/normals_facets.md``).
 NORMAL_SHADING = 30.0
+#: The confidence-weighted shading term of the depth update (``RefineConfig.data_confidence``, off by default)
+#: with the weight it allows, plus the normal-shading option: the best on seed 0 (2026-12-15,
+#: ``docs/notes/normals_facets.md``).
+CONFIDENCE = {"data_confidence": 0.05, "data_scale": 80.0, "normal_shading": NORMAL_SHADING}
 
 
 def _normals_png(path: Path, normals_list) -> None:
@@ -106,15 +110,17 @@ def _rooms(out_dir: Path):
         e_noshade = _err(n_noshade, sc)
         n_nsh = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_shading=NORMAL_SHADING), **kw).normals
         e_nsh = _err(n_nsh, sc)
+        n_conf = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(**CONFIDENCE), **kw).normals
         # facets: the normals before 2026-12-14 (argmin of the side windows, 16 px; shading term as printed)
         n_argmin = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_blend=None, normal_window=16.0,
                                                                           data_scale=1.0, albedo_normals="depth"),
                                   **kw).normals
-        c_raw, c_ref, c_noshade, c_argmin, c_nsh = (_curved(n, sc, cm) for n in (res.normals_raw, res.normals,
-                                                                                   n_noshade, n_argmin, n_nsh))
+        c_raw, c_ref, c_noshade, c_argmin, c_nsh, c_conf = (
+            _curved(n, sc, cm) for n in (res.normals_raw, res.normals, n_noshade, n_argmin, n_nsh, n_conf))
         curved.append([f"{seed} (tuning)" if seed == TUNE_SEED else str(seed), int(cm.sum()), c_raw[0], c_argmin[0],
-                       c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_nsh[0], c_noshade[0] - c_nsh[0], c_raw[1],
-                       c_argmin[1], c_noshade[1], c_ref[1], c_nsh[1], _err(n_argmin, sc)])
+                       c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_nsh[0], c_noshade[0] - c_nsh[0], c_conf[0],
+                       c_noshade[0] - c_conf[0], c_raw[1], c_argmin[1], c_noshade[1], c_ref[1], c_nsh[1], c_conf[1],
+                       _err(n_argmin, sc), _err(n_conf, sc)])
         e_uniform = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(noise_adaptive=False), **kw).normals,
                          sc)
         e_gauss = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="gaussian"), **kw).normals, sc)
@@ -123,14 +129,15 @@ def _rooms(out_dir: Path):
         e_pca = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(output_normals="pca"), **kw).normals, sc)
         e_old = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="bilateral", output_normals="pca"),
                                     **kw).normals, sc)
-        ablation.append([label, e_nopre, e_gauss, e_bil, e_pca, e_old, e_pre, e_uniform, e_noshade, e_ref, e_nsh])
+        ablation.append([label, e_nopre, e_gauss, e_bil, e_pca, e_old, e_pre, e_uniform, e_noshade, e_ref, e_nsh,
+                         _err(n_conf, sc)])
         if seed == EVAL_SEEDS[0]:
             _normals_png(out_dir / f"refine_room{seed}_normals.png", [sc.normals, res.normals_raw, n_gf, res.normals])
         log.info("room %d: raw %.2f gf %.2f jb %.2f refined %.2f", seed, e_raw, e_gf, e_jb, e_ref)
     ev = [r for r in rows if not str(r[0]).endswith("(tuning)")]
     mean = ["mean of " + ",".join(map(str, EVAL_SEEDS))] + [float(np.mean([r[i] for r in ev])) for i in range(1, 6)]
     ab_ev = [r for r in ablation if not str(r[0]).endswith("(tuning)")]
-    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 11)]
+    ab_mean = ["mean of eval seeds"] + [float(np.mean([r[i] for r in ab_ev])) for i in range(1, 12)]
     cu_ev = [r for r in curved if not str(r[0]).endswith("(tuning)")]
     cu_mean = ["mean of eval seeds", int(np.sum([r[1] for r in cu_ev]))] + [
         float(np.mean([r[i] for r in cu_ev])) for i in range(2, len(curved[0]))]
@@ -154,7 +161,9 @@ def _texture_copy():
     rows = []
     strong = R.RefineConfig(data_scale=1e2, lambda_rho=1e4, tau=10.0)
     for name, cfg in (("default", R.RefineConfig()), ("shading-dominant, constant rho", strong),
-                      (f"default + normal_shading {NORMAL_SHADING:g}", R.RefineConfig(normal_shading=NORMAL_SHADING))):
+                      (f"default + normal_shading {NORMAL_SHADING:g}", R.RefineConfig(normal_shading=NORMAL_SHADING)),
+                      ("confidence option " + ", ".join(f"{k} {v:g}" for k, v in CONFIDENCE.items()),
+                       R.RefineConfig(**CONFIDENCE))):
         res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg)
         luma = R.luminance(sc.rgb) / res.intensity_scale
         naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg, structure=luma)
@@ -242,11 +251,13 @@ def run(out_dir: Path) -> str:
         " (bilateral + PCA, the defaults before 2026-12-13); prefilter only (no depth update, `n_outer=0`);"
         " uniform fidelity (`noise_adaptive=False`); depth update without the shading term (`data_scale=0`);"
         f" full method; full method plus the shading correction of the output normals (`normal_shading="
-        f"{NORMAL_SHADING:g}`, an option, off by default).",
+        f"{NORMAL_SHADING:g}`, an option, off by default); the confidence option (`{CONFIDENCE}`: the depth"
+        " update's shading term weighted per pixel by the fit of the local shading model, a heavier weight, and"
+        " the normal shading; off by default).",
         "",
         table(["seed", "no prefilter", "gaussian prefilter", "bilateral prefilter", "PCA normals",
                "bilateral + PCA", "prefilter only", "uniform fidelity", "no shading", "full",
-               "full + normal shading"], ablation),
+               "full + normal shading", "confidence option"], ablation),
         "",
         "Curved surfaces (facets): the pixels with depth on spheres and cylinder sides, from the ground truth"
         " (`geometry_ids`, `primitives[i].kind`), eroded by 2 px (`curved_mask`). Mean angular error (degrees)"
@@ -257,11 +268,15 @@ def run(out_dir: Path) -> str:
         " in the last column); `no shading`: the defaults with `data_scale=0`; `shading gain`: `no shading`"
         " minus `full`, the §3.1 shading term's margin on curved surfaces; `+ normal shading`: the defaults with"
         f" the option `normal_shading={NORMAL_SHADING:g}` (`refine.shading_normals`, a local-ratio shading"
-        " correction of the output normals), its margin over `no shading` (no shading term of either kind).",
+        " correction of the output normals), its margin over `no shading` (no shading term of either kind);"
+        f" `+ confidence`: the option `{CONFIDENCE}` (`RefineConfig.data_confidence`: the depth update's shading"
+        " term weighted per pixel by how well the local model `log S = a0 + a1 . N` explains `S`, where albedo"
+        " texture leaks into `S` it fades), its margin over `no shading`, its image-wide error in the last column.",
         "",
         table(["seed", "curved px", "err raw", "err argmin", "err no shading", "err full", "shading gain",
-               "err + normal shading", "its gain", "energy raw", "energy argmin", "energy no shading", "energy full",
-               "energy + normal shading", "argmin, whole image"], curved),
+               "err + normal shading", "its gain", "err + confidence", "its gain", "energy raw", "energy argmin",
+               "energy no shading", "energy full", "energy + normal shading", "energy + confidence",
+               "argmin, whole image", "+ confidence, whole image"], curved),
         "",
         "Texture copy on a checkerboard plane (320x240, 3 cm cells, dim, noisy depth; 12 px border excluded):"
         " normal errors (degrees) and the correlation of the depth error with the albedo, for the RTV"
