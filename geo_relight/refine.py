@@ -885,10 +885,11 @@ _SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corre
 def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
     """The local first-order fit ``log S ~ a0(p) + a1(p) . N`` of :func:`shading_normals` (steps 1).
 
-    Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W))``, ``gate`` the pixels
-    used (valid, off edges and depth jumps), ``mse`` the window-weighted mean squared residual of the
-    fit in ``log S`` (NaN off the fitted surfaces), or None when fewer than ``_SN_MIN_PIXELS`` pixels
-    are valid. ``R^2`` is 0 on surfaces smaller than that.
+    Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W), cover (H, W))``, ``gate``
+    the pixels used (valid, off edges and depth jumps), ``mse`` the window-weighted mean squared
+    residual of the fit in ``log S`` (NaN off the fitted surfaces), ``cover`` the fraction of the
+    window's weight on the pixel's own surface that the fit used (0 off the fitted surfaces), or None
+    when fewer than ``_SN_MIN_PIXELS`` pixels are valid. ``R^2`` is 0 on surfaces smaller than that.
     """
     import cv2
     from scipy import ndimage
@@ -925,6 +926,7 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
     a = np.zeros((h, w, 4))
     r2 = np.zeros((h, w))
     mse = np.full((h, w), np.nan)
+    cover = np.zeros((h, w))
     pad = int(math.ceil(3 * sigma)) + 1
     lab_c, counts = np.unique(lab[lab > 0], return_counts=True)
     objs = ndimage.find_objects(lab)
@@ -936,6 +938,7 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
         m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
         mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
                         for c in range(chans.shape[-1])], -1)[own]
+        mass = cv2.GaussianBlur(own.astype(np.float64), (0, 0), sigma)[own]
         mm = np.zeros((len(mom), 4, 4))
         for c, (i, j) in enumerate(pairs):
             mm[:, i, j] = mm[:, j, i] = mom[:, c]
@@ -949,7 +952,8 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
         a[y0:y1, x0:x1][own] = ak
         r2[y0:y1, x0:x1][own] = np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)
         mse[y0:y1, x0:x1][own] = np.maximum(ssr, 0.0) / m00
-    return t, a, r2, gate, mse
+        cover[y0:y1, x0:x1][own] = np.clip(mom[:, 0] / np.maximum(mass, 1e-12), 0.0, 1.0)
+    return t, a, r2, gate, mse, cover
 
 
 def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarray, valid: np.ndarray, *,
@@ -1030,7 +1034,7 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
     fit = _local_shading_fit(s, n0, z, vm, sigma, edge_jump)
     if fit is None:
         return out
-    t, a, r2, gate, _ = fit
+    t, a, r2, gate, _, _ = fit
     r = t - a[..., 0] - np.sum(a[..., 1:] * n0, -1)
     g = a[..., 1:] - np.sum(a[..., 1:] * n0, -1, keepdims=True) * n0
     wp = weight * np.where(gate & (r2 >= min_r2) & (r2 > 0), r2, 0.0)
@@ -1055,9 +1059,9 @@ def _data_confidence(structure, normals, depth_mm, valid, cfg):
                              cfg.edge_jump)
     if fit is None:
         return 1.0
-    mse = fit[4]
+    mse, cover = fit[4], fit[5]
     c2 = cfg.data_confidence**2
-    return np.where(np.isfinite(mse), c2 / (c2 + np.nan_to_num(mse)), 1.0)
+    return np.where(np.isfinite(mse), cover * c2 / (c2 + np.nan_to_num(mse)), 1.0)
 
 
 
