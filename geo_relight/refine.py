@@ -242,6 +242,20 @@ class RefineConfig:
         degrees; on spheres and cylinders 4.97, 5.61, 6.15, 10.85; their
         normal-gradient energy / the truth's 0.86, 0.99, 1.19, 9.4).
         Details in ``docs/notes/normals_facets.md``.
+    data_confidence : float
+        Scale ``c`` (in ``log S``) of a per-pixel confidence on the depth update's shading term; 0
+        (default) leaves the term as written. With ``c > 0`` the term's weight ``w_s`` at pixel ``p`` is
+        multiplied by ``k(p) = cover(p) c^2 / (c^2 + e(p))``: ``e`` the window-weighted mean squared
+        residual of the local fit ``log S = a0 + a1 . N`` of :func:`shading_normals` on the side-window
+        normals of ``z0`` (inside ``p``'s depth-continuous surface, off albedo / shadow edges), ``cover``
+        the fraction of the window that fit could use. ``k`` is near 1 on one untextured, smoothly lit
+        surface and fades where albedo texture leaks into ``S`` (an all-edge window gets 0). It lets the
+        term take a heavier weight: the option that was measured is ``c = 0.05`` with ``data_scale =
+        80`` (tuned on seed 0; ``docs/notes/normals_facets.md``). Not the default: at 640x480 its margin
+        on the curved surfaces over no shading term stays negative on seeds 2, 4 and 5, where the loss is
+        at the rims of untextured spheres and cylinders, which no texture confidence sees.
+    data_confidence_sigma : float
+        Standard deviation of that fit's Gaussian window, pixels of a 640-wide image (12).
     normal_shading : float
         Weight ``w`` of the local-ratio shading correction of the output
         normals (:func:`shading_normals`); 0 (default) leaves them as the
@@ -1053,7 +1067,11 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
 
 
 def _data_confidence(structure, normals, depth_mm, valid, cfg):
-    """Per-pixel confidence in [0, 1] of the depth update's shading term (``RefineConfig.data_confidence``)."""
+    """Per-pixel confidence in [0, 1] of the depth update's shading term (``RefineConfig.data_confidence``).
+
+    ``cover c^2 / (c^2 + mse)`` from :func:`_local_shading_fit` on ``normals``; 1 on surfaces too small
+    for the fit (as without the confidence).
+    """
     h, w = structure.shape
     fit = _local_shading_fit(structure, normals, depth_mm, valid, cfg.data_confidence_sigma * w / 640.0,
                              cfg.edge_jump)
@@ -1252,7 +1270,9 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        with the plain Laplacian, 2.8 with ``L_e``; 6.0 -> 3.8 over the image).
        ``f^2`` is the noise-adaptive fidelity weight (``noise_adaptive``).
        The shading term (weight ``w_s = data_scale``) is dropped on filled
-       holes, across depth edges and at grazing normals.
+       holes, across depth edges and at grazing normals; with
+       ``data_confidence > 0`` it is weighted per pixel by the local shading
+       model's fit (``RefineConfig.data_confidence``).
     6. Output normals by the residual-weighted blend of side-window planes
        of the refined depth (:func:`geo_relight.geometry.side_window_normals`,
        ``output_normals``, ``normal_window``, ``normal_blend``), or by

@@ -469,3 +469,60 @@ def test_albedo_solve_tolerance_is_its_own():
     tight = R.estimate_albedo(s, hh, depth, valid, R.RefineConfig(rho_rtol=1e-8))
     assert np.abs(loose - tight).max() < 0.05 * np.abs(tight).max()
     assert np.all(np.isfinite(loose)) and abs(np.median(tight[:, 30:]) / np.median(tight[:, :20]) - 2.0) < 0.2
+
+
+# --- confidence of the depth update's shading term (RefineConfig.data_confidence) ------------------
+
+
+def test_data_confidence_high_where_the_local_model_explains_the_shading_low_on_texture():
+    """An untextured sphere whose ``log S`` is exactly ``a0 + a1 . N``: confidence ~1; the same sphere
+    with an albedo texture multiplied in: the confidence fades with the texture's strength."""
+    from scipy import ndimage
+
+    n, s, depth, inside = _lit_sphere()
+    cfg = R.RefineConfig(data_confidence=0.05)
+    m = ndimage.binary_erosion(inside, iterations=3)
+    c = R._data_confidence(s, n, depth * 1000.0, inside, cfg)
+    assert c.shape == s.shape and np.all((c >= 0) & (c <= 1))
+    assert c[m].mean() > 0.9, c[m].mean()  # measured 0.965
+    yy, xx = np.mgrid[: s.shape[0], : s.shape[1]]
+    means = []
+    for amp in (0.1, 0.3):
+        alb = 1.0 + amp * np.sin(2 * np.pi * xx / 24) * np.sin(2 * np.pi * yy / 24)
+        means.append(R._data_confidence(s * alb, n, depth * 1000.0, inside, cfg)[m].mean())
+    assert means[0] < c[m].mean() - 0.05 and means[1] < 0.3, means  # measured 0.84, 0.15
+    fine = 1.0 + 0.3 * np.sin(2 * np.pi * xx / 12) * np.sin(2 * np.pi * yy / 12)
+    assert R._data_confidence(s * fine, n, depth * 1000.0, inside, cfg)[m].max() < 0.05  # all albedo edges: 0
+
+
+def test_data_confidence_stops_texture_copy_and_keeps_the_sphere_gain(checker_plane, sphere_scene, sphere_result):
+    """Fed the raw luma (checker left in ``S``), a heavy shading term copies the checker into the normals;
+    with the confidence it does not. On the RTV path the plane is unchanged, and the sphere gains."""
+    from scipy import ndimage
+
+    sc = checker_plane
+    on = R.RefineConfig(data_confidence=0.05, data_scale=80.0)
+    base = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics)
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on, structure=base.structure)
+    e_rtv = angular_error_deg(res.normals, sc.normals, sc.mask)
+    assert abs(e_rtv - angular_error_deg(base.normals, sc.normals, sc.mask)) < 0.05  # measured equal
+    luma = R.luminance(sc.rgb) / base.intensity_scale
+    heavy = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(data_scale=80.0), structure=luma)
+    naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on, structure=luma)
+    e_heavy = angular_error_deg(heavy.normals, sc.normals, sc.mask)
+    e_naive = angular_error_deg(naive.normals, sc.normals, sc.mask)
+    assert e_heavy > e_rtv + 0.5 and e_naive < e_rtv + 0.1, (e_heavy, e_naive, e_rtv)  # 2.19, 1.23, 1.23
+    sc, dflt = sphere_scene, sphere_result
+    sph = ndimage.binary_erosion((sc.geometry_ids == 1) & sc.mask, iterations=2)
+    off = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(data_scale=0.0),
+                         structure=dflt.structure)
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, on, structure=dflt.structure)
+    e_on, e_off = angular_error_deg(res.normals, sc.normals, sph), angular_error_deg(off.normals, sc.normals, sph)
+    assert e_on < e_off - 0.1, (e_on, e_off)  # measured 2.07 vs 2.27 degrees (the default: 2.12)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"data_confidence": -0.1}, "data_confidence must be finite and >= 0"),
+                                           ({"data_confidence_sigma": 0.0}, "data_confidence_sigma must be finite")])
+def test_data_confidence_rejects_bad_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        R.RefineConfig(**kwargs)
