@@ -1297,7 +1297,9 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     reliably on the curved surfaces (``docs/notes/normals_facets.md``). The
     option ``normal_shading = 30`` (:func:`shading_normals`) raises that margin
     to +0.38, -0.08, +0.53 on seeds 1-3 at the same cost over the image
-    (3.232 vs 3.230); not the default because of seed 2.
+    (3.232 vs 3.230); not the default because of seed 2. With the confidence
+    ``data_confidence = 0.05`` and ``data_scale = 80`` as well: +0.48, +0.04,
+    +0.62, but 3.239 over the image and negative margins on seeds 4 and 5.
     The colour-guided baselines reach 11.2 (guided filter) and 11.9 (joint
     bilateral).
 
