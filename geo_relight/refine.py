@@ -882,7 +882,9 @@ def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig 
     ones_y = np.ones((h, w))
     ones_y[-1] = 0.0
     lap = _weighted_laplacian(ones_x, ones_y)
-    a = config.lambda_beta1 * lap + sp.diags(v.ravel().astype(np.float64) + config.lambda_beta2)
+    from .solvers import plus_diagonal
+
+    a = plus_diagonal(config.lambda_beta1 * lap, v.ravel().astype(np.float64) + config.lambda_beta2, inplace=True)
     b = np.where(v, r, 0.0).ravel()
     x = _cg(a.tocsr(), b, b / (1.0 + config.lambda_beta2), config.rtol, maxiter=500)
     return x.reshape(h, w)
@@ -1136,12 +1138,15 @@ def _laplacian_5pt(h: int, w: int) -> sp.csr_matrix:
 _MULTIGRID_PIXELS = 640 * 480 * 1.5  # "auto" depth solver: the V-cycle above this (RefineConfig.depth_solver)
 
 
-def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None, precond=None):
+def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, ltl, cx, cy, fid_w=None, precond=None):
     """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``.
 
-    Returns the new depth and the preconditioner used (``precond``, or the
-    V-cycle built on this step's matrix if the config asks for one), for the next step.
+    ``ltl`` is ``L_e^T L_e`` (the same for every step). Returns the new depth and the
+    preconditioner used (``precond``, or the V-cycle built on this step's matrix if the
+    config asks for one), for the next step.
     """
+    from .solvers import plus_diagonal
+
     h, w = z.shape
     n = h * w
     zu, zv = _fdiff(z)
@@ -1158,9 +1163,8 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid
     rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
     f = np.ones(n) if fid_w is None else fid_w.ravel()
     lam2 = cfg.lambda_d2 * (w / 640.0) ** 4  # the paper's weight is for 640-wide frames (see RefineConfig)
-    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + lam2 * (lap.T @ lap)
+    lhs = (plus_diagonal((a.T @ a).tocsr(), cfg.lambda_d1 * f, inplace=True) + lam2 * ltl).tocsr()
     rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
-    lhs = lhs.tocsr()
     multigrid = cfg.depth_solver == "multigrid" or (cfg.depth_solver == "auto" and n > _MULTIGRID_PIXELS)
     if precond is None and multigrid:
         from .solvers import grid_multigrid
@@ -1326,13 +1330,16 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
                       stacklevel=2)
     h, w = d_in.shape
 
-    # 1. structure image (eqs. 1-4)
+    # 1. structure image (eqs. 1-4), on a thread of its own while steps 2 and 4's normals (depth only) run
     t = time.perf_counter()
     luma = luminance(rgb)
     scale = float(np.percentile(luma[valid], 99)) if valid.any() else 1.0
     scale = scale if scale > 1e-8 else 1.0
+    rtv_job = None
     if structure is None:
-        structure = rtv_smooth(luma / scale, config.rtv).astype(np.float64)
+        from .threads import background
+
+        rtv_job = background(rtv_smooth, luma / scale, config.rtv)
     else:
         structure = _check_image(structure, "structure")
         if structure.shape != (h, w):
@@ -1352,6 +1359,20 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     z_fill = _prefilter(z_fill, valid, config)
     timings["fill"] = time.perf_counter() - t
 
+    # the normals of step 4 (they need the depth only)
+    t = time.perf_counter()
+    if config.albedo_normals == "side_window":
+        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
+                                    radius=scale_window(config.normal_window, w),
+                                    blend=config.normal_blend).astype(np.float64)
+    else:
+        n_cur = depth_to_normals(z_fill, intrinsics)
+    t_normals = time.perf_counter() - t
+    if rtv_job is not None:
+        t = time.perf_counter()
+        structure = rtv_job.result().astype(np.float64)
+        timings["rtv"] += time.perf_counter() - t  # what the stage waited for it (or ran it, on one thread)
+
     # 3. SH-1 lighting with rho = 1, beta = 0 (eq. 6)
     t = time.perf_counter()
     fit_mask = valid & (np.linalg.norm(normals_raw, axis=-1) > 0.5)
@@ -1360,13 +1381,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     timings["sh"] = time.perf_counter() - t
 
     # 4. rho (eq. 10) and beta on the current normals
-    t = time.perf_counter()
-    if config.albedo_normals == "side_window":
-        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
-                                    radius=scale_window(config.normal_window, w),
-                                    blend=config.normal_blend).astype(np.float64)
-    else:
-        n_cur = depth_to_normals(z_fill, intrinsics)
+    t = time.perf_counter() - t_normals
     shade = h0 + n_cur @ h1
     rho = estimate_albedo(structure, shade, z_fill, valid, config)
     timings["rho"] = time.perf_counter() - t
@@ -1378,6 +1393,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     t = time.perf_counter()
     ex, ey = _edge_links(z_fill, config.edge_jump)
     lap = _weighted_laplacian(ex, ey)
+    ltl = (lap.T @ lap).tocsr()
     cx, cy = _diff_ops(h, w)
     z = z_fill.copy()
     z0 = z_fill
@@ -1401,7 +1417,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
         data_w = config.data_scale * conf * (vx & (view > config.min_view_cos)).astype(np.float64)
-        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy,
+        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, ltl, cx, cy,
                                  fid_w, precond)
     timings["depth"] = time.perf_counter() - t
 
