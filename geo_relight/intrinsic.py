@@ -449,6 +449,9 @@ class IntrinsicConfig:
     masked_lights: bool = False
     guide_blur: float = 0.005
     guide_levels: str = "chroma"
+    evidence_prior: float = 0.0
+    evidence_r2: float = 0.5
+    evidence_levels: bool = False
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -812,6 +815,31 @@ def _chroma_levels(values: np.ndarray, weights: np.ndarray, chroma: np.ndarray, 
     return ndimage.map_coordinates(lv, coords, order=1, mode="nearest")
 
 
+def _fit_explained(i_log: np.ndarray, g_log: np.ndarray, weights: np.ndarray, chroma: np.ndarray,
+                   chroma_sigma: float, sigma_px: float, shape: tuple[int, int]) -> float:
+    """R^2 of the low-frequency log luma at constant chromaticity explained by the fitted shading.
+
+    ``r = i - T_c(i)`` and ``q = g - T_c(g)``, with ``T_c`` the chromaticity levels of
+    :func:`_chroma_levels` (sigma ``chroma_sigma``), both low-passed by a weighted Gaussian
+    ``G`` of ``sigma_px`` pixels; ``R^2 = 1 - sum w (G r - G q)^2 / sum w (G r)^2``, clipped to
+    [0, 1]. Near 1 where the geometric light fit accounts for the luminance variation that
+    chromaticity does not (a point light's fall-off); near 0 where it does not.
+    """
+    h, w = shape
+    wgt = weights.reshape(h, w)
+    den = np.maximum(ndimage.gaussian_filter(wgt, sigma_px, mode="nearest"), 1e-12)
+
+    def low(v):
+        v = v - _chroma_levels(v, weights, chroma, chroma_sigma)
+        return (ndimage.gaussian_filter((v * weights).reshape(h, w), sigma_px, mode="nearest") / den).ravel()
+
+    lr, lq = low(np.asarray(i_log, np.float64)), low(np.asarray(g_log, np.float64))
+    tot = float(np.sum(weights * lr**2))
+    if tot <= 0:
+        return 1.0
+    return float(np.clip(1.0 - np.sum(weights * (lr - lq) ** 2) / tot, 0.0, 1.0))
+
+
 def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
     """Log of the robust order-``sh_order`` SH fit of a linear gray shading on the normals.
 
@@ -1168,17 +1196,26 @@ def decompose(
     if lab is not None and lab.shape != (n,):
         lab = None
     h0 = 0.0 if h_log is None else h_log
+    fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
     if shading_guide is not None:
         g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
         if cfg.guide_blur > 0:
             g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
         g_log = (g_log - g_log.mean()).ravel()
+        if room_light is not None and (cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(10)):
+            fit_r2 = _fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
+                                    max(cfg.guide_residual_sigma * w, 6.0), (h, w))
+            log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
             # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
             # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
             if cfg.guide_levels == "chroma":
-                res_ = (res_ - _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)).reshape(h, w)
+                lev = _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)
+                if cfg.evidence_levels and fit_r2 is not None:  # shrink toward one level by the fit's evidence
+                    glob = float(np.sum(w_iw * res_) / np.sum(w_iw))
+                    lev = glob + min(1.0, fit_r2 / cfg.evidence_r2) * (lev - glob)
+                res_ = (res_ - lev).reshape(h, w)
             else:
                 res_ = (res_ - _segment_levels(res_, w_iw, lab)).reshape(h, w)
             sig = max(cfg.guide_residual_sigma * w, 6.0)  # texture must lie above sigma: at least 6 px
@@ -1188,6 +1225,15 @@ def decompose(
             g_log = g_log + cfg.guide_residual * u.ravel()
             g_log = g_log - g_log.mean()
         rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * apply_ls(g_log)
+    if cfg.evidence_prior > 0 and fit_r2 is not None:
+        # absolute prior toward one global level, weighted by what the fit leaves unexplained
+        lam_e = cfg.evidence_prior * max(0.0, 1.0 - fit_r2 / cfg.evidence_r2)
+        if lam_e > 0:
+            resid_e = ibar.ravel() - i0 - g_log - h0
+            t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
+            big.add_diagonal(0, lam_e * w_iw)
+            blocks[:, 0, 0] += lam_e * w_iw
+            rhs_g[0::3] += lam_e * w_iw * t_e
     if cfg.lambda_a > 0:
         # absolute reflectance prior: rho drawn toward one level per chromaticity segment of the light fit,
         # the segment's mean of i - g - h (without a fit: one level for the image)
