@@ -381,6 +381,27 @@ class IntrinsicConfig:
         shading). Evaluation: docs/notes/intrinsic_others_data.md.
     guide_chroma_sigma : float
         That Gaussian's standard deviation in rg chromaticity.
+    evidence_prior : float
+        ``lambda_e``: an absolute prior ``lambda sum_p omega_iw (rho_p - t)^2``
+        toward one global level ``t`` (the weighted mean of ``i - g - h``),
+        with its weight set per image by how much of the light the geometric
+        fit explains: ``lambda = lambda_e max(0, 1 - R^2 / R0)``, ``R0 =
+        evidence_r2`` and ``R^2`` the share of the low-frequency log luma at
+        constant chromaticity that the fitted shading accounts for
+        (:func:`_fit_explained`: ``r = i - T_c(i)``, ``q = g - T_c(g)``,
+        ``R^2 = 1 - sum w (G r - G q)^2 / sum w (G r)^2``, ``G`` the guide
+        residual's low-pass, ``T_c`` the chromaticity levels). Where the
+        geometry explains the light (``R^2 >= R0``) nothing changes; where it
+        does not, the luminance variation at constant chromaticity is taken
+        for shading. 0 (default): off. It lowers the MPI Sintel albedo MSE
+        but flattens real same-chromaticity albedo differences of rooms whose
+        light the fit rejects (docs/notes/intrinsic_others_data.md).
+    evidence_r2 : float
+        ``R0`` of that rule, in (0, 1].
+    evidence_levels : bool
+        Shrink the guide residual's chromaticity levels toward their global
+        mean by the same evidence: ``t = t0 + min(1, R^2 / R0) (t_c - t0)``
+        (off by default).
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -540,6 +561,10 @@ class IntrinsicConfig:
                 f"IntrinsicConfig.guide_levels must be 'segments' or 'chroma', got {self.guide_levels!r}")
         if not (np.isfinite(self.guide_chroma_sigma) and self.guide_chroma_sigma > 0):
             raise ValueError(f"IntrinsicConfig.guide_chroma_sigma must be > 0, got {self.guide_chroma_sigma!r}")
+        if not (np.isfinite(self.evidence_prior) and self.evidence_prior >= 0):
+            raise ValueError(f"IntrinsicConfig.evidence_prior must be >= 0, got {self.evidence_prior!r}")
+        if not (np.isfinite(self.evidence_r2) and 0 < self.evidence_r2 <= 1):
+            raise ValueError(f"IntrinsicConfig.evidence_r2 must be in (0, 1], got {self.evidence_r2!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 

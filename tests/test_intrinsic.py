@@ -730,3 +730,48 @@ def test_light_fit_at_a_lower_width_guides_the_full_size_split():
     assert not np.array_equal(half.room_light.shading, full.room_light.shading)  # the fit did run at 80 wide
     e_in = si_mse(sc.rgb, sc.albedo, sc.mask)
     assert si_mse(half.reflectance, sc.albedo, sc.mask) / e_in < 0.8  # still far better than the input
+
+
+def test_fit_explained_is_the_share_of_low_frequency_luma_the_fit_accounts_for():
+    """``_fit_explained``: 1 when the fit is the shading, 0 with no fit, 1 - (1 - a)^2 for a fraction a of it."""
+    from geo_relight.intrinsic import _fit_explained
+
+    h, w = 48, 64
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:h, 0:w]
+    shading = 0.8 * np.sin(xx / w * np.pi) + 0.5 * (yy / h)  # low-frequency log shading
+    left = xx < w // 2
+    chroma = np.where(left[..., None], [0.45, 0.30], [0.25, 0.40]).reshape(-1, 2)
+    albedo = np.where(left, 0.0, -1.2)  # one log level per chromaticity: the levels remove it
+    i_log = (shading + albedo).ravel()
+    wts = rng.uniform(0.5, 1.0, h * w)
+    args = (wts, chroma, 0.03, 6.0, (h, w))
+    assert _fit_explained(i_log, shading.ravel(), *args) > 0.999
+    assert _fit_explained(i_log, np.zeros(h * w), *args) == 0.0
+    assert abs(_fit_explained(i_log, 0.5 * shading.ravel(), *args) - 0.75) < 0.01
+
+
+def test_evidence_prior_flattens_only_what_the_fit_leaves_unexplained():
+    # a uniform plane under the SH environment with a soft dark band across it (a shadow cast from outside
+    # the frame: no geometry predicts it). The fit explains none of it (R^2 = 0 < evidence_r2), so the gated
+    # absolute prior takes the band for shading: measured si-MSE of R 5.5e-4 off, 1.6e-6 on (the input:
+    # 1.3e-2). Without the band the fit explains the plane (R^2 = 1): the result is exactly the same.
+    from geo_relight.synthetic import make_plane
+
+    p = make_plane(1.5, width=128, height=96, noise=False)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    xx = np.arange(128)[None, :]
+    band = 1.0 - 0.6 * np.exp(-0.5 * ((xx - 70) / 12.0) ** 2)
+    rgb = (p.rgb * np.broadcast_to(band, p.mask.shape)[..., None]).astype(np.float32)
+    on = IntrinsicConfig(evidence_prior=0.3)
+    off = IntrinsicConfig()
+    e_on = si_mse(decompose(rgb, p.depth, p.mask, n, p.intrinsics, on).reflectance, p.albedo)
+    e_off = si_mse(decompose(rgb, p.depth, p.mask, n, p.intrinsics, off).reflectance, p.albedo)
+    assert e_on < 0.05 * e_off
+    r_on = decompose(p.rgb, p.depth, p.mask, n, p.intrinsics, on).reflectance
+    r_off = decompose(p.rgb, p.depth, p.mask, n, p.intrinsics, off).reflectance
+    np.testing.assert_array_equal(r_on, r_off)
+    with pytest.raises(ValueError, match="evidence_r2"):
+        IntrinsicConfig(evidence_r2=0.0)
+    with pytest.raises(ValueError, match="evidence_prior"):
+        IntrinsicConfig(evidence_prior=-1.0)
