@@ -692,8 +692,19 @@ def lle_weights(
 
     solvers.in_parallel(part, solvers.row_slices(m, max(solvers.n_threads(), -(-m // 65536))))
     w /= w.sum(axis=1, keepdims=True)
-    rows = np.repeat(np.arange(m), k)
-    return sp.csr_matrix((w.ravel(), (rows, nbr.ravel())), shape=(m, m))
+    # k entries per row: the CSR arrays directly (no COO conversion), columns sorted as tocsr() would
+    out = sp.csr_matrix((w.ravel(), nbr.ravel(), np.arange(0, m * k + 1, k)), shape=(m, m))
+    out.sort_indices()
+    return out
+
+
+def _lift_rows(m_: sp.csr_matrix, idx: np.ndarray, n: int) -> sp.csr_matrix:
+    """The (n, n) CSR matrix with ``m_[i, j]`` at ``(idx[i], idx[j])``, ``idx`` increasing."""
+    counts = np.zeros(n, dtype=np.int64)
+    counts[idx] = np.diff(m_.indptr)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    return sp.csr_matrix((m_.data, idx[m_.indices], indptr), shape=(n, n))
 
 
 # ----------------------------------------------------------------------------
@@ -1119,18 +1130,14 @@ def decompose(
         pts = backproject(depth, intrinsics, geo).astype(np.float64).reshape(n, 3)[geo_idx]
         nn = normals.reshape(n, 3)[geo_idx]
         nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
-        wl = lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale).tocoo()
-        lle_full = sp.coo_matrix(
-            (wl.data, (geo_idx[wl.row], geo_idx[wl.col])), shape=(n, n)
-        ).tocsr()
+        lle_full = _lift_rows(lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.normal_scale),
+                              geo_idx, n)
         is_geo = np.zeros(n, dtype=bool)
         is_geo[geo_idx] = True
         wn = lle_full + sp.diags((~is_geo).astype(np.float64)) @ avg
         if cfg.gamma_nl > 0:
-            wl2 = lle_weights(
-                pts, nn, k=cfg.lle_k, reg=cfg.lle_reg, normal_scale=cfg.nonlocal_normal_scale
-            ).tocoo()
-            wn2 = sp.coo_matrix((wl2.data, (geo_idx[wl2.row], geo_idx[wl2.col])), shape=(n, n)).tocsr()
+            wn2 = _lift_rows(lle_weights(pts, nn, k=cfg.lle_k, reg=cfg.lle_reg,
+                                         normal_scale=cfg.nonlocal_normal_scale), geo_idx, n)
             m_nl = (sp.diags(is_geo.astype(np.float64)) - wn2).tocsr()
     else:
         is_geo = np.zeros(n, dtype=bool)
@@ -1138,7 +1145,7 @@ def decompose(
     m_s = (sp.identity(n, format="csr") - wn).tocsr()
     if cfg.gamma_nl <= 0 or not is_geo.any():
         m_nl = None
-    wl = lle_full = wl2 = wn2 = None  # memory: in m_s / m_nl now (the stage's peak is in the assembly below)
+    lle_full = wn2 = None  # memory: in m_s / m_nl now (the stage's peak is in the assembly below)
     timings["lle"] = time.perf_counter() - t1
 
     # --- reliable region N_b (eq. 22) -----------------------------------------
@@ -1161,18 +1168,20 @@ def decompose(
         l_s = (l_s + (cfg.gamma_nl / cfg.gamma_s) * (m_nl.T @ m_nl)).tocsr()
     l_h = _laplacian(a, b, w_hs, n)
     del a, b, w_hs  # memory: in l_h
-    dw = sp.diags(w_iw)
-    a_rr = (dw + cfg.lambda_s * l_r + cfg.lambda_a * sp.diags(w_iw)).tocsr()  # + the absolute prior on rho
-    a_ss = (dw + cfg.lambda_s * cfg.gamma_s * l_s + ridge * sp.identity(n)).tocsr()
+    # the diagonal terms go into the stored diagonals (solvers.plus_diagonal: scipy's sparse "+" merges the
+    # whole matrix); same values, in the same order, as dw + lambda L + diag(...)
+    plus_diag = solvers.plus_diagonal
+    # a_rr carries the absolute prior on rho (lambda_a)
+    a_rr = plus_diag(plus_diag(cfg.lambda_s * l_r, w_iw, inplace=True), cfg.lambda_a * w_iw, inplace=True)
+    a_ss = plus_diag(plus_diag(cfg.lambda_s * cfg.gamma_s * l_s, w_iw, inplace=True), ridge, inplace=True)
     del l_s  # memory: in a_ss
     w_sh = None
     if cfg.lambda_sh > 0 and measured.sum() >= 10 * (int(cfg.sh_order) + 1) ** 2:
         # global geometric shading prior: lambda_sh (1 - C_B) (s - log SH(n))^2 on pixels with normals
         w_sh = cfg.lambda_sh * measured.ravel() * (1.0 - cbf)
-        a_ss = (a_ss + sp.diags(w_sh)).tocsr()
-    a_hh = (
-        dw + cfg.lambda_s * cfg.gamma_h * l_h + sp.diags(cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge)
-    ).tocsr()
+        a_ss = plus_diag(a_ss, w_sh, inplace=True)
+    a_hh = plus_diag(plus_diag(cfg.lambda_s * cfg.gamma_h * l_h, w_iw, inplace=True),
+                     cfg.lambda_c * cfg.alpha * nb.astype(np.float64) + ridge, inplace=True)
     # interleaved unknowns x[3p + j], j = (rho, s, h): 3x3 blocks per pixel, coupled by w_iw (eq. 12);
     # the matrix sum_j kron(A_jj, e_j e_j^T) + kron(diag(w_iw), 1 1^T - I) as an operator on its three
     # blocks, never assembled (values in float32: the solver iterates in float32; the 3x3 blocks below

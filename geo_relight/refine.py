@@ -278,6 +278,12 @@ class RefineConfig:
         cost follows the content, not the pixel count), and the refined
         normals hardly depend on the last digits of rho (measurements in
         docs/notes/speed.md).
+    rho_two_grid_after : int
+        Jacobi-CG iterations of the rho solve after which, not yet at
+        ``rho_rtol``, it goes on preconditioned by a two-grid cycle
+        (:func:`_rho_two_grid`): the rooms need 3-12 iterations, most real
+        frames 10-90, and a few (7-Scenes' kitchen: 259) far more; the
+        two-grid cycle bounds those. 0: the two-grid cycle from the start.
     noise_adaptive : bool
         Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
         with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
@@ -330,6 +336,7 @@ class RefineConfig:
     min_view_cos: float = 0.1
     rtol: float = 1e-3
     rho_rtol: float = 1e-2
+    rho_two_grid_after: int = 60
     noise_adaptive: bool = True
     noise_floor: float = 0.03
     depth_maxiter: int = 400
@@ -369,6 +376,9 @@ class RefineConfig:
             if not (np.isfinite(self.normal_blend) and 0 < self.normal_blend <= MAX_BLEND):
                 raise ValueError(f"RefineConfig.normal_blend must be None or a power in (0, {MAX_BLEND:g}], "
                                  f"got {self.normal_blend!r}")
+        if int(self.rho_two_grid_after) != self.rho_two_grid_after or self.rho_two_grid_after < 0:
+            raise ValueError(
+                f"RefineConfig.rho_two_grid_after must be an integer >= 0, got {self.rho_two_grid_after!r}")
         if int(self.n_outer) != self.n_outer or self.n_outer < 0:
             raise ValueError(f"RefineConfig.n_outer must be an integer >= 0, got {self.n_outer!r}")
         if not 0 < self.noise_floor <= 1:
@@ -449,8 +459,11 @@ def _weighted_laplacian(wx: np.ndarray, wy: np.ndarray) -> sp.csr_matrix:
 
 
 def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.ndarray | None = None,
-        dtype=np.float64, m=None, what: str = "solve") -> np.ndarray:
-    """CG warm-started at ``x0``, Jacobi-preconditioned unless ``m`` is given; ``dtype=float32`` halves the traffic."""
+        dtype=np.float64, m=None, what: str = "solve", converged: bool = False):
+    """CG warm-started at ``x0``, Jacobi-preconditioned unless ``m`` is given; ``dtype=float32`` halves the traffic.
+
+    Returns ``x``, or ``(x, reached rtol)`` with ``converged=True``.
+    """
     if m is None:
         if diag is None:
             diag = a.diagonal()
@@ -466,7 +479,7 @@ def _cg(a, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int, diag: np.nd
     log.debug("%s: %d CG iterations (n=%d)", what, count[0], b.size)
     if info > 0:
         log.debug("CG stopped at maxiter=%d before rtol=%g", maxiter, rtol)
-    return x
+    return (x, info == 0) if converged else x
 
 
 def _threaded(a: sp.csr_matrix):
@@ -815,14 +828,18 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     else 0 (eq. 8, with the minus sign the printed equation lacks),
     ``W_d = exp(-|D_p - D_q|^2 / (2 sigma_d^2))`` (eq. 9, D in mm). The
     normal equations ``(diag(H^2) + lambda_rho R^T R) rho = H S`` are solved
-    by Jacobi-CG with ``R^T R`` applied as two sparse products (never formed).
-    Outside ``valid`` the data term is replaced by a weak pull to 1.
+    by Jacobi-CG with ``R^T R`` applied as two sparse products (never formed);
+    if that has not reached ``rho_rtol`` after ``rho_two_grid_after``
+    iterations, CG goes on from there with the assembled matrix and the
+    two-grid preconditioner of :func:`_rho_two_grid`. Outside ``valid`` the
+    data term is replaced by a weak pull to 1.
     """
     s = np.asarray(structure, dtype=np.float64)
     hh = np.asarray(shading, dtype=np.float64)
     h, w = s.shape
     v = np.asarray(valid, dtype=bool)
-    r = _graph_operator(_pair_weights(s, np.asarray(depth_mm, np.float64), v, config), h, w)
+    weights = _pair_weights(s, np.asarray(depth_mm, np.float64), v, config)
+    r = _graph_operator(weights, h, w)
     rt = r.T.tocsr()
     dw = np.where(v, hh**2, 1e-3).ravel()
     b = np.where(v, hh * s, 1e-3).ravel()
@@ -832,8 +849,68 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     diag = dw + lam * np.asarray(r.multiply(r).sum(axis=0)).ravel()
     if x0 is None:
         x0 = np.where(v, s / np.where(np.abs(hh) > 1e-6, hh, 1.0), 1.0)
-    x = _cg(op, b, np.asarray(x0, np.float64).ravel(), config.rho_rtol, maxiter=500, diag=diag)
+    x0 = np.asarray(x0, np.float64).ravel()
+    first = min(int(config.rho_two_grid_after), _RHO_MAXITER)
+    x, done = x0, False
+    if first > 0:
+        x, done = _cg(op, b, x0, config.rho_rtol, maxiter=first, diag=diag, what="rho", converged=True)
+    if not done:
+        a, m = _rho_two_grid(r, rt, dw, lam, _pair_weights_grid(weights), (h, w))
+        x = _cg(a, b, x, config.rho_rtol, maxiter=_RHO_MAXITER - first, m=m, what="rho (two-grid)")
     return x.reshape(h, w)
+
+
+_RHO_MAXITER = 500
+
+
+def _pair_weights_grid(weights) -> tuple[np.ndarray, np.ndarray]:
+    """The 4-neighbour ``W_s W_d`` of :func:`_pair_weights`: to the right (H, W - 1) and below (H - 1, W)."""
+    by = {(dy, dx): wpq for dy, dx, wpq in weights}
+    return by[(0, 1)][:, :-1], by[(1, 0)][:-1, :]
+
+
+def _rho_two_grid(r, rt, dw, lam, couplings, shape, *, factor: int = 3, strength: float = 0.1, damping: float = 0.6):
+    """The assembled rho matrix ``A = diag(dw) + lam R^T R`` and a two-grid preconditioner of it.
+
+    Coarse space: piecewise-constant aggregates, the ``factor x factor`` pixel
+    blocks split into the connected components of their strong couplings
+    (``W_s W_d > strength`` between 4-neighbours), so that no aggregate
+    straddles a structure or depth edge (the aggregates of
+    :func:`geo_relight.baselines.lime_two_grid_solve`); Galerkin ``Q^T A Q``
+    factorised by SuperLU; damped Jacobi before and after (symmetric, an SPD
+    preconditioner). On the dumped rho systems (``rho_rtol`` 1e-2, from the
+    Jacobi-CG start): 7-Scenes' kitchen 259 -> 30 iterations, NYU rgb00000 36
+    -> 10, Sintel 0002 35 -> 9, at 3-4x the cost of a Jacobi iteration each
+    (docs/notes/speed.md). Written by hand for the reasons given there.
+    """
+    import scipy.sparse.linalg as spla_
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = shape
+    n = h * w
+    a = (sp.diags(dw) + lam * (rt @ r)).tocsr()
+    cx, cy = couplings
+    block = (np.arange(h)[:, None] // factor) * (-(-w // factor)) + np.arange(w)[None, :] // factor
+    sx = (cx > strength) & (block[:, :-1] == block[:, 1:])
+    sy = (cy > strength) & (block[:-1] == block[1:])
+    pix = np.arange(n).reshape(h, w)
+    g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
+                       (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
+                        np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
+    nc, lab = connected_components(g, directed=False)
+    q = sp.csr_matrix((np.ones(n), lab, np.arange(n + 1)), shape=(n, nc))
+    qt = q.T.tocsr()
+    lu = spla_.splu((qt @ a @ q).tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    dinv = damping / a.diagonal()
+
+    def cycle(res):
+        x = dinv * res
+        x += lu.solve(qt @ (res - a @ x))[lab]
+        x += dinv * (res - a @ x)
+        return x
+
+    log.debug("rho two-grid: %d aggregates of %d pixels", nc, n)
+    return a, spla_.LinearOperator((n, n), matvec=cycle, dtype=np.float64)
 
 
 def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig = RefineConfig()) -> np.ndarray:
@@ -865,7 +942,9 @@ def estimate_beta(residual: np.ndarray, valid: np.ndarray, config: RefineConfig 
     ones_y = np.ones((h, w))
     ones_y[-1] = 0.0
     lap = _weighted_laplacian(ones_x, ones_y)
-    a = config.lambda_beta1 * lap + sp.diags(v.ravel().astype(np.float64) + config.lambda_beta2)
+    from .solvers import plus_diagonal
+
+    a = plus_diagonal(config.lambda_beta1 * lap, v.ravel().astype(np.float64) + config.lambda_beta2, inplace=True)
     b = np.where(v, r, 0.0).ravel()
     x = _cg(a.tocsr(), b, b / (1.0 + config.lambda_beta2), config.rtol, maxiter=500)
     return x.reshape(h, w)
@@ -1079,12 +1158,15 @@ def _laplacian_5pt(h: int, w: int) -> sp.csr_matrix:
 _MULTIGRID_PIXELS = 640 * 480 * 1.5  # "auto" depth solver: the V-cycle above this (RefineConfig.depth_solver)
 
 
-def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid_w=None, precond=None):
+def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, ltl, cx, cy, fid_w=None, precond=None):
     """One Gauss-Newton step of the depth energy (Or-El et al. 2015), normals' norm frozen at ``z``.
 
-    Returns the new depth and the preconditioner used (``precond``, or the
-    V-cycle built on this step's matrix if the config asks for one), for the next step.
+    ``ltl`` is ``L_e^T L_e`` (the same for every step). Returns the new depth and the
+    preconditioner used (``precond``, or the V-cycle built on this step's matrix if the
+    config asks for one), for the next step.
     """
+    from .solvers import plus_diagonal
+
     h, w = z.shape
     n = h * w
     zu, zv = _fdiff(z)
@@ -1101,9 +1183,8 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, lap, cx, cy, fid
     rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
     f = np.ones(n) if fid_w is None else fid_w.ravel()
     lam2 = cfg.lambda_d2 * (w / 640.0) ** 4  # the paper's weight is for 640-wide frames (see RefineConfig)
-    lhs = (a.T @ a) + cfg.lambda_d1 * sp.diags(f) + lam2 * (lap.T @ lap)
+    lhs = (plus_diagonal((a.T @ a).tocsr(), cfg.lambda_d1 * f, inplace=True) + lam2 * ltl).tocsr()
     rhs = a.T @ rhs_data + cfg.lambda_d1 * f * z0.ravel()
-    lhs = lhs.tocsr()
     multigrid = cfg.depth_solver == "multigrid" or (cfg.depth_solver == "auto" and n > _MULTIGRID_PIXELS)
     if precond is None and multigrid:
         from .solvers import grid_multigrid
@@ -1265,13 +1346,16 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
                       stacklevel=2)
     h, w = d_in.shape
 
-    # 1. structure image (eqs. 1-4)
+    # 1. structure image (eqs. 1-4), on a thread of its own while steps 2 and 4's normals (depth only) run
     t = time.perf_counter()
     luma = luminance(rgb)
     scale = float(np.percentile(luma[valid], 99)) if valid.any() else 1.0
     scale = scale if scale > 1e-8 else 1.0
+    rtv_job = None
     if structure is None:
-        structure = rtv_smooth(luma / scale, config.rtv).astype(np.float64)
+        from .threads import background
+
+        rtv_job = background(rtv_smooth, luma / scale, config.rtv)
     else:
         structure = _check_image(structure, "structure")
         if structure.shape != (h, w):
@@ -1291,6 +1375,20 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     z_fill = _prefilter(z_fill, valid, config)
     timings["fill"] = time.perf_counter() - t
 
+    # the normals of step 4 (they need the depth only)
+    t = time.perf_counter()
+    if config.albedo_normals == "side_window":
+        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
+                                    radius=scale_window(config.normal_window, w),
+                                    blend=config.normal_blend).astype(np.float64)
+    else:
+        n_cur = depth_to_normals(z_fill, intrinsics)
+    t_normals = time.perf_counter() - t
+    if rtv_job is not None:
+        t = time.perf_counter()
+        structure = rtv_job.result().astype(np.float64)
+        timings["rtv"] += time.perf_counter() - t  # what the stage waited for it (or ran it, on one thread)
+
     # 3. SH-1 lighting with rho = 1, beta = 0 (eq. 6)
     t = time.perf_counter()
     fit_mask = valid & (np.linalg.norm(normals_raw, axis=-1) > 0.5)
@@ -1299,13 +1397,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     timings["sh"] = time.perf_counter() - t
 
     # 4. rho (eq. 10) and beta on the current normals
-    t = time.perf_counter()
-    if config.albedo_normals == "side_window":
-        n_cur = side_window_normals((z_fill / 1000.0).astype(np.float32), np.ones((h, w), bool), intrinsics,
-                                    radius=scale_window(config.normal_window, w),
-                                    blend=config.normal_blend).astype(np.float64)
-    else:
-        n_cur = depth_to_normals(z_fill, intrinsics)
+    t = time.perf_counter() - t_normals
     shade = h0 + n_cur @ h1
     rho = estimate_albedo(structure, shade, z_fill, valid, config)
     timings["rho"] = time.perf_counter() - t
@@ -1317,6 +1409,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     t = time.perf_counter()
     ex, ey = _edge_links(z_fill, config.edge_jump)
     lap = _weighted_laplacian(ex, ey)
+    ltl = (lap.T @ lap).tocsr()
     cx, cy = _diff_ops(h, w)
     z = z_fill.copy()
     z0 = z_fill
@@ -1337,7 +1430,7 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
         data_w = config.data_scale * (vx & (view > config.min_view_cos)).astype(np.float64)
-        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, lap, cx, cy,
+        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, ltl, cx, cy,
                                  fid_w, precond)
     timings["depth"] = time.perf_counter() - t
 
