@@ -49,7 +49,6 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from . import threads as _threads
 from .camera import Intrinsics
 from .geometry import NormalConfig, check_rgbd
 from .viz import display as _display
@@ -552,18 +551,6 @@ def _config_dict(cfg) -> dict | None:
         return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
 
 
-def _local_geometry(depth_ref, mask, normals, intrinsics, seg_config):
-    """The local lighting's geometry: the automatic segmentation (unless ``seg_config`` is None), its time,
-    and the back-projected points of the hole-filled refined depth."""
-    from .geometry import backproject, fill_depth_holes
-    from .segments import segment_scene
-
-    t0 = time.perf_counter()
-    seg = None if seg_config is None else segment_scene(depth_ref, mask, normals, intrinsics, seg_config)
-    seg_time = time.perf_counter() - t0
-    return seg, seg_time, backproject(fill_depth_holes(depth_ref, mask), intrinsics)
-
-
 def run_pipeline(
     rgb: np.ndarray,
     depth: np.ndarray,
@@ -650,24 +637,17 @@ def run_pipeline(
             structure = np.asarray(res.structure, dtype=np.float32)
     else:
         depth_ref, normals = depth.copy(), normals_raw
-    local_job = None
-    if labels is not None or config.segments is not None:
-        # the local lighting's geometry (segments and points) needs only the refined depth and normals:
-        # it runs on a thread of its own while the intrinsic stage runs (deferred to the lighting stage
-        # with one thread)
-        local_job = _threads.background(_local_geometry, depth_ref, mask, normals, intrinsics,
-                                        None if labels is not None else config.segments)
     with stage("intrinsic"):
         ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure)
     segments = local = None
     seg_meta: dict = {}
     with stage("lighting"):
         li = estimate_lighting(ir.shading, normals, mask, config.lighting)
-        if local_job is not None:
+        if labels is not None or config.segments is not None:
+            from .geometry import backproject, fill_depth_holes
             from .lighting import estimate_local_lighting
-            from .segments import relabel
+            from .segments import relabel, segment_scene
 
-            seg, seg_time, points = local_job.result()
             t0 = time.perf_counter()
             if labels is not None:
                 lab = np.asarray(labels)
@@ -675,13 +655,14 @@ def run_pipeline(
                     raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
                 segments = relabel(lab)
                 seg_meta = {"source": "user"}
-                seg_time = time.perf_counter() - t0
             else:
+                seg = segment_scene(depth_ref, mask, normals, intrinsics, config.segments)
                 segments = seg.labels
                 seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
-            seg_meta["time_s"] = round(seg_time, 3)
+            seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
             seg_meta["count"] = int(segments.max()) + 1
             t0 = time.perf_counter()
+            points = backproject(fill_depth_holes(depth_ref, mask), intrinsics)
             local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
                                             config.local, config.lighting, fx=intrinsics.fx)
             seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)

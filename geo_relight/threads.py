@@ -12,9 +12,8 @@ one step over it (NumPy, SciPy's sparse kernels, OpenCV and Open3D release
 the GIL in their C loops). Called from a pool thread they run serially, so a
 task on the pool (the intrinsic stage's light fit) can use them without
 waiting on its own pool. :func:`background` runs a whole step that the next
-one does not need on a thread of its own (the structure image beside the
-depth fill, the segmentation beside the intrinsic stage, a new light's
-ray-casting scene beside the hole fill).
+ones do not need on a thread of its own (the refinement's structure image
+beside its depth fill).
 """
 
 from __future__ import annotations
@@ -148,8 +147,8 @@ class _Deferred:
 def background(fn, *args, **kwargs):
     """Start ``fn(*args, **kwargs)`` on a thread of its own, beside the pool; ``.result()`` waits for it.
 
-    For a whole step that the next one does not need (the lighting stage's
-    segmentation while the intrinsic stage runs): the pool's workers stay free
+    For a whole step that the next ones do not need (the refinement's
+    structure image while the depth is filled): the pool's workers stay free
     for :func:`in_parallel`, and the step's own parallel pieces run serially on
     its thread. With one thread (``GEO_RELIGHT_THREADS=1``) or from a worker
     thread the call is deferred to ``.result()``, i.e. runs where it used to.

@@ -578,7 +578,6 @@ class ShadowCache:
             raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
         self.point_t_min = float(point_t_min)
         self._casters: dict = {}
-        self._pending: dict = {}  # casters being built on a thread of their own (prefetch)
         self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self.store = store
@@ -606,58 +605,27 @@ class ShadowCache:
         name = hashlib.blake2b(json.dumps(full, sort_keys=True).encode(), digest_size=10).hexdigest()
         return f"visibility-{name}", full
 
-    def _lookup(self, key: tuple) -> np.ndarray | None:
-        """A light's visibility from memory or :attr:`store` (kept in memory once read), else None."""
-        vis = self._cache.get(key)
-        if vis is None and self.store is not None:
-            vis = self.store.load(*self._stored_key(key))
-            if vis is not None and (vis.shape != (self.depth.size,) or vis.dtype != np.float32):
-                vis = None
-            if vis is not None:
-                vis.setflags(write=False)
-                self._cache[key] = vis
-        return vis
-
     def _cached(self, key: tuple, compute) -> np.ndarray:
-        vis = self._lookup(key)
+        vis = self._cache.get(key)
         if vis is None:
-            vis = compute()
-            if self.store is not None:
-                self.store.store(*self._stored_key(key), vis)
+            stored = self._stored_key(key) if self.store is not None else None
+            if stored is not None:
+                vis = self.store.load(*stored)
+                if vis is not None and (vis.shape != (self.depth.size,) or vis.dtype != np.float32):
+                    vis = None
+            if vis is None:
+                vis = compute()
+                if stored is not None:
+                    self.store.store(*stored, vis)
             vis.setflags(write=False)
             self._cache[key] = vis
         return vis
-
-    def prefetch(self, lights) -> None:
-        """Start building the casters that ``lights`` need and have not cached, on a thread of their own.
-
-        For a relight that traces a new light: the ray-casting scene's build
-        (Open3D's import and its BVH) then overlaps what the caller does next
-        (the hole fill's factorisation); :meth:`caster` waits for it. Lights
-        whose visibility is in memory or in :attr:`store` start nothing. With
-        one thread (``GEO_RELIGHT_THREADS=1``) the build stays where it was.
-        """
-        from .threads import background
-
-        for light in lights:
-            distant = getattr(light, "kind", None) != "point"
-            ck = distant and self.drop_shell
-            if ck in self._casters or ck in self._pending or self._lookup(light_key_of(light)) is not None:
-                continue
-            from .geometry import raycasting_scene
-
-            pts, tris = self._arrays.pop(ck, None) or self._caster_arrays(ck)
-            self._pending[ck] = (background(raycasting_scene, pts, tris), pts.reshape(-1, 3))
 
     def caster(self, distant: bool):
         """(RaycastingScene, (H W, 3) points) of the distant-light or the point-light caster."""
         key = bool(distant) and self.drop_shell
         got = self._casters.get(key)
         if got is None:
-            job = self._pending.pop(key, None)
-            if job is not None:
-                got = self._casters[key] = (job[0].result(), job[1])
-                return got
             from .geometry import raycasting_scene
 
             pts, tris = self._arrays.pop(key, None) or self._caster_arrays(key)
@@ -707,8 +675,6 @@ class ShadowCache:
         """(H W, 3) float32 camera-frame points of the filled depth."""
         if self._casters:
             return next(iter(self._casters.values()))[1]
-        if self._pending:
-            return next(iter(self._pending.values()))[1]
         if self.store is not None:  # the caster's points: read from the store, kept for the caster
             return self._caster_arrays(self.drop_shell)[0].reshape(-1, 3)
         from .geometry import backproject, fill_depth_holes
@@ -1021,7 +987,6 @@ class GeometryShadows:
         self.drop_shell = bool(drop_shell)
         self.viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
         self._casters: dict = {}
-        self._pending: dict = {}  # casters being built on a thread of their own (prefetch)
         self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self._shell = None

@@ -98,25 +98,6 @@ def test_cap_visibility_matches_the_relighters():
     np.testing.assert_array_equal(rel.visibility([1.0, 0.0, -0.6], 4.0).ravel(), v)
 
 
-@pytest.mark.parametrize("threads_env", ["2", "1"])
-def test_prefetch_builds_a_new_lights_caster_once_and_skips_cached_lights(monkeypatch, threads_env):
-    from geo_relight.render import PointLight
-
-    monkeypatch.setenv("GEO_RELIGHT_THREADS", threads_env)
-    depth, valid, intr, normals = floor_and_box()
-    light = CapLight(direction=np.array([1.0, 0.0, -0.6]), radius_deg=4.0, rgb=np.ones(3))
-    plain = vis.ShadowCache(depth, valid, intr, normals).cap(light.direction, light.radius_deg)
-    cache = vis.ShadowCache(depth, valid, intr, normals)
-    cache.prefetch([light])
-    assert list(cache._pending) == [True] and cache.points.shape == (H * W, 3)
-    np.testing.assert_array_equal(cache.cap(light.direction, light.radius_deg), plain)
-    assert not cache._pending and list(cache._casters) == [True]
-    cache.prefetch([light])  # cached visibility, built caster: nothing to start
-    assert not cache._pending
-    cache.prefetch([PointLight(position=np.array([0.0, 0.0, 1.0]), radius_m=0.0, rgb=np.ones(3))])
-    assert list(cache._pending) == [False]  # the point-light caster keeps the room shell
-
-
 def test_point_light_is_shadowed_by_walls_but_caps_are_not():
     # distant caps ignore the room shell (the light is outside the room); a point light is inside it
     depth, valid, intr, normals = floor_and_box(box=False)
