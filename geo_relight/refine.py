@@ -296,8 +296,10 @@ class RefineConfig:
         Jacobi-CG iterations of the rho solve after which, not yet at
         ``rho_rtol``, it goes on preconditioned by a two-grid cycle
         (:func:`_rho_two_grid`): the rooms need 3-12 iterations, most real
-        frames 10-90, and a few (7-Scenes' kitchen: 259) far more; the
-        two-grid cycle bounds those. 0: the two-grid cycle from the start.
+        frames and Sintel 10-90, and a few (7-Scenes' kitchen: 259) far more;
+        the two-grid cycle bounds those. Its set-up costs as much as ~100
+        Jacobi-CG iterations on a textured frame (many small aggregates), so
+        it comes only after this many. 0: the two-grid cycle from the start.
     noise_adaptive : bool
         Weight the fidelity term per pixel by ``(sigma(1 m) / sigma(z0))^2``
         with the Kinect axial noise ``sigma(z) = 1.2 mm + 1.9 mm (z - 0.4)^2``
@@ -352,7 +354,7 @@ class RefineConfig:
     min_view_cos: float = 0.1
     rtol: float = 1e-3
     rho_rtol: float = 1e-2
-    rho_two_grid_after: int = 60
+    rho_two_grid_after: int = 150
     noise_adaptive: bool = True
     noise_floor: float = 0.03
     depth_maxiter: int = 400
