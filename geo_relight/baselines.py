@@ -336,10 +336,10 @@ def lime_two_grid_solve(
     hand: pyamg's hierarchies (Ruge-Stuben, pairwise, smoothed aggregation)
     needed 17-100 iterations and were slower than the direct solve.
     """
-    import scipy.sparse as sp
     from scipy.linalg import lapack
-    from scipy.sparse.csgraph import connected_components
     from scipy.sparse.linalg import splu
+
+    from .solvers import aggregation_matrix, split_blocks
 
     f32 = np.float32
     cx = np.asarray(cx, f32)
@@ -408,17 +408,11 @@ def lime_two_grid_solve(
 
     # aggregates: the factor x factor blocks, each split into the connected components of its strong
     # couplings; numbered block by block in the blocks' nested-dissection order (fill-in as for a grid)
-    n = h * w
     hb, wb = -(-h // factor), -(-w // factor)
     block = (np.arange(h)[:, None] // factor) * wb + np.arange(w)[None, :] // factor
     if strength > 0:
-        sx = (cx >= strength * np.sqrt(diag[:, :-1] * diag[:, 1:])) & (block[:, :-1] == block[:, 1:])
-        sy = (cy >= strength * np.sqrt(diag[:-1] * diag[1:])) & (block[:-1] == block[1:])
-        pix = np.arange(n).reshape(h, w)
-        g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
-                           (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
-                            np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
-        nc, comp = connected_components(g, directed=False)
+        nc, comp = split_blocks(cx >= strength * np.sqrt(diag[:, :-1] * diag[:, 1:]),
+                                   cy >= strength * np.sqrt(diag[:-1] * diag[1:]), factor)
     else:
         nc, comp = hb * wb, block.ravel()
     rank = np.empty(hb * wb, np.int64)
@@ -430,7 +424,7 @@ def lime_two_grid_solve(
     lab = number[comp]
     # Galerkin coarse problem P^T (I + L) P: diag(aggregate sizes) + the Laplacian of the summed couplings
     # that cross aggregates (the ones inside an aggregate cancel)
-    prol = sp.csr_matrix((np.ones(n), (np.arange(n), lab)), shape=(n, nc))
+    prol = aggregation_matrix(lab, nc)
     a_c = (prol.T @ _five_point_matrix(diag, cx, cy) @ prol).tocsc().astype(f32)
     lu = splu(a_c, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 

@@ -1236,7 +1236,8 @@ def decompose(
         if cfg.guide_blur > 0:
             g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
         g_log = (g_log - g_log.mean()).ravel()
-        if room_light is not None and (cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(10)):
+        wants_r2 = cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(logging.DEBUG)
+        if room_light is not None and wants_r2:
             fit_r2 = _fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
                                     max(cfg.guide_residual_sigma * w, 6.0), (h, w))
             log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)

@@ -873,7 +873,7 @@ def estimate_albedo(structure: np.ndarray, shading: np.ndarray, depth_mm: np.nda
     x, done = x0, False
     if first > 0:
         x, done = _cg(op, b, x0, config.rho_rtol, maxiter=first, diag=diag, what="rho", converged=True)
-    if not done:
+    if not done and first < _RHO_MAXITER:
         a, m = _rho_two_grid(r, rt, dw, lam, _pair_weights_grid(weights), (h, w))
         x = _cg(a, b, x, config.rho_rtol, maxiter=_RHO_MAXITER - first, m=m, what="rho (two-grid)")
     return x.reshape(h, w)
@@ -904,21 +904,15 @@ def _rho_two_grid(r, rt, dw, lam, couplings, shape, *, factor: int = 3, strength
     hierarchies did not pay on these grid systems (ibid.).
     """
     import scipy.sparse.linalg as spla_
-    from scipy.sparse.csgraph import connected_components
+
+    from .solvers import aggregation_matrix, split_blocks
 
     h, w = shape
     n = h * w
     a = (sp.diags(dw) + lam * (rt @ r)).tocsr()
     cx, cy = couplings
-    block = (np.arange(h)[:, None] // factor) * (-(-w // factor)) + np.arange(w)[None, :] // factor
-    sx = (cx > strength) & (block[:, :-1] == block[:, 1:])
-    sy = (cy > strength) & (block[:-1] == block[1:])
-    pix = np.arange(n).reshape(h, w)
-    g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
-                       (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
-                        np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
-    nc, lab = connected_components(g, directed=False)
-    q = sp.csr_matrix((np.ones(n), lab, np.arange(n + 1)), shape=(n, nc))
+    nc, lab = split_blocks(cx > strength, cy > strength, factor)
+    q = aggregation_matrix(lab, nc)
     qt = q.T.tocsr()
     lu = spla_.splu((qt @ a @ q).tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     dinv = damping / a.diagonal()

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg as _scipy_cg
 
 __all__ = ["cg", "n_threads", "pool", "row_slices", "in_parallel", "RowSplitMatrix", "Interleaved3", "interleave3",
-           "plus_diagonal", "two_grid_solver", "grid_multigrid"]
+           "plus_diagonal", "aggregation_matrix", "split_blocks", "two_grid_solver", "grid_multigrid"]
 
 log = logging.getLogger("geo_relight.intrinsic")
 
@@ -269,7 +269,7 @@ class Interleaved3:
         of the fine blocks' nonzeros) instead of a second product with ``A``.
         """
         dtype = self.dtype if dtype is None else np.dtype(dtype)
-        q = _aggregation_matrix(np.asarray(aggregates), n_coarse, dtype)
+        q = aggregation_matrix(aggregates, n_coarse, dtype)
         qt = q.T.tocsr()
         mq = [(m_.astype(dtype, copy=False) @ q).tocsr() for m_ in self.mats]
         coarse = [(qt @ m_).tocsr() for m_ in mq]
@@ -277,11 +277,35 @@ class Interleaved3:
         return interleave3(coarse, c_sum, dtype=dtype), mq
 
 
-def _aggregation_matrix(aggregates: np.ndarray, n_coarse: int, dtype) -> sp.csr_matrix:
+def aggregation_matrix(aggregates: np.ndarray, n_coarse: int, dtype=np.float64) -> sp.csr_matrix:
     """The (n, n_coarse) 0/1 CSR matrix ``Q[p, aggregates[p]] = 1``, written straight into its arrays."""
+    aggregates = np.asarray(aggregates)
     n = aggregates.size
     return sp.csr_matrix((np.ones(n, dtype=dtype), aggregates.astype(np.int32), np.arange(n + 1, dtype=np.int32)),
                          shape=(n, n_coarse))
+
+
+def split_blocks(strong_x: np.ndarray, strong_y: np.ndarray, factor: int) -> tuple[int, np.ndarray]:
+    """Aggregates of a pixel grid: ``factor x factor`` blocks split into the components of their strong links.
+
+    ``strong_x`` (H, W - 1) and ``strong_y`` (H - 1, W) mark the strong couplings of each pixel to its
+    right and lower neighbour; a link counts only inside one block, so that no aggregate straddles an
+    edge of the image where the couplings are weak. Returns ``(n_aggregates, label per pixel (H W,))``
+    (scipy's ``connected_components``). Used by the two-grid cycles of LIME
+    (:func:`geo_relight.baselines.lime_two_grid_solve`) and of refine's rho solve.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = strong_x.shape[0], strong_y.shape[1]
+    n = h * w
+    block = (np.arange(h)[:, None] // factor) * (-(-w // factor)) + np.arange(w)[None, :] // factor
+    sx = strong_x & (block[:, :-1] == block[:, 1:])
+    sy = strong_y & (block[:-1] == block[1:])
+    pix = np.arange(n).reshape(h, w)
+    g = sp.csr_matrix((np.ones(int(sx.sum() + sy.sum()), np.int8),
+                       (np.concatenate([pix[:, :-1][sx], pix[:-1][sy]]),
+                        np.concatenate([pix[:, 1:][sx], pix[1:][sy]]))), shape=(n, n))
+    return connected_components(g, directed=False)
 
 
 def _inverse_3x3(b: np.ndarray) -> np.ndarray:
@@ -351,19 +375,8 @@ def two_grid_solver(big: Interleaved3, blocks: np.ndarray, shape):
     # planar fine unknowns j n + p -> interleaved coarse unknowns 3 agg(p) + j
     nc = hc * wcn
     lu_dtype = np.float32 if _COARSE_SINGLE else np.float64
-    # P^T as CSR straight from the aggregates: coarse row 3 a + j sums the planar fine entries j n + p, p in a
-    order = np.argsort(agg_idx, kind="stable")
-    pt_indptr = np.zeros(3 * nc + 1, dtype=np.int64)
-    counts = np.bincount(agg_idx, minlength=nc)
-    np.cumsum(np.repeat(counts, 3), out=pt_indptr[1:])
-    sorted_agg = agg_idx[order]
-    starts = np.searchsorted(sorted_agg, np.arange(nc))
-    pt_indices = np.empty(3 * n, dtype=np.int64)
-    for j in range(3):  # row 3 a + j holds the pixels of a (in pixel order), shifted by j n
-        dest = pt_indptr[3 * sorted_agg + j] + (np.arange(n) - starts[sorted_agg])
-        pt_indices[dest] = order + j * n
-    pt = sp.csr_matrix((np.ones(3 * n, dtype=np.float32), pt_indices.astype(np.int32), pt_indptr.astype(np.int32)),
-                       shape=(3 * nc, 3 * n))
+    # P^T: P's rows j n + p hold one 1 each, at column 3 agg(p) + j (the prolongation itself is a gather)
+    pt = aggregation_matrix((3 * agg_idx[None, :] + np.arange(3)[:, None]).ravel(), 3 * nc, np.float32).T.tocsr()
     ac, mq = big.galerkin_and_prolonged(agg_idx, nc, lu_dtype)
     ac = ac.tocsc()
     lu = sla.splu(ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})

@@ -159,5 +159,6 @@ def background(fn, *args, **kwargs):
         return _Deferred(fn, args, kwargs)
     with _POOL_LOCK:
         if _BACKGROUND is None:
-            _BACKGROUND = ThreadPoolExecutor(max_workers=1, thread_name_prefix=_PREFIX + "-background")
+            # as many as the pool: pipelines that run on several threads at once do not queue behind each other
+            _BACKGROUND = ThreadPoolExecutor(max_workers=n_threads(), thread_name_prefix=_PREFIX + "-background")
         return _BACKGROUND.submit(fn, *args, **kwargs)
