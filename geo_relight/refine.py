@@ -1158,7 +1158,6 @@ def _data_confidence(structure, normals, depth_mm, valid, cfg):
     return np.where(np.isfinite(mse), cover * c2 / (c2 + np.nan_to_num(mse)), 1.0)
 
 
-
 def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
     """1 for forward 4-neighbour links not crossing a relative depth jump above ``jump``, else 0."""
     zx, zy = _fdiff(z)
