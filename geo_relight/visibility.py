@@ -269,7 +269,7 @@ def _origins(points, normals, offset):
 
 def cap_visibility(
     scene, points: np.ndarray, normals: np.ndarray, direction, radius_deg: float, *,
-    n_samples: int = 32, max_distance: float = 2.0, offset: float = SHADOW_OFFSET,
+    n_samples: int = 32, max_distance: float = 2.0, offset: float = SHADOW_OFFSET, known=None, blocked=None,
 ) -> np.ndarray:
     """Cosine-weighted fraction of a distant soft cap light that each point sees.
 
@@ -292,6 +292,11 @@ def cap_visibility(
     offset : float
         Ray origins are ``p + offset z n`` (``z`` the point's depth) so the
         surface does not shadow itself.
+    known, blocked : (P, K) bool, optional
+        Pairs (point, direction) whose ray need not be cast, and whether it
+        is blocked (``K`` the directions of :func:`cap_samples` with a
+        positive weight); :meth:`ShadowCache.cap` infers them from a coarse
+        grid. Default: every pair is traced.
 
     Returns
     -------
@@ -326,21 +331,54 @@ def cap_visibility(
         om = dirs[j : j + _CHUNK]
         wc = np.ascontiguousarray(weights[:, j : j + _CHUNK])  # (P, k)
         den += wc.sum(axis=1)
+        trace = wc > 0
+        if known is not None:
+            wc[known[:, j : j + _CHUNK] & blocked[:, j : j + _CHUNK]] = 0.0
+            trace &= ~known[:, j : j + _CHUNK]
         # only the (point, direction) pairs above the horizon are traced: the others weigh 0
-        pair = np.flatnonzero(wc > 0)
+        pair = np.flatnonzero(trace)
         m = pair.size
-        if m == 0:
-            continue
-        pix, k = np.divmod(pair, len(om))
-        np.take(src, pix, out=rays3[:m, 0])
-        np.take(om.view(row3).ravel(), k, out=rays3[:m, 1])
-        occ = scene.test_occlusions(rays[:m], tnear=0.0, tfar=float(max_distance)).numpy()
-        wc.ravel()[pair[occ]] = 0.0  # now the weights of the unoccluded pairs; row sums as before
+        if m:
+            pix, k = np.divmod(pair, len(om))
+            np.take(src, pix, out=rays3[:m, 0])
+            np.take(om.view(row3).ravel(), k, out=rays3[:m, 1])
+            occ = scene.test_occlusions(rays[:m], tnear=0.0, tfar=float(max_distance)).numpy()
+            wc.ravel()[pair[occ]] = 0.0  # now the weights of the unoccluded pairs; row sums as before
         num += wc.sum(axis=1)
     vis = np.zeros(p.shape[0], np.float32)
     pos = den > 0
     vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
     return vis
+
+
+def cap_occlusion(
+    scene, points: np.ndarray, normals: np.ndarray, direction, radius_deg: float, *,
+    n_samples: int = 32, max_distance: float = 2.0, offset: float = SHADOW_OFFSET,
+) -> np.ndarray:
+    """Which of a cap's sample directions are blocked at each point, every direction traced.
+
+    The per-direction form of :func:`cap_visibility` (same directions, same
+    ray origins and range), used on a coarse grid by
+    :meth:`ShadowCache.cap`: directions below a point's horizon are traced
+    too, so that two points whose patterns agree agree on every direction a
+    neighbour with another normal could weigh.
+
+    Returns
+    -------
+    occluded : (P, K) bool
+        ``K`` the directions of :func:`cap_samples` with a positive weight.
+    """
+    dirs, q = cap_samples(direction, radius_deg, int(n_samples))
+    dirs = np.ascontiguousarray(dirs[q > 0], np.float32)
+    _, _, origins = _origins(points, normals, offset)
+    occ = np.zeros((origins.shape[0], len(dirs)), bool)
+    for j in range(0, len(dirs), _CHUNK):
+        om = dirs[j : j + _CHUNK]
+        rays = np.empty((origins.shape[0], len(om), 6), np.float32)
+        rays[..., :3] = origins[:, None]
+        rays[..., 3:] = om[None]
+        occ[:, j : j + len(om)] = scene.test_occlusions(rays, tnear=0.0, tfar=float(max_distance)).numpy()
+    return occ
 
 
 def point_irradiance(points: np.ndarray, normals: np.ndarray, position) -> np.ndarray:
@@ -552,6 +590,11 @@ class ShadowCache:
         and refined with all disk samples only where that coarse visibility
         is not uniform or a depth edge is near (:meth:`point`); 1 traces
         every pixel.
+    cap_step : int
+        Cap lights likewise: every direction is traced on every
+        ``cap_step``-th pixel, and a pixel whose coarse neighbours all agree
+        on every direction (and no depth edge is near) takes their pattern,
+        weighted by its own normal (:meth:`cap`); 1 traces every pixel.
     store : geo_relight.cache.ArrayCache, optional
         Keeps each light's visibility between processes (a bundle's
         ``cache/``), keyed by the light's geometry, every setting above and a
@@ -560,7 +603,7 @@ class ShadowCache:
 
     def __init__(self, depth, valid, intrinsics, normals, *, cap_samples_n: int = 32, max_distance: float = 2.0,
                  point_samples_n: int = 16, drop_shell: bool = True, max_jump: float = MAX_JUMP, point_step: int = 4,
-                 point_t_min: float = 0.0, store=None):
+                 point_t_min: float = 0.0, cap_step: int = 4, store=None):
         self.depth = np.asarray(depth, dtype=np.float32)
         self.valid = np.asarray(valid, dtype=bool)
         self.shape = self.depth.shape
@@ -574,6 +617,9 @@ class ShadowCache:
         if int(point_step) != point_step or point_step < 1:
             raise ValueError(f"point_step must be an integer >= 1 (pixels), got {point_step!r}")
         self.point_step = int(point_step)
+        if int(cap_step) != cap_step or cap_step < 1:
+            raise ValueError(f"cap_step must be an integer >= 1 (pixels), got {cap_step!r}")
+        self.cap_step = int(cap_step)
         if not (math.isfinite(point_t_min) and point_t_min >= 0):
             raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
         self.point_t_min = float(point_t_min)
@@ -602,6 +648,8 @@ class ShadowCache:
                 "cap_samples_n": self.cap_samples_n, "max_distance": self.max_distance,
                 "point_samples_n": self.point_samples_n, "drop_shell": self.drop_shell, "max_jump": self.max_jump,
                 "point_step": self.point_step, "point_t_min": self.point_t_min, "geometry": self._geometry()}
+        if self.cap_step != 1:  # absent when 1: the keys of every-pixel caps stay those of earlier versions
+            full["cap_step"] = self.cap_step
         name = hashlib.blake2b(json.dumps(full, sort_keys=True).encode(), digest_size=10).hexdigest()
         return f"visibility-{name}", full
 
@@ -691,6 +739,8 @@ class ShadowCache:
 
         def compute():
             rc, pts = self.caster(distant=True)
+            if self.cap_step > 1:
+                return self._adaptive_cap(rc, pts, d, float(radius_deg))
             return cap_visibility(rc, pts, self.normals, d, float(radius_deg), n_samples=self.cap_samples_n,
                                   max_distance=self.max_distance)
 
@@ -709,6 +759,73 @@ class ShadowCache:
                                     t_min=self.point_t_min)
 
         return self._cached(key, compute)
+
+    def _depth_edges(self, pts: np.ndarray, step: int) -> np.ndarray:
+        """(H, W) bool: a depth jump over ``max_jump`` (relative) within ``step`` pixels."""
+        import cv2
+
+        h, w = self.shape
+        z = np.ascontiguousarray(pts[:, 2].reshape(h, w), dtype=np.float32)
+        win = np.ones((2 * step + 1, 2 * step + 1), np.uint8)
+        lo = cv2.erode(z, win)
+        return cv2.dilate(z, win) - lo > np.float32(self.max_jump) * lo
+
+    def _adaptive_cap(self, rc, pts, d, radius_deg) -> np.ndarray:
+        """Cap visibility traced on every ``cap_step``-th pixel, refined per direction where it changes.
+
+        Every direction of the cap is traced at the coarse pixels
+        (:func:`cap_occlusion`). At any other pixel, a direction whose ray is
+        blocked at all 3 x 3 coarse neighbours of its block (or at none) is
+        taken as such, unless a depth edge is near; only the other
+        (pixel, direction) pairs are cast, and every pixel weighs the result
+        with its own normal as :func:`cap_visibility` does. So the result
+        equals :func:`cap_visibility` wherever an occluder's silhouette, seen
+        along a direction, does not pass between coarse pixels that agree.
+        """
+        h, w = self.shape
+        st = int(self.cap_step)
+        n = self.normals
+        grid = np.zeros((h, w), bool)
+        grid[st // 2 :: st, st // 2 :: st] = True
+        g = np.flatnonzero(grid)
+        hc, wc = grid[st // 2 :: st, st // 2 :: st].shape
+        occ = cap_occlusion(rc, pts[g], n[g], d, radius_deg, n_samples=self.cap_samples_n,
+                            max_distance=self.max_distance).reshape(hc, wc, -1)
+        count = np.zeros(occ.shape, np.uint8)
+        pad = np.pad(occ, ((1, 1), (1, 1), (0, 0)), mode="edge")
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                count += pad[dy : dy + hc, dx : dx + wc]
+        agree = (count == 0) | (count == 9)
+        # pixel (y, x) belongs to the block of the coarse pixel (st // 2 + st i, st // 2 + st j), i = y // st
+        iy = np.minimum(np.arange(h) // st, hc - 1)
+        ix = np.minimum(np.arange(w) // st, wc - 1)
+        block = (iy[:, None] * wc + ix[None, :]).reshape(-1)
+        agree = agree.reshape(hc * wc, -1)
+        occ = occ.reshape(hc * wc, -1)
+        edge = self._depth_edges(pts, st).reshape(-1)
+        # pixels with every direction known (most of a frame) are weighed here; the others trace their rest
+        full = agree.all(axis=1)[block] & ~edge
+        full[g] = True  # the coarse pixels' own rays (grid order = block order)
+        dirs, q = cap_samples(d, radius_deg, self.cap_samples_n)
+        keep = q > 0
+        dirs, q = np.ascontiguousarray(dirs[keep], np.float32), q[keep].astype(np.float32)
+        vis = np.zeros(h * w, np.float32)
+        take = np.flatnonzero(full)
+        for j in range(0, take.size, 65536):  # (chunk, K) weights: bounded temporaries
+            t = take[j : j + 65536]
+            wt = np.maximum(n[t] @ dirs.T, 0.0)
+            wt *= q
+            den = wt.sum(axis=1)
+            wt[occ[block[t]]] = 0.0
+            num = wt.sum(axis=1)
+            vis[t] = np.where(den > 0, np.minimum(num / np.maximum(den, 1e-30), 1.0), 0.0)
+        r = np.flatnonzero(~full)
+        if r.size:
+            known = agree[block[r]] & ~edge[r, None]
+            vis[r] = cap_visibility(rc, pts[r], n[r], d, radius_deg, n_samples=self.cap_samples_n,
+                                    max_distance=self.max_distance, known=known, blocked=occ[block[r]])
+        return vis
 
     def _adaptive_point(self, rc, pts, c, radius_m) -> np.ndarray:
         """Soft point visibility traced on every ``point_step``-th pixel, refined where it is not uniform.
@@ -740,10 +857,7 @@ class ShadowCache:
         # pixel (y, x) belongs to the block of the coarse sample (st // 2 + st i, st // 2 + st j), i = y // st
         iy = np.minimum(np.arange(h) // st, coarse.shape[0] - 1)
         ix = np.minimum(np.arange(w) // st, coarse.shape[1] - 1)
-        z = np.ascontiguousarray(pts[:, 2].reshape(h, w), dtype=np.float32)
-        win = np.ones((2 * st + 1, 2 * st + 1), np.uint8)
-        edge = cv2.dilate(z, win) - cv2.erode(z, win) > np.float32(self.max_jump) * cv2.erode(z, win)
-        ok = uniform[np.ix_(iy, ix)] & ~edge & facing
+        ok = uniform[np.ix_(iy, ix)] & ~self._depth_edges(pts, st) & facing
         vis_full = vis.reshape(h, w)  # a view: writes go to vis
         vis_full[ok & ~grid] = np.clip(lo, 0.0, 1.0)[np.ix_(iy, ix)][ok & ~grid]
         refine = facing & ~ok

@@ -185,8 +185,9 @@ def bundle(tmp_path_factory):
 
 
 def test_relight_points_of_a_frame_equal_its_image(bundle):
-    scene = Scene.load(bundle)
+    scene = Scene.load(bundle, cache=False)
     rel = scene.relighter
+    rel.shadows.cap_step = 1  # every pixel's cap rays traced, as the cloud's (the adaptive pass: test_render)
     edits = [{"type": "add_light", "direction": [0, -1, 0.3], "radius_deg": 30, "intensity": 4},
              {"type": "add_point_light", "position": [0.2, 0.1, 1.5], "intensity": 3},
              {"type": "gamma", "gamma": 0.8}]

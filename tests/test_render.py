@@ -257,6 +257,29 @@ def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
         ShadowCache(*args, point_step=0)
 
 
+def test_adaptive_cap_visibility_equals_full_sampling_on_clean_depth():
+    from geo_relight.visibility import ShadowCache, cap_samples, cap_visibility
+
+    _, depth, intr = floor(box=True)
+    n = np.zeros((H, W, 3), np.float32)
+    n[..., 2] = -1.0
+    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    fast, full = ShadowCache(*args, cap_step=4), ShadowCache(*args, cap_step=1)
+    for d, r in (([0.4, -0.3, -1.0], 20.0), ([-0.6, 0.2, -0.8], 35.0)):
+        a, b = fast.cap(d, r), full.cap(d, r)
+        assert np.mean(np.abs(a - b) > 1e-6) < 0.005  # the same rays wherever the coarse pass saw a change
+        assert 0.05 < b.mean() < 0.99  # there is a shadow to get right
+        rc, pts = full.caster(distant=True)
+        np.testing.assert_array_equal(b, cap_visibility(rc, pts, full.normals, d, r))
+    # pairs given as known are not traced: all known and unblocked is the unshadowed cosine weighting
+    rc, pts = full.caster(distant=True)
+    k = np.ones((pts.shape[0], int(np.sum(cap_samples([0.4, -0.3, -1.0], 20.0, 32)[1] > 0))), bool)
+    lit = cap_visibility(rc, pts, full.normals, [0.4, -0.3, -1.0], 20.0, known=k, blocked=~k)
+    np.testing.assert_array_equal(lit[lit > 0], 1.0)
+    with pytest.raises(ValueError, match="cap_step"):
+        ShadowCache(*args, cap_step=0)
+
+
 def test_point_t_min_ignores_near_occluders():
     from geo_relight.visibility import ShadowCache
 
