@@ -13,7 +13,8 @@ the GIL in their C loops). Called from a pool thread they run serially, so a
 task on the pool (the intrinsic stage's light fit) can use them without
 waiting on its own pool. :func:`background` runs a whole step that the next
 ones do not need on a thread of its own (the refinement's structure image
-beside its depth fill).
+beside its depth fill); :func:`prefetch_imports` imports heavy modules there
+while the command reads its inputs.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap", "background"]
+__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap", "background", "prefetch_imports"]
 
 #: Environment variable that caps the library's threads.
 ENV = "GEO_RELIGHT_THREADS"
@@ -162,3 +163,28 @@ def background(fn, *args, **kwargs):
             # as many as the pool: pipelines that run on several threads at once do not queue behind each other
             _BACKGROUND = ThreadPoolExecutor(max_workers=n_threads(), thread_name_prefix=_PREFIX + "-background")
         return _BACKGROUND.submit(fn, *args, **kwargs)
+
+
+def _import_all(names) -> None:
+    import importlib
+
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # the code that needs it raises its own error, where it is needed
+            return
+
+
+def prefetch_imports(*names: str):
+    """Import ``names`` (in order) on a background thread; a later ``import`` waits for it, never twice.
+
+    A command that will need Open3D or SciPy's sparse solvers starts their
+    import (0.2-0.3 s each on 2 cores) while its main thread reads its
+    inputs: loading the extension libraries releases the GIL. Python's
+    per-module import lock makes the main thread's own ``import`` of a
+    module being imported wait for it. With one thread (``GEO_RELIGHT_THREADS=1``)
+    nothing is started. Returns the :func:`background` future (or None).
+    """
+    if not names or _serial():
+        return None
+    return background(_import_all, names)

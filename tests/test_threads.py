@@ -39,3 +39,16 @@ def test_background_runs_beside_the_caller_and_defers_on_one_thread(monkeypatch)
     job = threads.background(lambda: calls.append(threading.current_thread().name) or len(calls))
     assert calls == []  # deferred: nothing runs until the result is asked for
     assert job.result() == 1 and job.result() == 1 and calls == [main]
+
+
+def test_prefetch_imports_imports_beside_the_caller(monkeypatch):
+    import sys
+
+    monkeypatch.setenv(threads.ENV, "2")
+    monkeypatch.delitem(sys.modules, "colorsys", raising=False)
+    job = threads.prefetch_imports("colorsys", "geo_relight_no_such_module", "json")
+    assert job.result() is None  # a missing module is left to the code that needs it: no error here
+    assert "colorsys" in sys.modules
+    monkeypatch.setenv(threads.ENV, "1")
+    monkeypatch.delitem(sys.modules, "colorsys")
+    assert threads.prefetch_imports("colorsys") is None and "colorsys" not in sys.modules  # one thread: nothing
