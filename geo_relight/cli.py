@@ -492,11 +492,12 @@ def _relight_jobs(args) -> list[tuple[object, Path, list[Path]]]:
     return [(str(f), f.resolve().parent, [o]) for f, o in zip(files, outs, strict=True)]
 
 
-def _prefetch_for_relight(jobs) -> None:
+def _prefetch_for_relight(jobs):
     """Start importing what the renders will need while the bundle is read (:func:`threads.prefetch_imports`).
 
-    SciPy's sparse solvers always (the holes' inpainting); Open3D when an
-    edit adds a light (its cast shadows, unless cached in the bundle).
+    SciPy's sparse solvers always (the holes' inpainting; its future is
+    returned); Open3D when an edit adds a light (its cast shadows, unless
+    cached in the bundle), on a second thread, while the holes are filled.
     """
     from .envmap import parse_edits
     from .threads import prefetch_imports
@@ -508,7 +509,9 @@ def _prefetch_for_relight(jobs) -> None:
                                    for e in parse_edits(edits, base_dir=base))
         except (ValueError, OSError, TypeError):  # reported by the render itself, with its context
             pass
-    prefetch_imports("scipy.sparse.linalg", *(("open3d",) if lights else ()))
+    if lights:
+        prefetch_imports("open3d")
+    return prefetch_imports("scipy.sparse.linalg")
 
 
 def _cmd_relight(args) -> None:
@@ -517,7 +520,7 @@ def _cmd_relight(args) -> None:
     from .scene import Scene
 
     jobs = _relight_jobs(args)
-    _prefetch_for_relight(jobs)
+    scipy_job = _prefetch_for_relight(jobs)
     scene = Scene.load(args.bundle)
     if len(jobs) > 1:  # every edits file parsed and compiled before the first render: a bad one fails early
         for edits, base, _ in jobs:
@@ -525,6 +528,9 @@ def _cmd_relight(args) -> None:
                 parse_edits(edits, base_dir=base)
             except (ValueError, OSError, json.JSONDecodeError) as exc:
                 raise ValueError(f"--edits {edits}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    if scipy_job is not None:
+        scene.relighter  # noqa: B018 - built (NumPy only) while SciPy is imported; the render's first step
+        scipy_job.result()  # from here on SciPy's imports are this thread's: never two threads in one import
     written = []
     for edits, base, outs in jobs:
         img = scene.relight(edits, model=args.model, base_dir=base, denoise=False if args.no_denoise else None,
