@@ -241,13 +241,18 @@ def test_render_relit_point_light_errors():
                                         "radius_m": -1}])
 
 
-def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
-    from geo_relight.visibility import ShadowCache
-
+def _floor_box_cache_args():
+    """``ShadowCache`` arguments of the floor with a box, fronto-parallel normals."""
     _, depth, intr = floor(box=True)
     n = np.zeros((H, W, 3), np.float32)
     n[..., 2] = -1.0
-    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    return depth, np.ones((H, W), bool), intr, n.reshape(-1, 3)
+
+
+def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
+    from geo_relight.visibility import ShadowCache
+
+    args = _floor_box_cache_args()
     fast, full = ShadowCache(*args, point_step=4), ShadowCache(*args, point_step=1)
     for c, r in (([0.35, 0.0, 1.0], 0.05), ([0.1, -0.3, 0.8], 0.15)):
         a, b = fast.point(c, r), full.point(c, r)
@@ -260,10 +265,7 @@ def test_adaptive_point_visibility_equals_full_sampling_on_clean_depth():
 def test_adaptive_cap_visibility_equals_full_sampling_on_clean_depth():
     from geo_relight.visibility import ShadowCache, cap_samples, cap_visibility
 
-    _, depth, intr = floor(box=True)
-    n = np.zeros((H, W, 3), np.float32)
-    n[..., 2] = -1.0
-    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    args = _floor_box_cache_args()
     fast, full = ShadowCache(*args, cap_step=4), ShadowCache(*args, cap_step=1)
     for d, r in (([0.4, -0.3, -1.0], 20.0), ([-0.6, 0.2, -0.8], 35.0)):
         a, b = fast.cap(d, r), full.cap(d, r)
@@ -283,10 +285,7 @@ def test_adaptive_cap_visibility_equals_full_sampling_on_clean_depth():
 def test_point_t_min_ignores_near_occluders():
     from geo_relight.visibility import ShadowCache
 
-    _, depth, intr = floor(box=True)
-    n = np.zeros((H, W, 3), np.float32)
-    n[..., 2] = -1.0
-    args = (depth, np.ones((H, W), bool), intr, n.reshape(-1, 3))
+    args = _floor_box_cache_args()
     c = [0.35, 0.0, 1.0]  # the box top is 0.5-0.6 m from the shadowed floor along the shadow rays
     near = ShadowCache(*args, point_t_min=0.0).point(c, 0.0).reshape(H, W)
     far = ShadowCache(*args, point_t_min=0.7).point(c, 0.0).reshape(H, W)
