@@ -592,9 +592,10 @@ class ShadowCache:
         every pixel.
     cap_step : int
         Cap lights likewise: every direction is traced on every
-        ``cap_step``-th pixel, and a pixel whose coarse neighbours all agree
-        on every direction (and no depth edge is near) takes their pattern,
-        weighted by its own normal (:meth:`cap`); 1 traces every pixel.
+        ``cap_step``-th pixel; elsewhere a direction on which the coarse
+        neighbours agree (blocked at all or at none, and no depth edge near)
+        is taken from them, the others are traced, and each pixel weighs
+        them with its own normal (:meth:`cap`); 1 traces every pixel.
     store : geo_relight.cache.ArrayCache, optional
         Keeps each light's visibility between processes (a bundle's
         ``cache/``), keyed by the light's geometry, every setting above and a
