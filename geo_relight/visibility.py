@@ -762,14 +762,29 @@ class ShadowCache:
         return self._cached(key, compute)
 
     def _depth_edges(self, pts: np.ndarray, step: int) -> np.ndarray:
-        """(H, W) bool: a depth jump over ``max_jump`` (relative) within ``step`` pixels."""
-        import cv2
+        """(H W,) bool: a coarse pixel of the 3 x 3 neighbourhood of the pixel's block is on another surface.
 
+        Another surface: a relative depth step over ``max_jump`` between the
+        pixel and that coarse pixel (the grid of :meth:`_adaptive_cap` and
+        :meth:`_adaptive_point`, every ``step``-th pixel from ``step // 2``).
+        Where all of them lie on the pixel's own surface, what they agree on
+        holds between them; at a silhouette they do not, and the pixel is
+        traced.
+        """
         h, w = self.shape
-        z = np.ascontiguousarray(pts[:, 2].reshape(h, w), dtype=np.float32)
-        win = np.ones((2 * step + 1, 2 * step + 1), np.uint8)
-        lo = cv2.erode(z, win)
-        return cv2.dilate(z, win) - lo > np.float32(self.max_jump) * lo
+        z = pts[:, 2].reshape(h, w).astype(np.float32)
+        zc = z[step // 2 :: step, step // 2 :: step]
+        hc, wc = zc.shape
+        pad = np.pad(zc, 1, mode="edge")
+        iy = np.minimum(np.arange(h) // step, hc - 1)
+        ix = np.minimum(np.arange(w) // step, wc - 1)
+        jump = np.float32(self.max_jump)
+        out = np.zeros((h, w), bool)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                other = pad[dy : dy + hc, dx : dx + wc][np.ix_(iy, ix)]
+                out |= np.abs(other - z) > jump * np.minimum(other, z)
+        return out.reshape(-1)
 
     def _adaptive_cap(self, rc, pts, d, radius_deg) -> np.ndarray:
         """Cap visibility traced on every ``cap_step``-th pixel, refined per direction where it changes.
@@ -858,7 +873,7 @@ class ShadowCache:
         # pixel (y, x) belongs to the block of the coarse sample (st // 2 + st i, st // 2 + st j), i = y // st
         iy = np.minimum(np.arange(h) // st, coarse.shape[0] - 1)
         ix = np.minimum(np.arange(w) // st, coarse.shape[1] - 1)
-        ok = uniform[np.ix_(iy, ix)] & ~self._depth_edges(pts, st) & facing
+        ok = uniform[np.ix_(iy, ix)] & ~self._depth_edges(pts, st).reshape(h, w) & facing
         vis_full = vis.reshape(h, w)  # a view: writes go to vis
         vis_full[ok & ~grid] = np.clip(lo, 0.0, 1.0)[np.ix_(iy, ix)][ok & ~grid]
         refine = facing & ~ok
