@@ -473,6 +473,13 @@ class IntrinsicConfig:
     evidence_prior: float = 0.0
     evidence_r2: float = 0.5
     evidence_levels: bool = False
+    evidence_regions: bool = False
+    evidence_edge: float = 0.08
+    evidence_chroma_edge: float = 0.01
+    evidence_radius: float = 3.0
+    evidence_min_region: float = 0.0
+    evidence_close: int = 0
+    evidence_warm: float = 0.0
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -876,6 +883,118 @@ def _fit_explained(i_log: np.ndarray, g_log: np.ndarray, weights: np.ndarray, ch
     return float(np.clip(1.0 - np.sum(weights * (lr - lq) ** 2) / tot, 0.0, 1.0))
 
 
+def _paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: np.ndarray,
+                   shadow: np.ndarray | None, *, edge: float, chroma_edge: float, radius: float,
+                   min_region: float = 0.0, close: int = 0, warm: float | None = None,
+                   depth_jump: float = 0.05, crease_cos: float = 0.85) -> tuple[np.ndarray, dict]:
+    """(H, W) int32 regions bounded by *paint* edges, and edge statistics (``evidence_regions``).
+
+    Paint is told from shading by where its edges lie: cast shadows and shading steps come from
+    the geometry (creases, occlusion edges, the fitted lights' predicted shadows), paint does not.
+    A luminance edge (OpenCV Canny on the gradient of the smoothed log luma, hysteresis ``edge / 2``
+    to ``edge`` in log units per pixel at 320 px wide) is a paint edge unless it lies within
+    ``radius`` (px at 320 wide) of a geometric edge: a relative depth jump above ``depth_jump``
+    between pixels a step apart, a hole border, a crease (normals blurred 2 px, cosine below
+    ``crease_cos`` two steps apart) or the border of a predicted shadow (``shadow < 0.7``); a
+    chromaticity edge (rg gradient above ``chroma_edge``) is a paint edge wherever it lies. The
+    regions are the 4-connected components of the rest (scipy.ndimage.label); edge pixels join
+    the nearest region (a Euclidean distance transform).
+    """
+    import cv2
+
+    h, w = depth.shape
+    k = w / 320.0
+    luma = (rgb @ LUMA_WEIGHTS).astype(np.float32)
+    y99 = max(float(np.percentile(luma, 99)), 1e-12)
+    lg = np.log(cv2.GaussianBlur(luma, (0, 0), max(1.0, k)) + 1e-3 * y99)
+    sc = 1000.0 * k / 8.0  # Sobel's 8 -> per pixel, per pixel at 320 wide, x1000 for the int16 Canny input
+    gx = np.round(cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) * sc).astype(np.int16)
+    gy = np.round(cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) * sc).astype(np.int16)
+    lum = cv2.Canny(gx, gy, 500.0 * edge, 1000.0 * edge, L2gradient=True) > 0
+    g = cv2.GaussianBlur(np.maximum(rgb, 0).astype(np.float32), (0, 0), max(1.5, 1.5 * k))
+    ch = g[..., :2] / np.maximum(g.sum(axis=2, keepdims=True), 1e-6 * y99)
+    cg = np.zeros((h, w), np.float32)
+    for c in range(2):
+        cg = np.maximum(cg, np.hypot(cv2.Sobel(ch[..., c], cv2.CV_32F, 1, 0, ksize=3),
+                                     cv2.Sobel(ch[..., c], cv2.CV_32F, 0, 1, ksize=3)) * (k / 8.0))
+    chroma = cg > chroma_edge
+    z = np.where(geo, depth, 0.0).astype(np.float64)
+    nb = cv2.GaussianBlur(np.where(geo[..., None], normals, 0.0).astype(np.float32), (0, 0), 2.0 * k)
+    nb /= np.maximum(np.linalg.norm(nb, axis=2, keepdims=True), 1e-9)
+    step = max(1, int(round(k)))
+    gedge = np.zeros((h, w), bool)
+    for ax, d in ((0, step), (1, step), (0, 2 * step), (1, 2 * step)):
+        sl_a = (slice(None, -d), slice(None)) if ax == 0 else (slice(None), slice(None, -d))
+        sl_b = (slice(d, None), slice(None)) if ax == 0 else (slice(None), slice(d, None))
+        za, zb = z[sl_a], z[sl_b]
+        if d == step:  # depth jumps and hole borders at one step
+            e = (np.abs(za - zb) > depth_jump * np.maximum(np.minimum(za, zb), 1e-3)) | ((za > 0) != (zb > 0))
+        else:  # creases at two steps
+            e = (np.sum(nb[sl_a] * nb[sl_b], axis=2) < crease_cos) & (za > 0) & (zb > 0)
+        gedge[sl_a] |= e
+        gedge[sl_b] |= e
+    if shadow is not None:
+        sh = np.asarray(shadow) < 0.7
+        gedge |= sh & ~ndimage.binary_erosion(sh)
+    near = ndimage.distance_transform_edt(~gedge) <= radius * k
+    paint = (lum & ~near) | chroma
+    if close > 0:
+        paint = ndimage.binary_dilation(paint, iterations=int(close))
+    labels, count = ndimage.label(~paint)
+    if count == 0:
+        return np.zeros((h, w), np.int32), {}
+    if min_region > 0:  # regions below min_region of the pixels join their nearest large region
+        size = np.bincount(labels.ravel(), minlength=count + 1)
+        big_ = size >= min_region * h * w
+        big_[0] = False
+        if not big_.any():
+            return np.zeros((h, w), np.int32), {"regions": 0}
+        remap = np.zeros(count + 1, np.int64)
+        remap[big_] = np.arange(1, int(big_.sum()) + 1)
+        labels, count = remap[labels], int(big_.sum())
+    _, (iy, ix) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    labels = labels[iy, ix] - 1
+    merged = 0
+    if warm is not None and count > 1:
+        # illumination edges (a sunlit patch, a lamp's pool of light against a bluer ambient): across them
+        # the log chromaticity moves along the blue-yellow axis, the brighter side warmer (Finlayson et al.
+        # 2006: an illuminant change moves log chromaticity along one direction); same-chroma paint steps
+        # (a darker shade of one paint) and other hue changes do not. Decided per boundary, by the majority
+        # of its edge pixels (pixel decisions would leave gaps that join every region): two regions whose
+        # shared edge is mostly warm-toward-bright are one region.
+        from scipy.sparse.csgraph import connected_components
+
+        lc = np.log(cv2.GaussianBlur(np.maximum(rgb, 0).astype(np.float32), (0, 0), 2.0 * k) + 1e-3 * y99)
+        by = lc[..., 0] - lc[..., 2]  # log(R / B): the blue-yellow axis
+        gxf, gyf = gx.astype(np.float32), gy.astype(np.float32)
+        gmag = np.hypot(gxf, gyf) + 1e-6
+        yy, xx = np.nonzero(paint)
+        ux, uy = gxf[yy, xx] / gmag[yy, xx], gyf[yy, xx] / gmag[yy, xx]  # toward the brighter side
+        d = 3.0 * k
+        hi_c, lo_c = [yy + d * uy, xx + d * ux], [yy - d * uy, xx - d * ux]
+        dby = (ndimage.map_coordinates(by, hi_c, order=1, mode="nearest")
+               - ndimage.map_coordinates(by, lo_c, order=1, mode="nearest"))
+        la = labels[np.clip(np.round(hi_c[0]).astype(int), 0, h - 1), np.clip(np.round(hi_c[1]).astype(int), 0, w - 1)]
+        lb = labels[np.clip(np.round(lo_c[0]).astype(int), 0, h - 1), np.clip(np.round(lo_c[1]).astype(int), 0, w - 1)]
+        sel = la != lb
+        if sel.any():
+            pa, pb = np.minimum(la[sel], lb[sel]), np.maximum(la[sel], lb[sel])
+            key = pa.astype(np.int64) * count + pb
+            uk, inv = np.unique(key, return_inverse=True)
+            tot = np.bincount(inv, minlength=uk.size)
+            hot = np.bincount(inv, weights=(dby[sel] > warm).astype(np.float64), minlength=uk.size)
+            keep = (hot > 0.5 * tot) & (tot >= 10 * k)  # a boundary of at least 10 px at 320 wide
+            merged = int(keep.sum())
+            if merged:
+                g_ = sp.coo_matrix((np.ones(merged), (uk[keep] // count, uk[keep] % count)), shape=(count, count))
+                count, comp = connected_components(g_, directed=False)
+                labels = comp[labels]
+    lum_cc = lum & ~chroma
+    stats = {"regions": int(count), "merged": merged, "paint_density": float((lum & ~near).mean()),
+             "f_geo": float((lum_cc & near).sum() / max(int(lum_cc.sum()), 1))}
+    return labels.astype(np.int32), stats
+
+
 def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
     """Log of the robust order-``sh_order`` SH fit of a linear gray shading on the normals.
 
@@ -1265,7 +1384,16 @@ def decompose(
         lam_e = cfg.evidence_prior * max(0.0, 1.0 - fit_r2 / cfg.evidence_r2)
         if lam_e > 0:
             resid_e = ibar.ravel() - i0 - g_log - h0
-            t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
+            if cfg.evidence_regions:  # one level per region bounded by paint edges (not one for the image)
+                shd = room_light.shadow if room_light is not None and room_light.lights else None
+                reg, st = _paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
+                                         chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
+                                         min_region=cfg.evidence_min_region, close=cfg.evidence_close,
+                                         warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
+                log.debug("evidence regions: %s", st)
+                t_e = _segment_levels(resid_e, w_iw, reg.ravel())
+            else:
+                t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
             big.add_diagonal(0, lam_e * w_iw)
             blocks[:, 0, 0] += lam_e * w_iw
             rhs_g[0::3] += lam_e * w_iw * t_e
