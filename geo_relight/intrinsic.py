@@ -402,6 +402,37 @@ class IntrinsicConfig:
         Shrink the guide residual's chromaticity levels toward their global
         mean by the same evidence: ``t = t0 + min(1, R^2 / R0) (t_c - t0)``
         (off by default).
+    evidence_regions : bool
+        With ``evidence_prior`` acting (``R^2 < R0``): its level is one per
+        region bounded by *paint* edges instead of one for the image
+        (:func:`_paint_regions`: a luminance edge is paint unless it lies
+        near a geometric edge or a predicted shadow's border, a chromaticity
+        edge is paint; with ``evidence_warm`` two regions whose shared edge
+        is mostly warmer on its bright side, an illuminant change, are
+        merged). Cast shadows and shading steps come from geometry, paint
+        does not. Off by default: on MPI Sintel (full size) it reaches 0.0268
+        but it breaks the sun room of seed 1 (0.35 -> 0.90 at 640x480;
+        docs/notes/intrinsic_others_data.md, 2026-12-15 16:20).
+    evidence_edge : float
+        Canny's upper threshold of those luminance edges, in log luma per
+        pixel at 320 px wide (the lower one is half of it).
+    evidence_chroma_edge : float
+        Threshold of a chromaticity edge (rg gradient per pixel at 320 wide).
+    evidence_radius : float
+        Distance (px at 320 wide) from a geometric edge within which a
+        luminance edge is taken for shading.
+    evidence_min_region : float
+        Regions smaller than this fraction of the pixels join their nearest
+        larger region (0: none do).
+    evidence_close : int
+        Dilations of the paint edges before the regions are labelled.
+    evidence_warm : float
+        Rise of log(R/B) across an edge toward its bright side above which
+        the edge pixel counts as an illuminant change (0: no merging).
+    evidence_region_guide : bool
+        The guide residual also removes the paint regions' levels (instead of
+        the chromaticity levels) before its low-pass, so that a same-hue
+        paint step is not taken into the guide's shading.
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -480,6 +511,7 @@ class IntrinsicConfig:
     evidence_min_region: float = 0.0
     evidence_close: int = 0
     evidence_warm: float = 0.0
+    evidence_region_guide: bool = False
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -572,6 +604,16 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.evidence_prior must be >= 0, got {self.evidence_prior!r}")
         if not (np.isfinite(self.evidence_r2) and 0 < self.evidence_r2 <= 1):
             raise ValueError(f"IntrinsicConfig.evidence_r2 must be in (0, 1], got {self.evidence_r2!r}")
+        for name in ("evidence_edge", "evidence_chroma_edge", "evidence_radius"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be > 0, got {v!r}")
+        if not (np.isfinite(self.evidence_warm) and self.evidence_warm >= 0):
+            raise ValueError(f"IntrinsicConfig.evidence_warm must be >= 0, got {self.evidence_warm!r}")
+        if not (np.isfinite(self.evidence_min_region) and 0 <= self.evidence_min_region < 1):
+            raise ValueError(f"IntrinsicConfig.evidence_min_region must be in [0, 1), got {self.evidence_min_region!r}")
+        if int(self.evidence_close) != self.evidence_close or self.evidence_close < 0:
+            raise ValueError(f"IntrinsicConfig.evidence_close must be an int >= 0, got {self.evidence_close!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
@@ -1349,6 +1391,7 @@ def decompose(
     if lab is not None and lab.shape != (n,):
         lab = None
     h0 = 0.0 if h_log is None else h_log
+    reg = None  # evidence_regions: the regions bounded by paint edges, where the evidence prior acts
     fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
     if shading_guide is not None:
         g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
@@ -1360,11 +1403,22 @@ def decompose(
             fit_r2 = _fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
                                     max(cfg.guide_residual_sigma * w, 6.0), (h, w))
             log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
+        if (cfg.evidence_prior > 0 and cfg.evidence_regions and fit_r2 is not None
+                and fit_r2 < cfg.evidence_r2):
+            shd = room_light.shadow if room_light.lights else None
+            reg, st = _paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
+                                     chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
+                                     min_region=cfg.evidence_min_region, close=cfg.evidence_close,
+                                     warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
+            reg = reg.ravel()
+            log.debug("evidence regions: %s", st)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
             # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
             # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
-            if cfg.guide_levels == "chroma":
+            if reg is not None and cfg.evidence_region_guide:  # the paint regions' levels, not the chromaticity's
+                res_ = (res_ - _segment_levels(res_, w_iw, reg)).reshape(h, w)
+            elif cfg.guide_levels == "chroma":
                 lev = _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)
                 if cfg.evidence_levels and fit_r2 is not None:  # shrink toward one level by the fit's evidence
                     glob = float(np.sum(w_iw * res_) / np.sum(w_iw))
@@ -1384,14 +1438,8 @@ def decompose(
         lam_e = cfg.evidence_prior * max(0.0, 1.0 - fit_r2 / cfg.evidence_r2)
         if lam_e > 0:
             resid_e = ibar.ravel() - i0 - g_log - h0
-            if cfg.evidence_regions:  # one level per region bounded by paint edges (not one for the image)
-                shd = room_light.shadow if room_light is not None and room_light.lights else None
-                reg, st = _paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
-                                         chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
-                                         min_region=cfg.evidence_min_region, close=cfg.evidence_close,
-                                         warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
-                log.debug("evidence regions: %s", st)
-                t_e = _segment_levels(resid_e, w_iw, reg.ravel())
+            if reg is not None:  # one level per region bounded by paint edges (not one for the image)
+                t_e = _segment_levels(resid_e, w_iw, reg)
             else:
                 t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
             big.add_diagonal(0, lam_e * w_iw)

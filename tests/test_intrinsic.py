@@ -825,3 +825,60 @@ def test_evidence_prior_flattens_only_what_the_fit_leaves_unexplained():
         IntrinsicConfig(evidence_r2=0.0)
     with pytest.raises(ValueError, match="evidence_prior"):
         IntrinsicConfig(evidence_prior=-1.0)
+
+
+def test_paint_regions_tell_paint_from_geometry_and_from_a_warm_light():
+    """``_paint_regions``: a same-hue step on a flat plane is paint (two regions); the same step on a depth
+    discontinuity is geometry, and a step warmer on its bright side is illumination (one region each)."""
+    from geo_relight.intrinsic import _paint_regions
+    from geo_relight.synthetic import make_plane
+
+    p = make_plane(1.5, width=128, height=96, noise=False)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    right = np.broadcast_to(np.arange(128)[None, :] >= 80, p.mask.shape)
+    kw = dict(edge=0.08, chroma_edge=0.01, radius=3.0, warm=0.15)
+    paint = (p.rgb * np.where(right, 0.45, 1.0)[..., None]).astype(np.float32)
+    lab, _ = _paint_regions(paint, p.depth, n, p.mask, None, **kw)
+    assert len(np.unique(lab)) == 2 and len(np.unique(lab[:, 84:])) == 1 and len(np.unique(lab[:, :76])) == 1
+    assert lab[0, 0] != lab[0, -1]
+    step = np.where(right, 1.8, p.depth).astype(np.float32)  # the right part 0.3 m further: an occlusion edge
+    lab, _ = _paint_regions(paint, step, n, p.mask, None, **kw)
+    assert len(np.unique(lab)) == 1
+    # lit by a warm light on the right, by a bluer ambient on the left: log(R/B) rises toward the bright side
+    lit = np.where(right[..., None], np.array([1.0, 0.9, 0.7]), np.array([0.35, 0.4, 0.5]))
+    warm = (p.rgb * lit).astype(np.float32)
+    assert len(np.unique(_paint_regions(warm, p.depth, n, p.mask, None, **kw)[0])) == 1
+    assert len(np.unique(_paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm=None))[0])) == 2
+
+
+def test_evidence_regions_keep_a_paint_step_that_the_global_prior_flattens():
+    # a flat plane with a soft dark band (a shadow from outside the frame) and a same-hue paint step (x >= 80
+    # at 0.45 of the albedo). The fit explains neither (R^2 < evidence_r2). The global evidence prior takes
+    # both for shading (measured step ratio of R 0.999, true 0.45); with evidence_regions (the step is a
+    # paint edge: a luminance edge on flat geometry) and the region levels in the guide it keeps the step
+    # (0.54) and still takes the band for shading (R across the band 0.99 of its neighbours, 0.80 off).
+    from geo_relight.synthetic import make_plane
+
+    p = make_plane(1.5, width=128, height=96, noise=False)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    xx = np.broadcast_to(np.arange(128)[None, :], p.mask.shape)
+    band = 1.0 - 0.6 * np.exp(-0.5 * ((xx - 40) / 10.0) ** 2)
+    rgb = (p.rgb * (band * np.where(xx >= 80, 0.45, 1.0))[..., None]).astype(np.float32)
+
+    def ratios(cfg):
+        y = decompose(rgb, p.depth, p.mask, n, p.intrinsics, cfg).reflectance @ np.array([0.299, 0.587, 0.114])
+        ref = np.median(y[:, 50:70])
+        return np.median(y[:, 96:]) / ref, np.median(y[:, 36:44]) / ref
+
+    step_g, band_g = ratios(IntrinsicConfig(evidence_prior=0.3))
+    step_r, band_r = ratios(IntrinsicConfig(evidence_prior=0.3, evidence_regions=True, evidence_warm=0.15,
+                                            evidence_region_guide=True))
+    assert step_g > 0.9 and band_g > 0.95
+    assert step_r < 0.65 and band_r > 0.95
+    # off (no evidence prior) the region options change nothing, bit for bit
+    off = decompose(rgb, p.depth, p.mask, n, p.intrinsics, IntrinsicConfig()).reflectance
+    opt = decompose(rgb, p.depth, p.mask, n, p.intrinsics,
+                    IntrinsicConfig(evidence_regions=True, evidence_warm=0.15, evidence_region_guide=True)).reflectance
+    np.testing.assert_array_equal(off, opt)
+    with pytest.raises(ValueError, match="evidence_edge"):
+        IntrinsicConfig(evidence_edge=0.0)
