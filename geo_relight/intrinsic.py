@@ -412,7 +412,7 @@ class IntrinsicConfig:
         merged). Cast shadows and shading steps come from geometry, paint
         does not. Off by default: on MPI Sintel (full size) it reaches 0.0268
         but it breaks the sun room of seed 1 (0.35 -> 0.90 at 640x480;
-        docs/notes/intrinsic_others_data.md, 2026-12-15 16:20).
+        docs/notes/intrinsic_others_data.md, "Evidence about the albedo").
     evidence_edge : float
         Canny's upper threshold of those luminance edges, in log luma per
         pixel at 320 px wide (the lower one is half of it).
