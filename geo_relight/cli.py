@@ -492,35 +492,16 @@ def _relight_jobs(args) -> list[tuple[object, Path, list[Path]]]:
     return [(str(f), f.resolve().parent, [o]) for f, o in zip(files, outs, strict=True)]
 
 
-def _prefetch_for_relight(jobs):
-    """Start importing what the renders will need while the bundle is read (:func:`threads.prefetch_imports`).
-
-    SciPy's sparse solvers always (the holes' inpainting; its future is
-    returned); Open3D when an edit adds a light (its cast shadows, unless
-    cached in the bundle), on a second thread, while the holes are filled.
-    """
-    from .envmap import parse_edits
-    from .threads import prefetch_imports
-
-    lights = False
-    for edits, base, _ in jobs:
-        try:
-            lights = lights or any(e.type in ("add_light", "add_point_light")
-                                   for e in parse_edits(edits, base_dir=base))
-        except (ValueError, OSError, TypeError):  # reported by the render itself, with its context
-            pass
-    if lights:
-        prefetch_imports("open3d")
-    return prefetch_imports("scipy.sparse.linalg")
-
-
 def _cmd_relight(args) -> None:
     from .envmap import parse_edits
     from .io import write_image
     from .scene import Scene
+    from .threads import prefetch_imports
 
     jobs = _relight_jobs(args)
-    scipy_job = _prefetch_for_relight(jobs)
+    # every render fills the holes with SciPy's sparse LU: imported while the bundle is read (Open3D, for a new
+    # light's shadows, was measured not to gain and costs a cached light 0.3 s: docs/notes/speed.md)
+    scipy_job = prefetch_imports("scipy.sparse.linalg")
     scene = Scene.load(args.bundle)
     if len(jobs) > 1:  # every edits file parsed and compiled before the first render: a bad one fails early
         for edits, base, _ in jobs:
