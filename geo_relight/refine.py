@@ -347,6 +347,9 @@ class RefineConfig:
     normal_blend: float | None = 0.5
     data_confidence: float = 0.0
     data_confidence_sigma: float = 12.0
+    data_lighting: str = "global"
+    data_lighting_sigma: float = 48.0
+    data_lighting_ridge: float = 0.01
     normal_shading: float = 0.0
     normal_shading_sigma: float = 12.0
     normal_shading_r2: float = 0.8
@@ -369,7 +372,7 @@ class RefineConfig:
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0, got {v!r}")
         for name in ("lambda_rho", "lambda_beta1", "lambda_beta2", "lambda_d1", "lambda_d2", "data_scale",
                      "prefilter_sigma", "min_view_cos", "prefilter_sigma_disp", "edge_jump", "normal_shading",
-                     "data_confidence"):
+                     "data_confidence", "data_lighting_ridge"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and >= 0, got {v!r}")
@@ -381,11 +384,14 @@ class RefineConfig:
         if self.albedo_normals not in ("side_window", "depth"):
             raise ValueError(f"RefineConfig.albedo_normals must be 'side_window' or 'depth', "
                              f"got {self.albedo_normals!r}")
+        if self.data_lighting not in ("global", "local"):
+            raise ValueError(f"RefineConfig.data_lighting must be 'global' or 'local', got {self.data_lighting!r}")
         if self.output_normals not in ("side_window", "pca"):
             raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
         if not 0 <= self.normal_shading_r2 <= 1:
             raise ValueError(f"RefineConfig.normal_shading_r2 must be in [0, 1], got {self.normal_shading_r2!r}")
-        for name in ("prefilter_window", "normal_window", "normal_shading_sigma", "data_confidence_sigma"):
+        for name in ("prefilter_window", "normal_window", "normal_shading_sigma", "data_confidence_sigma",
+                     "data_lighting_sigma"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be finite and > 0 pixels, got {v!r}")
@@ -972,7 +978,7 @@ _SN_EDGE = 0.05  # |grad log S| per pixel from which a pixel is taken as an albe
 _SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corrected
 
 
-def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
+def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None):
     """The local first-order fit ``log S ~ a0(p) + a1(p) . N`` of :func:`shading_normals` (steps 1).
 
     Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W), cover (H, W))``, ``gate``
@@ -1036,7 +1042,14 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump):
         stt = mom[:, 14]
         m00 = np.maximum(mm[:, 0, 0], 1e-12)
         reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
-        ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+        if prior is None:
+            ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+        else:  # a ridge of weight lam toward a prior light vector (the data term's local lighting)
+            lam, a1p = prior
+            reg = reg + lam * np.diag([0.0, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+            rhs = vt.copy()
+            rhs[:, 1:] += lam * m00[:, None] * a1p[y0:y1, x0:x1][own]
+            ak = np.linalg.solve(reg, rhs[..., None])[..., 0]
         ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
         sst = stt - vt[:, 0] ** 2 / m00
         a[y0:y1, x0:x1][own] = ak
@@ -1158,6 +1171,36 @@ def _data_confidence(structure, normals, depth_mm, valid, cfg):
     return np.where(np.isfinite(mse), cover * c2 / (c2 + np.nan_to_num(mse)), 1.0)
 
 
+def _local_lighting(structure, normals, depth_mm, valid, rho, beta, h0, h1, cfg):
+    """Per-pixel lighting of the depth update's shading term (``RefineConfig.data_lighting = "local"``).
+
+    ``a1``: the light vector of the local fit ``log S = a0 + a1 . N`` (:func:`_local_shading_fit`, Gaussian
+    window of ``data_lighting_sigma`` inside each depth-continuous surface, off albedo / shadow edges) on
+    ``normals`` (the side-window normals of ``z0`` that ``rho`` and ``beta`` were estimated on), with a
+    ridge ``data_lighting_ridge`` toward the global model's ``h1 / H(N0)`` (the log-gradient of eq. 6),
+    so that where the normals do not vary in the window (a plane) ``a1`` is the global one. The shading
+    model is then linearised at ``N0 = normals`` around the global model's prediction there,
+    ``P = rho H(N0) + beta``: ``S(N) ~ P (1 + a1 . (N - N0))``, i.e. ``rho = 1``, ``beta = 0``,
+    ``h1 = P a1``, ``h0 = P (1 - a1 . N0)`` per pixel. ``rho`` keeps absorbing the albedo and what the
+    model mispredicts at the scale of eq. (10); only the direction (and size) of the shading's gradient
+    with respect to the normal becomes local. Where no fit exists (surfaces under ``_SN_MIN_PIXELS``) the
+    global ``(rho, beta, h0, h1)`` stays. Returns ``(rho, beta, h0, h1)``, ``h0`` (H, W), ``h1`` (H, W, 3).
+    """
+    h, w = structure.shape
+    hg = h0 + normals @ h1
+    a1p = np.where((hg > 1e-3)[..., None], h1[None, None, :] / np.maximum(hg, 1e-3)[..., None], 0.0)
+    fit = _local_shading_fit(structure, normals, depth_mm, valid, cfg.data_lighting_sigma * w / 640.0,
+                             cfg.edge_jump, prior=(cfg.data_lighting_ridge, a1p))
+    if fit is None:
+        return rho, beta, h0, h1
+    a, mse = fit[1], fit[4]
+    ok = np.isfinite(mse)
+    a1 = a[..., 1:]
+    p = rho * hg + beta
+    return (np.where(ok, 1.0, rho), np.where(ok, 0.0, beta), np.where(ok, p * (1.0 - np.sum(a1 * normals, -1)), h0),
+            np.where(ok[..., None], p[..., None] * a1, h1))
+
+
 def _edge_links(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
     """1 for forward 4-neighbour links not crossing a relative depth jump above ``jump``, else 0."""
     zx, zy = _fdiff(z)
@@ -1229,9 +1272,15 @@ def _depth_step(z, z0, rho, beta, s, h0, h1, data_w, intr, cfg, ltl, cx, cy, fid
     uc = (np.arange(w, dtype=np.float64)[None, :] - intr.cx).repeat(h, 0).ravel()
     vc = (np.arange(h, dtype=np.float64)[:, None] - intr.cy).repeat(w, 1).ravel()
     # H(n~ / |n~|) = h0 + (h1x fx z_u + h1y fy z_v - h1z (z + uc z_u + vc z_v)) / |n~|
-    gx = h1[0] * intr.fx - h1[2] * uc
-    gy = h1[1] * intr.fy - h1[2] * vc
-    a = sp.diags(gx) @ cx + sp.diags(gy) @ cy - h1[2] * sp.identity(n)
+    if np.ndim(h1) == 1:
+        gx = h1[0] * intr.fx - h1[2] * uc
+        gy = h1[1] * intr.fy - h1[2] * vc
+        a = sp.diags(gx) @ cx + sp.diags(gy) @ cy - h1[2] * sp.identity(n)
+    else:  # per-pixel lighting (RefineConfig.data_lighting = "local"): h1 is (H, W, 3), h0 (H, W)
+        hx, hy, hz = (h1[..., i].ravel() for i in range(3))
+        gx = hx * intr.fx - hz * uc
+        gy = hy * intr.fy - hz * vc
+        a = sp.diags(gx) @ cx + sp.diags(gy) @ cy - sp.diags(hz)
     a = sp.diags(k.ravel()) @ a
     rhs_data = (np.sqrt(data_w) * (s - beta - rho * h0)).ravel()
     f = np.ones(n) if fid_w is None else fid_w.ravel()
@@ -1485,13 +1534,16 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     conf = 1.0
     if config.data_confidence > 0 and config.data_scale > 0:
         conf = _data_confidence(structure, n_cur, z_fill, valid, config)
+    d_rho, d_beta, d_h0, d_h1 = rho, beta, h0, h1  # the shading model the depth update linearises
+    if config.data_lighting == "local" and config.data_scale > 0:
+        d_rho, d_beta, d_h0, d_h1 = _local_lighting(structure, n_cur, z_fill, valid, rho, beta, h0, h1, config)
     precond = None  # a V-cycle (depth_solver) is built on the first step's matrix and reused
     for _ in range(int(config.n_outer)):
         n_cur = depth_to_normals(z, intrinsics)
         view = -np.sum(n_cur * rays, -1)
         data_w = config.data_scale * conf * (vx & (view > config.min_view_cos)).astype(np.float64)
-        z, precond = _depth_step(z, z0, rho, beta, structure, h0, h1, data_w, intrinsics, config, ltl, cx, cy,
-                                 fid_w, precond)
+        z, precond = _depth_step(z, z0, d_rho, d_beta, structure, d_h0, d_h1, data_w, intrinsics, config, ltl, cx,
+                                 cy, fid_w, precond)
     timings["depth"] = time.perf_counter() - t
 
     # 6. output

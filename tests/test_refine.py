@@ -555,3 +555,74 @@ def test_data_confidence_stops_texture_copy_and_keeps_the_sphere_gain(checker_pl
 def test_data_confidence_rejects_bad_config(kwargs, match):
     with pytest.raises(ValueError, match=match):
         R.RefineConfig(**kwargs)
+
+
+# --- local lighting of the depth update's shading term (RefineConfig.data_lighting) ----------------
+
+
+def test_depth_step_per_pixel_lighting_equals_the_global_one_when_constant():
+    """The per-pixel path of the depth step (h0 (H, W), h1 (H, W, 3)) with every pixel's lighting equal to
+    the global SH-1 gives the global step (the default path, unchanged)."""
+    h, w = 24, 32
+    intr = Intrinsics(fx=30.0, fy=30.0, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[:h, :w]
+    z0 = 1500.0 + 20.0 * np.sin(xx / 5.0) + 10.0 * np.cos(yy / 4.0) + rng.normal(0, 1.0, (h, w))
+    rho = 0.8 + 0.1 * rng.random((h, w))
+    beta = 0.01 * rng.standard_normal((h, w))
+    s = 0.5 + 0.05 * rng.standard_normal((h, w))
+    h0, h1 = 0.4, np.array([0.1, -0.2, -0.3])
+    cfg = R.RefineConfig()
+    ltl = R._laplacian_5pt(h, w).T @ R._laplacian_5pt(h, w)
+    cx, cy = R._diff_ops(h, w)
+    dw = np.full((h, w), 20.0)
+    z_g, _ = R._depth_step(z0, z0, rho, beta, s, h0, h1, dw, intr, cfg, ltl.tocsr(), cx, cy)
+    z_p, _ = R._depth_step(z0, z0, rho, beta, s, np.full((h, w), h0), np.broadcast_to(h1, (h, w, 3)).copy(), dw,
+                           intr, cfg, ltl.tocsr(), cx, cy)
+    assert np.abs(z_g - z0).max() > 0.1  # the step does something
+    np.testing.assert_allclose(z_p, z_g, rtol=0, atol=1e-6 * np.abs(z_g).max())
+
+
+def test_local_lighting_recovers_the_local_light_direction():
+    """A sphere whose ``log S`` is exactly ``a0 + a1 . N`` and a global SH-1 with another light direction:
+    the depth update's linearised shading follows ``a1`` (``h1 = S a1``, anchored at ``rho H + beta = S``);
+    with a huge ridge it is the global direction again."""
+    from scipy import ndimage
+
+    n, s, depth, inside = _lit_sphere()
+    a1 = np.array([0.3, -0.4, -0.6])
+    h0, h1 = 0.5, np.array([-0.2, 0.1, -0.3])  # not parallel to a1
+    hg = h0 + n @ h1
+    rho = np.where(inside, s / hg, 1.0)  # rho H(N0) + beta = S, as eq. (10) gives it nearly
+    beta = np.zeros_like(s)
+    m = ndimage.binary_erosion(inside, iterations=3)
+    cfg = R.RefineConfig(data_lighting="local", data_lighting_sigma=60.0, data_lighting_ridge=1e-6)
+    r_l, b_l, h0_l, h1_l = R._local_lighting(s, n, depth * 1000.0, inside, rho, beta, h0, h1, cfg)
+    assert h1_l.shape == n.shape and h0_l.shape == s.shape
+    np.testing.assert_allclose(r_l[m], 1.0)
+    np.testing.assert_allclose(b_l[m], 0.0)
+    np.testing.assert_allclose(h1_l[m], s[m, None] * a1, rtol=2e-3, atol=1e-6)  # measured 7e-4 (the ridges)
+    np.testing.assert_allclose(h0_l[m] + np.sum(h1_l[m] * n[m], -1), s[m], rtol=1e-6)  # the anchor: S at N0
+    stiff = R.RefineConfig(data_lighting="local", data_lighting_sigma=60.0, data_lighting_ridge=1e6)
+    _, _, _, h1_g = R._local_lighting(s, n, depth * 1000.0, inside, rho, beta, h0, h1, stiff)
+    np.testing.assert_allclose(h1_g[m], s[m, None] * h1 / hg[m, None], rtol=1e-3, atol=1e-6)
+    # off the fitted surface (no valid pixels) the global model stays
+    assert np.all(h1_l[~inside] == h1) and np.all(r_l[~inside] == rho[~inside])
+
+
+def test_data_lighting_local_runs_and_default_is_global(sphere_scene, sphere_result):
+    sc, dflt = sphere_scene, sphere_result
+    assert R.RefineConfig().data_lighting == "global"
+    res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, R.RefineConfig(data_lighting="local"),
+                         structure=dflt.structure)
+    assert res.normals.shape == dflt.normals.shape and np.all(np.isfinite(res.depth))
+    assert angular_error_deg(res.normals, sc.normals, sc.mask) < angular_error_deg(dflt.normals_raw, sc.normals,
+                                                                                    sc.mask)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"data_lighting": "sh2"}, "data_lighting must be 'global' or 'local'"),
+                                           ({"data_lighting_sigma": 0.0}, "data_lighting_sigma must be finite"),
+                                           ({"data_lighting_ridge": -1.0}, "data_lighting_ridge must be finite")])
+def test_data_lighting_rejects_bad_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        R.RefineConfig(**kwargs)
