@@ -45,6 +45,9 @@ NORMAL_SHADING = 30.0
 #: with the weight it allows, plus the normal-shading option: the best on seed 0 (2026-12-15,
 #: ``docs/notes/normals_facets.md``).
 CONFIDENCE = {"data_confidence": 0.05, "data_scale": 80.0, "normal_shading": NORMAL_SHADING}
+#: The depth update's shading term linearised with the per-surface local lighting of the log-shading fit
+#: (``RefineConfig.data_lighting``, off by default; 2026-12-15, ``docs/notes/normals_facets.md``).
+LOCAL_LIGHTING = {"data_lighting": "local"}
 
 
 def _normals_png(path: Path, normals_list) -> None:
@@ -111,16 +114,18 @@ def _rooms(out_dir: Path):
         n_nsh = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_shading=NORMAL_SHADING), **kw).normals
         e_nsh = _err(n_nsh, sc)
         n_conf = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(**CONFIDENCE), **kw).normals
+        n_loc = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(**LOCAL_LIGHTING), **kw).normals
         # facets: the normals before 2026-12-14 (argmin of the side windows, 16 px; shading term as printed)
         n_argmin = R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(normal_blend=None, normal_window=16.0,
                                                                           data_scale=1.0, albedo_normals="depth"),
                                   **kw).normals
-        c_raw, c_ref, c_noshade, c_argmin, c_nsh, c_conf = (
-            _curved(n, sc, cm) for n in (res.normals_raw, res.normals, n_noshade, n_argmin, n_nsh, n_conf))
+        c_raw, c_ref, c_noshade, c_argmin, c_nsh, c_conf, c_loc = (
+            _curved(n, sc, cm) for n in (res.normals_raw, res.normals, n_noshade, n_argmin, n_nsh, n_conf, n_loc))
         curved.append([f"{seed} (tuning)" if seed == TUNE_SEED else str(seed), int(cm.sum()), c_raw[0], c_argmin[0],
                        c_noshade[0], c_ref[0], c_noshade[0] - c_ref[0], c_nsh[0], c_noshade[0] - c_nsh[0], c_conf[0],
-                       c_noshade[0] - c_conf[0], c_raw[1], c_argmin[1], c_noshade[1], c_ref[1], c_nsh[1], c_conf[1],
-                       _err(n_argmin, sc), _err(n_conf, sc)])
+                       c_noshade[0] - c_conf[0], c_loc[0], c_noshade[0] - c_loc[0], c_raw[1], c_argmin[1],
+                       c_noshade[1], c_ref[1], c_nsh[1], c_conf[1], c_loc[1], _err(n_argmin, sc), _err(n_conf, sc),
+                       _err(n_loc, sc)])
         e_uniform = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(noise_adaptive=False), **kw).normals,
                          sc)
         e_gauss = _err(R.refine_depth(rgb, depth, mask, intr, R.RefineConfig(prefilter="gaussian"), **kw).normals, sc)
@@ -163,7 +168,8 @@ def _texture_copy():
     for name, cfg in (("default", R.RefineConfig()), ("shading-dominant, constant rho", strong),
                       (f"default + normal_shading {NORMAL_SHADING:g}", R.RefineConfig(normal_shading=NORMAL_SHADING)),
                       ("confidence option " + ", ".join(f"{k} {v:g}" for k, v in CONFIDENCE.items()),
-                       R.RefineConfig(**CONFIDENCE))):
+                       R.RefineConfig(**CONFIDENCE)),
+                      ("local lighting option", R.RefineConfig(**LOCAL_LIGHTING))):
         res = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg)
         luma = R.luminance(sc.rgb) / res.intensity_scale
         naive = R.refine_depth(sc.rgb, sc.depth, sc.mask, sc.intrinsics, cfg, structure=luma)
@@ -271,12 +277,16 @@ def run(out_dir: Path) -> str:
         " correction of the output normals), its margin over `no shading` (no shading term of either kind);"
         f" `+ confidence`: the option `{CONFIDENCE}` (`RefineConfig.data_confidence`: the depth update's shading"
         " term weighted per pixel by how well the local model `log S = a0 + a1 . N` explains `S`, where albedo"
-        " texture leaks into `S` it fades), its margin over `no shading`, its image-wide error in the last column.",
+        " texture leaks into `S` it fades), its margin over `no shading`, its image-wide error in the next-to-last"
+        f" column; `+ local lighting`: the option `{LOCAL_LIGHTING}` (`RefineConfig.data_lighting`: the depth"
+        " update's shading term linearised with the light vector of that local fit inside each surface instead"
+        " of the global SH-1's), its margin over `no shading`, its image-wide error in the last column.",
         "",
         table(["seed", "curved px", "err raw", "err argmin", "err no shading", "err full", "shading gain",
-               "err + normal shading", "its gain", "err + confidence", "its gain", "energy raw", "energy argmin",
-               "energy no shading", "energy full", "energy + normal shading", "energy + confidence",
-               "argmin, whole image", "+ confidence, whole image"], curved),
+               "err + normal shading", "its gain", "err + confidence", "its gain", "err + local lighting",
+               "its gain", "energy raw", "energy argmin", "energy no shading", "energy full",
+               "energy + normal shading", "energy + confidence", "energy + local lighting", "argmin, whole image",
+               "+ confidence, whole image", "+ local lighting, whole image"], curved),
         "",
         "Texture copy on a checkerboard plane (320x240, 3 cm cells, dim, noisy depth; 12 px border excluded):"
         " normal errors (degrees) and the correlation of the depth error with the albedo, for the RTV"

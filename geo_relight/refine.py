@@ -978,7 +978,21 @@ _SN_EDGE = 0.05  # |grad log S| per pixel from which a pixel is taken as an albe
 _SN_MIN_PIXELS = 50  # depth-continuous surfaces smaller than this are not corrected
 
 
-def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None):
+def _coarse_blur(x, sigma, f):
+    """Gaussian blur (std ``sigma`` px) of the channels of (h, w, c) ``x`` computed on a grid ``f`` times coarser."""
+    import cv2
+
+    h, w, c = x.shape
+    hc, wc = max(1, -(-h // f)), max(1, -(-w // f))
+    out = np.empty((h, w, c))
+    for i in range(c):  # OpenCV resizes / blurs at most 4 channels at once; one at a time keeps it simple
+        small = cv2.resize(np.ascontiguousarray(x[..., i]), (wc, hc), interpolation=cv2.INTER_AREA)
+        small = cv2.GaussianBlur(small, (0, 0), sigma / f)
+        out[..., i] = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    return out
+
+
+def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1):
     """The local first-order fit ``log S ~ a0(p) + a1(p) . N`` of :func:`shading_normals` (steps 1).
 
     Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W), cover (H, W))``, ``gate``
@@ -1032,9 +1046,13 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None):
         x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
         own = lab[y0:y1, x0:x1] == k
         m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
-        mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
-                        for c in range(chans.shape[-1])], -1)[own]
-        mass = cv2.GaussianBlur(own.astype(np.float64), (0, 0), sigma)[own]
+        if coarse > 1:  # the blurs on a grid `coarse` times coarser (a wide window: the cost of its taps)
+            mom = _coarse_blur(chans[y0:y1, x0:x1] * m[..., None], sigma, coarse)[own]
+            mass = _coarse_blur(own.astype(np.float64)[..., None], sigma, coarse)[own][:, 0]
+        else:
+            mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
+                            for c in range(chans.shape[-1])], -1)[own]
+            mass = cv2.GaussianBlur(own.astype(np.float64), (0, 0), sigma)[own]
         mm = np.zeros((len(mom), 4, 4))
         for c, (i, j) in enumerate(pairs):
             mm[:, i, j] = mm[:, j, i] = mom[:, c]
@@ -1189,8 +1207,9 @@ def _local_lighting(structure, normals, depth_mm, valid, rho, beta, h0, h1, cfg)
     h, w = structure.shape
     hg = h0 + normals @ h1
     a1p = np.where((hg > 1e-3)[..., None], h1[None, None, :] / np.maximum(hg, 1e-3)[..., None], 0.0)
-    fit = _local_shading_fit(structure, normals, depth_mm, valid, cfg.data_lighting_sigma * w / 640.0,
-                             cfg.edge_jump, prior=(cfg.data_lighting_ridge, a1p))
+    sigma = cfg.data_lighting_sigma * w / 640.0
+    fit = _local_shading_fit(structure, normals, depth_mm, valid, sigma,
+                             cfg.edge_jump, prior=(cfg.data_lighting_ridge, a1p), coarse=max(1, int(sigma // 6)))
     if fit is None:
         return rho, beta, h0, h1
     a, mse = fit[1], fit[4]
