@@ -256,6 +256,24 @@ class RefineConfig:
         at the rims of untextured spheres and cylinders, which no texture confidence sees.
     data_confidence_sigma : float
         Standard deviation of that fit's Gaussian window, pixels of a 640-wide image (12).
+    data_lighting : {"global", "local"}
+        Lighting that the depth update's shading term linearises. ``"global"`` (default): the SH-1 of
+        eq. (6) fitted once to the image. ``"local"``: per pixel the light vector ``a1`` of the fit
+        ``log S = a0 + a1 . N`` inside the pixel's depth-continuous surface (the fit of
+        :func:`shading_normals`, window ``data_lighting_sigma``, ridge ``data_lighting_ridge`` toward the
+        global model's direction), anchored at the global model's prediction ``rho H(N0) + beta``
+        (:func:`_local_lighting`), so that the gradient of the shading with respect to the normal has the
+        light direction that holds for that object. Not the default: on ``make_room_scene`` at 640x480 it
+        lowers the image-wide error (mean of seeds 1-3 3.16 vs 3.23 degrees) but the curved-surface margin
+        over no shading term is negative on seeds 0, 2, 3 and 4 (the rims of spheres and cylinders get
+        worse while their interiors gain; ``docs/notes/normals_facets.md``).
+    data_lighting_sigma : float
+        Standard deviation of that fit's Gaussian window, pixels of a 640-wide image (48; 12 and 24 were
+        worse over the image and on the curved surfaces).
+    data_lighting_ridge : float
+        Weight of the ridge of that fit toward ``h1 / H(N0)``, the global SH-1's log-gradient, relative
+        to the window's weight (0.01): it holds ``a1`` to the global direction where the normals do not
+        vary in the window (planes); 1 or more gives the global model back.
     normal_shading : float
         Weight ``w`` of the local-ratio shading correction of the output
         normals (:func:`shading_normals`); 0 (default) leaves them as the
@@ -1417,7 +1435,8 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
        The shading term (weight ``w_s = data_scale``) is dropped on filled
        holes, across depth edges and at grazing normals; with
        ``data_confidence > 0`` it is weighted per pixel by the local shading
-       model's fit (``RefineConfig.data_confidence``).
+       model's fit (``RefineConfig.data_confidence``); with
+       ``data_lighting = "local"`` its lighting is per surface (``RefineConfig.data_lighting``).
     6. Output normals by the residual-weighted blend of side-window planes
        of the refined depth (:func:`geo_relight.geometry.side_window_normals`,
        ``output_normals``, ``normal_window``, ``normal_blend``), or by
