@@ -402,6 +402,37 @@ class IntrinsicConfig:
         Shrink the guide residual's chromaticity levels toward their global
         mean by the same evidence: ``t = t0 + min(1, R^2 / R0) (t_c - t0)``
         (off by default).
+    evidence_regions : bool
+        With ``evidence_prior`` acting (``R^2 < R0``): its level is one per
+        region bounded by *paint* edges instead of one for the image
+        (:func:`_paint_regions`: a luminance edge is paint unless it lies
+        near a geometric edge or a predicted shadow's border, a chromaticity
+        edge is paint; with ``evidence_warm`` two regions whose shared edge
+        is mostly warmer on its bright side, an illuminant change, are
+        merged). Cast shadows and shading steps come from geometry, paint
+        does not. Off by default: on MPI Sintel (full size) it reaches 0.0268
+        but it breaks the sun room of seed 1 (0.35 -> 0.90 at 640x480;
+        docs/notes/intrinsic_others_data.md, "Evidence about the albedo").
+    evidence_edge : float
+        Canny's upper threshold of those luminance edges, in log luma per
+        pixel at 320 px wide (the lower one is half of it).
+    evidence_chroma_edge : float
+        Threshold of a chromaticity edge (rg gradient per pixel at 320 wide).
+    evidence_radius : float
+        Distance (px at 320 wide) from a geometric edge within which a
+        luminance edge is taken for shading.
+    evidence_min_region : float
+        Regions smaller than this fraction of the pixels join their nearest
+        larger region (0: none do).
+    evidence_close : int
+        Dilations of the paint edges before the regions are labelled.
+    evidence_warm : float
+        Rise of log(R/B) across an edge toward its bright side above which
+        the edge pixel counts as an illuminant change (0: no merging).
+    evidence_region_guide : bool
+        The guide residual also removes the paint regions' levels (instead of
+        the chromaticity levels) before its low-pass, so that a same-hue
+        paint step is not taken into the guide's shading.
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -473,6 +504,14 @@ class IntrinsicConfig:
     evidence_prior: float = 0.0
     evidence_r2: float = 0.5
     evidence_levels: bool = False
+    evidence_regions: bool = False
+    evidence_edge: float = 0.08
+    evidence_chroma_edge: float = 0.01
+    evidence_radius: float = 3.0
+    evidence_min_region: float = 0.0
+    evidence_close: int = 0
+    evidence_warm: float = 0.0
+    evidence_region_guide: bool = False
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -565,6 +604,16 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.evidence_prior must be >= 0, got {self.evidence_prior!r}")
         if not (np.isfinite(self.evidence_r2) and 0 < self.evidence_r2 <= 1):
             raise ValueError(f"IntrinsicConfig.evidence_r2 must be in (0, 1], got {self.evidence_r2!r}")
+        for name in ("evidence_edge", "evidence_chroma_edge", "evidence_radius"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"IntrinsicConfig.{name} must be > 0, got {v!r}")
+        if not (np.isfinite(self.evidence_warm) and self.evidence_warm >= 0):
+            raise ValueError(f"IntrinsicConfig.evidence_warm must be >= 0, got {self.evidence_warm!r}")
+        if not (np.isfinite(self.evidence_min_region) and 0 <= self.evidence_min_region < 1):
+            raise ValueError(f"IntrinsicConfig.evidence_min_region must be in [0, 1), got {self.evidence_min_region!r}")
+        if int(self.evidence_close) != self.evidence_close or self.evidence_close < 0:
+            raise ValueError(f"IntrinsicConfig.evidence_close must be an int >= 0, got {self.evidence_close!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
@@ -874,6 +923,118 @@ def _fit_explained(i_log: np.ndarray, g_log: np.ndarray, weights: np.ndarray, ch
     if tot <= 0:
         return 1.0
     return float(np.clip(1.0 - np.sum(weights * (lr - lq) ** 2) / tot, 0.0, 1.0))
+
+
+def _paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: np.ndarray,
+                   shadow: np.ndarray | None, *, edge: float, chroma_edge: float, radius: float,
+                   min_region: float = 0.0, close: int = 0, warm: float | None = None,
+                   depth_jump: float = 0.05, crease_cos: float = 0.85) -> tuple[np.ndarray, dict]:
+    """(H, W) int32 regions bounded by *paint* edges, and edge statistics (``evidence_regions``).
+
+    Paint is told from shading by where its edges lie: cast shadows and shading steps come from
+    the geometry (creases, occlusion edges, the fitted lights' predicted shadows), paint does not.
+    A luminance edge (OpenCV Canny on the gradient of the smoothed log luma, hysteresis ``edge / 2``
+    to ``edge`` in log units per pixel at 320 px wide) is a paint edge unless it lies within
+    ``radius`` (px at 320 wide) of a geometric edge: a relative depth jump above ``depth_jump``
+    between pixels a step apart, a hole border, a crease (normals blurred 2 px, cosine below
+    ``crease_cos`` two steps apart) or the border of a predicted shadow (``shadow < 0.7``); a
+    chromaticity edge (rg gradient above ``chroma_edge``) is a paint edge wherever it lies. The
+    regions are the 4-connected components of the rest (scipy.ndimage.label); edge pixels join
+    the nearest region (a Euclidean distance transform).
+    """
+    import cv2
+
+    h, w = depth.shape
+    k = w / 320.0
+    luma = (rgb @ LUMA_WEIGHTS).astype(np.float32)
+    y99 = max(float(np.percentile(luma, 99)), 1e-12)
+    lg = np.log(cv2.GaussianBlur(luma, (0, 0), max(1.0, k)) + 1e-3 * y99)
+    sc = 1000.0 * k / 8.0  # Sobel's 8 -> per pixel, per pixel at 320 wide, x1000 for the int16 Canny input
+    gx = np.round(cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) * sc).astype(np.int16)
+    gy = np.round(cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) * sc).astype(np.int16)
+    lum = cv2.Canny(gx, gy, 500.0 * edge, 1000.0 * edge, L2gradient=True) > 0
+    g = cv2.GaussianBlur(np.maximum(rgb, 0).astype(np.float32), (0, 0), max(1.5, 1.5 * k))
+    ch = g[..., :2] / np.maximum(g.sum(axis=2, keepdims=True), 1e-6 * y99)
+    cg = np.zeros((h, w), np.float32)
+    for c in range(2):
+        cg = np.maximum(cg, np.hypot(cv2.Sobel(ch[..., c], cv2.CV_32F, 1, 0, ksize=3),
+                                     cv2.Sobel(ch[..., c], cv2.CV_32F, 0, 1, ksize=3)) * (k / 8.0))
+    chroma = cg > chroma_edge
+    z = np.where(geo, depth, 0.0).astype(np.float64)
+    nb = cv2.GaussianBlur(np.where(geo[..., None], normals, 0.0).astype(np.float32), (0, 0), 2.0 * k)
+    nb /= np.maximum(np.linalg.norm(nb, axis=2, keepdims=True), 1e-9)
+    step = max(1, int(round(k)))
+    gedge = np.zeros((h, w), bool)
+    for ax, d in ((0, step), (1, step), (0, 2 * step), (1, 2 * step)):
+        sl_a = (slice(None, -d), slice(None)) if ax == 0 else (slice(None), slice(None, -d))
+        sl_b = (slice(d, None), slice(None)) if ax == 0 else (slice(None), slice(d, None))
+        za, zb = z[sl_a], z[sl_b]
+        if d == step:  # depth jumps and hole borders at one step
+            e = (np.abs(za - zb) > depth_jump * np.maximum(np.minimum(za, zb), 1e-3)) | ((za > 0) != (zb > 0))
+        else:  # creases at two steps
+            e = (np.sum(nb[sl_a] * nb[sl_b], axis=2) < crease_cos) & (za > 0) & (zb > 0)
+        gedge[sl_a] |= e
+        gedge[sl_b] |= e
+    if shadow is not None:
+        sh = np.asarray(shadow) < 0.7
+        gedge |= sh & ~ndimage.binary_erosion(sh)
+    near = ndimage.distance_transform_edt(~gedge) <= radius * k
+    paint = (lum & ~near) | chroma
+    if close > 0:
+        paint = ndimage.binary_dilation(paint, iterations=int(close))
+    labels, count = ndimage.label(~paint)
+    if count == 0:
+        return np.zeros((h, w), np.int32), {}
+    if min_region > 0:  # regions below min_region of the pixels join their nearest large region
+        size = np.bincount(labels.ravel(), minlength=count + 1)
+        big_ = size >= min_region * h * w
+        big_[0] = False
+        if not big_.any():
+            return np.zeros((h, w), np.int32), {"regions": 0}
+        remap = np.zeros(count + 1, np.int64)
+        remap[big_] = np.arange(1, int(big_.sum()) + 1)
+        labels, count = remap[labels], int(big_.sum())
+    _, (iy, ix) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    labels = labels[iy, ix] - 1
+    merged = 0
+    if warm is not None and count > 1:
+        # illumination edges (a sunlit patch, a lamp's pool of light against a bluer ambient): across them
+        # the log chromaticity moves along the blue-yellow axis, the brighter side warmer (Finlayson et al.
+        # 2006: an illuminant change moves log chromaticity along one direction); same-chroma paint steps
+        # (a darker shade of one paint) and other hue changes do not. Decided per boundary, by the majority
+        # of its edge pixels (pixel decisions would leave gaps that join every region): two regions whose
+        # shared edge is mostly warm-toward-bright are one region.
+        from scipy.sparse.csgraph import connected_components
+
+        lc = np.log(cv2.GaussianBlur(np.maximum(rgb, 0).astype(np.float32), (0, 0), 2.0 * k) + 1e-3 * y99)
+        by = lc[..., 0] - lc[..., 2]  # log(R / B): the blue-yellow axis
+        gxf, gyf = gx.astype(np.float32), gy.astype(np.float32)
+        gmag = np.hypot(gxf, gyf) + 1e-6
+        yy, xx = np.nonzero(paint)
+        ux, uy = gxf[yy, xx] / gmag[yy, xx], gyf[yy, xx] / gmag[yy, xx]  # toward the brighter side
+        d = 3.0 * k
+        hi_c, lo_c = [yy + d * uy, xx + d * ux], [yy - d * uy, xx - d * ux]
+        dby = (ndimage.map_coordinates(by, hi_c, order=1, mode="nearest")
+               - ndimage.map_coordinates(by, lo_c, order=1, mode="nearest"))
+        la = labels[np.clip(np.round(hi_c[0]).astype(int), 0, h - 1), np.clip(np.round(hi_c[1]).astype(int), 0, w - 1)]
+        lb = labels[np.clip(np.round(lo_c[0]).astype(int), 0, h - 1), np.clip(np.round(lo_c[1]).astype(int), 0, w - 1)]
+        sel = la != lb
+        if sel.any():
+            pa, pb = np.minimum(la[sel], lb[sel]), np.maximum(la[sel], lb[sel])
+            key = pa.astype(np.int64) * count + pb
+            uk, inv = np.unique(key, return_inverse=True)
+            tot = np.bincount(inv, minlength=uk.size)
+            hot = np.bincount(inv, weights=(dby[sel] > warm).astype(np.float64), minlength=uk.size)
+            keep = (hot > 0.5 * tot) & (tot >= 10 * k)  # a boundary of at least 10 px at 320 wide
+            merged = int(keep.sum())
+            if merged:
+                g_ = sp.coo_matrix((np.ones(merged), (uk[keep] // count, uk[keep] % count)), shape=(count, count))
+                count, comp = connected_components(g_, directed=False)
+                labels = comp[labels]
+    lum_cc = lum & ~chroma
+    stats = {"regions": int(count), "merged": merged, "paint_density": float((lum & ~near).mean()),
+             "f_geo": float((lum_cc & near).sum() / max(int(lum_cc.sum()), 1))}
+    return labels.astype(np.int32), stats
 
 
 def _sh_target(shading_lin: np.ndarray, normals: np.ndarray, valid: np.ndarray, cfg) -> np.ndarray:
@@ -1230,6 +1391,7 @@ def decompose(
     if lab is not None and lab.shape != (n,):
         lab = None
     h0 = 0.0 if h_log is None else h_log
+    reg = None  # evidence_regions: the regions bounded by paint edges, where the evidence prior acts
     fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
     if shading_guide is not None:
         g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
@@ -1241,11 +1403,22 @@ def decompose(
             fit_r2 = _fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
                                     max(cfg.guide_residual_sigma * w, 6.0), (h, w))
             log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
+        if (cfg.evidence_prior > 0 and cfg.evidence_regions and fit_r2 is not None
+                and fit_r2 < cfg.evidence_r2):
+            shd = room_light.shadow if room_light.lights else None
+            reg, st = _paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
+                                     chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
+                                     min_region=cfg.evidence_min_region, close=cfg.evidence_close,
+                                     warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
+            reg = reg.ravel()
+            log.debug("evidence regions: %s", st)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
             # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
             # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
             res_ = ibar.ravel() - i0 - g_log - h0
-            if cfg.guide_levels == "chroma":
+            if reg is not None and cfg.evidence_region_guide:  # the paint regions' levels, not the chromaticity's
+                res_ = (res_ - _segment_levels(res_, w_iw, reg)).reshape(h, w)
+            elif cfg.guide_levels == "chroma":
                 lev = _chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)
                 if cfg.evidence_levels and fit_r2 is not None:  # shrink toward one level by the fit's evidence
                     glob = float(np.sum(w_iw * res_) / np.sum(w_iw))
@@ -1265,7 +1438,10 @@ def decompose(
         lam_e = cfg.evidence_prior * max(0.0, 1.0 - fit_r2 / cfg.evidence_r2)
         if lam_e > 0:
             resid_e = ibar.ravel() - i0 - g_log - h0
-            t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
+            if reg is not None:  # one level per region bounded by paint edges (not one for the image)
+                t_e = _segment_levels(resid_e, w_iw, reg)
+            else:
+                t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
             big.add_diagonal(0, lam_e * w_iw)
             blocks[:, 0, 0] += lam_e * w_iw
             rhs_g[0::3] += lam_e * w_iw * t_e
