@@ -629,8 +629,8 @@ def test_grid_multigrid_preconditions_a_biharmonic_grid_system():
 
 
 def test_chroma_levels_are_the_mean_over_similar_chromaticities():
-    """``_chroma_levels``: one level per well-separated chromaticity, the global mean within one."""
-    from geo_relight.intrinsic import _chroma_levels
+    """``chroma_levels``: one level per well-separated chromaticity, the global mean within one."""
+    from geo_relight.guide import chroma_levels
 
     rng = np.random.default_rng(0)
     n = 4000
@@ -638,7 +638,7 @@ def test_chroma_levels_are_the_mean_over_similar_chromaticities():
     chroma = np.where(group[:, None], [0.45, 0.30], [0.25, 0.40]) + rng.normal(0, 0.004, (n, 2))
     values = np.where(group, 1.0, 3.0) + rng.normal(0, 0.1, n)
     weights = rng.uniform(0.5, 1.0, n)
-    lv = _chroma_levels(values, weights, chroma, 0.03)
+    lv = chroma_levels(values, weights, chroma, 0.03)
     for g in (True, False):
         sel = group == g
         want = np.sum(weights[sel] * values[sel]) / np.sum(weights[sel])
@@ -648,9 +648,9 @@ def test_chroma_levels_are_the_mean_over_similar_chromaticities():
     w0[0] = 0.0
     v0 = values.copy()
     v0[0] = 1e6
-    assert np.allclose(_chroma_levels(v0, w0, chroma, 0.03)[1:], _chroma_levels(values, w0, chroma, 0.03)[1:])
+    assert np.allclose(chroma_levels(v0, w0, chroma, 0.03)[1:], chroma_levels(values, w0, chroma, 0.03)[1:])
     one = np.full((n, 2), 0.33) + rng.normal(0, 0.002, (n, 2))
-    assert np.allclose(_chroma_levels(values, weights, one, 0.03), np.sum(weights * values) / weights.sum(), atol=0.05)
+    assert np.allclose(chroma_levels(values, weights, one, 0.03), np.sum(weights * values) / weights.sum(), atol=0.05)
 
 
 def test_guide_levels_are_checked():
@@ -783,8 +783,8 @@ def test_light_fit_at_a_lower_width_guides_the_full_size_split():
 
 
 def test_fit_explained_is_the_share_of_low_frequency_luma_the_fit_accounts_for():
-    """``_fit_explained``: 1 when the fit is the shading, 0 with no fit, 1 - (1 - a)^2 for a fraction a of it."""
-    from geo_relight.intrinsic import _fit_explained
+    """``fit_explained``: 1 when the fit is the shading, 0 with no fit, 1 - (1 - a)^2 for a fraction a of it."""
+    from geo_relight.guide import fit_explained
 
     h, w = 48, 64
     rng = np.random.default_rng(1)
@@ -796,9 +796,9 @@ def test_fit_explained_is_the_share_of_low_frequency_luma_the_fit_accounts_for()
     i_log = (shading + albedo).ravel()
     wts = rng.uniform(0.5, 1.0, h * w)
     args = (wts, chroma, 0.03, 6.0, (h, w))
-    assert _fit_explained(i_log, shading.ravel(), *args) > 0.999
-    assert _fit_explained(i_log, np.zeros(h * w), *args) == 0.0
-    assert abs(_fit_explained(i_log, 0.5 * shading.ravel(), *args) - 0.75) < 0.01
+    assert fit_explained(i_log, shading.ravel(), *args) > 0.999
+    assert fit_explained(i_log, np.zeros(h * w), *args) == 0.0
+    assert abs(fit_explained(i_log, 0.5 * shading.ravel(), *args) - 0.75) < 0.01
 
 
 def test_evidence_prior_flattens_only_what_the_fit_leaves_unexplained():
@@ -828,9 +828,9 @@ def test_evidence_prior_flattens_only_what_the_fit_leaves_unexplained():
 
 
 def test_paint_regions_tell_paint_from_geometry_and_from_a_warm_light():
-    """``_paint_regions``: a same-hue step on a flat plane is paint (two regions); the same step on a depth
+    """``paint_regions``: a same-hue step on a flat plane is paint (two regions); the same step on a depth
     discontinuity is geometry, and a step warmer on its bright side is illumination (one region each)."""
-    from geo_relight.intrinsic import _paint_regions
+    from geo_relight.guide import paint_regions
     from geo_relight.synthetic import make_plane
 
     p = make_plane(1.5, width=128, height=96, noise=False)
@@ -838,17 +838,17 @@ def test_paint_regions_tell_paint_from_geometry_and_from_a_warm_light():
     right = np.broadcast_to(np.arange(128)[None, :] >= 80, p.mask.shape)
     kw = dict(edge=0.08, chroma_edge=0.01, radius=3.0, warm=0.15)
     paint = (p.rgb * np.where(right, 0.45, 1.0)[..., None]).astype(np.float32)
-    lab, _ = _paint_regions(paint, p.depth, n, p.mask, None, **kw)
+    lab, _ = paint_regions(paint, p.depth, n, p.mask, None, **kw)
     assert len(np.unique(lab)) == 2 and len(np.unique(lab[:, 84:])) == 1 and len(np.unique(lab[:, :76])) == 1
     assert lab[0, 0] != lab[0, -1]
     step = np.where(right, 1.8, p.depth).astype(np.float32)  # the right part 0.3 m further: an occlusion edge
-    lab, _ = _paint_regions(paint, step, n, p.mask, None, **kw)
+    lab, _ = paint_regions(paint, step, n, p.mask, None, **kw)
     assert len(np.unique(lab)) == 1
     # lit by a warm light on the right, by a bluer ambient on the left: log(R/B) rises toward the bright side
     lit = np.where(right[..., None], np.array([1.0, 0.9, 0.7]), np.array([0.35, 0.4, 0.5]))
     warm = (p.rgb * lit).astype(np.float32)
-    assert len(np.unique(_paint_regions(warm, p.depth, n, p.mask, None, **kw)[0])) == 1
-    assert len(np.unique(_paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm=None))[0])) == 2
+    assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **kw)[0])) == 1
+    assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm=None))[0])) == 2
 
 
 def test_evidence_regions_keep_a_paint_step_that_the_global_prior_flattens():
