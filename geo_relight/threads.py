@@ -172,15 +172,15 @@ def _import_all(names) -> None:
         try:
             importlib.import_module(name)
         except ImportError:  # the code that needs it raises its own error, where it is needed
-            return
+            continue
 
 
 def prefetch_imports(*names: str):
     """Import ``names`` (in order) on a background thread; a later ``import`` waits for it, never twice.
 
-    A command that will need Open3D or SciPy's sparse solvers starts their
-    import (0.2-0.3 s each on 2 cores) while its main thread reads its
-    inputs: loading the extension libraries releases the GIL. Python's
+    A command that will need a heavy extension module (the ``relight`` CLI:
+    SciPy's sparse solvers) starts its import while the main thread reads
+    its inputs: loading extension libraries releases the GIL. Python's
     per-module import lock makes the main thread's own ``import`` of a
     module being imported wait for it. With one thread (``GEO_RELIGHT_THREADS=1``)
     nothing is started. Returns the :func:`background` future (or None).

@@ -314,6 +314,17 @@ def cap_visibility(
     keep = q > 0
     dirs, q = np.ascontiguousarray(dirs[keep], np.float32), q[keep].astype(np.float32)
     p, n, origins = _origins(points, normals, offset)
+    if known is not None:
+        full = np.asarray(known, dtype=bool).all(axis=1)
+        if full.any():  # points with every direction known are weighed here, without the ray machinery
+            vis = np.zeros(p.shape[0], np.float32)
+            vis[full] = _known_cap_visibility(n[full], dirs, q, blocked[full])
+            rest = np.flatnonzero(~full)
+            if rest.size:
+                vis[rest] = cap_visibility(scene, p[rest], n[rest], direction, radius_deg, n_samples=n_samples,
+                                           max_distance=max_distance, offset=offset, known=known[rest],
+                                           blocked=blocked[rest])
+            return vis
     num = np.zeros(p.shape[0], np.float32)
     den = np.zeros(p.shape[0], np.float32)
     # the cosine weights of every direction in one product, before any ray is cast (BLAS threads
@@ -348,6 +359,20 @@ def cap_visibility(
     vis = np.zeros(p.shape[0], np.float32)
     pos = den > 0
     vis[pos] = np.minimum(num[pos] / den[pos], 1.0)
+    return vis
+
+
+def _known_cap_visibility(n: np.ndarray, dirs: np.ndarray, q: np.ndarray, blocked: np.ndarray) -> np.ndarray:
+    """:func:`cap_visibility` of points whose every direction is known to be ``blocked`` or not (no ray)."""
+    vis = np.zeros(n.shape[0], np.float32)
+    for j in range(0, n.shape[0], 65536):  # (chunk, K) weights: bounded temporaries
+        sl = slice(j, j + 65536)
+        wt = np.maximum(n[sl] @ dirs.T, 0.0)
+        wt *= q
+        den = wt.sum(axis=1)
+        wt[blocked[sl]] = 0.0
+        num = wt.sum(axis=1)
+        vis[sl] = np.where(den > 0, np.minimum(num / np.maximum(den, 1e-30), 1.0), 0.0)
     return vis
 
 
@@ -761,7 +786,17 @@ class ShadowCache:
 
         return self._cached(key, compute)
 
-    def _depth_edges(self, pts: np.ndarray, step: int) -> np.ndarray:
+    def _blocks(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column of each pixel's block on the grid of every ``step``-th pixel from ``step // 2``.
+
+        Pixel (y, x) belongs to the coarse pixel (step // 2 + step i, step // 2 + step j), i = y // step
+        (the last row and column of blocks take the remainder).
+        """
+        h, w = self.shape
+        hc, wc = len(range(step // 2, h, step)), len(range(step // 2, w, step))
+        return np.minimum(np.arange(h) // step, hc - 1), np.minimum(np.arange(w) // step, wc - 1)
+
+    def _surface_breaks(self, pts: np.ndarray, step: int) -> np.ndarray:
         """(H W,) bool: a coarse pixel of the 3 x 3 neighbourhood of the pixel's block is on another surface.
 
         Another surface: a relative depth step over ``max_jump`` between the
@@ -776,8 +811,7 @@ class ShadowCache:
         zc = z[step // 2 :: step, step // 2 :: step]
         hc, wc = zc.shape
         pad = np.pad(zc, 1, mode="edge")
-        iy = np.minimum(np.arange(h) // step, hc - 1)
-        ix = np.minimum(np.arange(w) // step, wc - 1)
+        iy, ix = self._blocks(step)
         jump = np.float32(self.max_jump)
         out = np.zeros((h, w), bool)
         for dy in (0, 1, 2):
@@ -792,7 +826,8 @@ class ShadowCache:
         Every direction of the cap is traced at the coarse pixels
         (:func:`cap_occlusion`). At any other pixel, a direction whose ray is
         blocked at all 3 x 3 coarse neighbours of its block (or at none) is
-        taken as such, unless a depth edge is near; only the other
+        taken as such, unless one of those neighbours is on another surface
+        (:meth:`_surface_breaks`); only the other
         (pixel, direction) pairs are cast, and every pixel weighs the result
         with its own normal as :func:`cap_visibility` does. So the result
         equals :func:`cap_visibility` wherever an occluder's silhouette, seen
@@ -813,42 +848,20 @@ class ShadowCache:
             for dx in (0, 1, 2):
                 count += pad[dy : dy + hc, dx : dx + wc]
         agree = (count == 0) | (count == 9)
-        # pixel (y, x) belongs to the block of the coarse pixel (st // 2 + st i, st // 2 + st j), i = y // st
-        iy = np.minimum(np.arange(h) // st, hc - 1)
-        ix = np.minimum(np.arange(w) // st, wc - 1)
+        iy, ix = self._blocks(st)
         block = (iy[:, None] * wc + ix[None, :]).reshape(-1)
-        agree = agree.reshape(hc * wc, -1)
-        occ = occ.reshape(hc * wc, -1)
-        edge = self._depth_edges(pts, st).reshape(-1)
-        # pixels with every direction known (most of a frame) are weighed here; the others trace their rest
-        full = agree.all(axis=1)[block] & ~edge
-        full[g] = True  # the coarse pixels' own rays (grid order = block order)
-        dirs, q = cap_samples(d, radius_deg, self.cap_samples_n)
-        keep = q > 0
-        dirs, q = np.ascontiguousarray(dirs[keep], np.float32), q[keep].astype(np.float32)
-        vis = np.zeros(h * w, np.float32)
-        take = np.flatnonzero(full)
-        for j in range(0, take.size, 65536):  # (chunk, K) weights: bounded temporaries
-            t = take[j : j + 65536]
-            wt = np.maximum(n[t] @ dirs.T, 0.0)
-            wt *= q
-            den = wt.sum(axis=1)
-            wt[occ[block[t]]] = 0.0
-            num = wt.sum(axis=1)
-            vis[t] = np.where(den > 0, np.minimum(num / np.maximum(den, 1e-30), 1.0), 0.0)
-        r = np.flatnonzero(~full)
-        if r.size:
-            known = agree[block[r]] & ~edge[r, None]
-            vis[r] = cap_visibility(rc, pts[r], n[r], d, radius_deg, n_samples=self.cap_samples_n,
-                                    max_distance=self.max_distance, known=known, blocked=occ[block[r]])
-        return vis
+        known = agree.reshape(hc * wc, -1)[block]
+        known &= ~self._surface_breaks(pts, st)[:, None]
+        known[g] = True  # the coarse pixels' own rays (grid order = block order)
+        return cap_visibility(rc, pts, n, d, radius_deg, n_samples=self.cap_samples_n,
+                              max_distance=self.max_distance, known=known, blocked=occ.reshape(hc * wc, -1)[block])
 
     def _adaptive_point(self, rc, pts, c, radius_m) -> np.ndarray:
         """Soft point visibility traced on every ``point_step``-th pixel, refined where it is not uniform.
 
         A pixel takes the coarse value when the coarse samples of its 3 x 3
-        block neighbourhood all agree (fully lit or in umbra) and no depth
-        edge is near; every other pixel (penumbrae, silhouettes, surfaces
+        block neighbourhood all agree (fully lit or in umbra) and all lie on
+        its surface (:meth:`_surface_breaks`); every other pixel (penumbrae, silhouettes, surfaces
         smaller than the grid) is traced with all ``point_samples_n`` disk
         samples, so the result equals :func:`point_visibility` wherever the
         light's visibility changes within a few pixels.
@@ -870,10 +883,8 @@ class ShadowCache:
         lo = cv2.erode(np.where(cfac, coarse, big).astype(np.float32), np.ones((3, 3), np.uint8))
         hi = cv2.dilate(np.where(cfac, coarse, -big).astype(np.float32), np.ones((3, 3), np.uint8))
         uniform = (hi - lo < 1e-6) & (hi >= lo)  # the facing coarse neighbours agree (and there is one)
-        # pixel (y, x) belongs to the block of the coarse sample (st // 2 + st i, st // 2 + st j), i = y // st
-        iy = np.minimum(np.arange(h) // st, coarse.shape[0] - 1)
-        ix = np.minimum(np.arange(w) // st, coarse.shape[1] - 1)
-        ok = uniform[np.ix_(iy, ix)] & ~self._depth_edges(pts, st).reshape(h, w) & facing
+        iy, ix = self._blocks(st)
+        ok = uniform[np.ix_(iy, ix)] & ~self._surface_breaks(pts, st).reshape(h, w) & facing
         vis_full = vis.reshape(h, w)  # a view: writes go to vis
         vis_full[ok & ~grid] = np.clip(lo, 0.0, 1.0)[np.ix_(iy, ix)][ok & ~grid]
         refine = facing & ~ok
