@@ -410,8 +410,8 @@ class IntrinsicConfig:
         edge is paint; with ``evidence_warm`` two regions whose shared edge
         is mostly warmer on its bright side, an illuminant change, are
         merged). Cast shadows and shading steps come from geometry, paint
-        does not. Off by default: on MPI Sintel (full size) it reaches 0.0268
-        but it breaks the sun room of seed 1 (0.35 -> 0.90 at 640x480;
+        does not. Off by default: it brings MPI Sintel's albedo under the
+        constant-albedo baseline but breaks a synthetic sun room (figures in
         docs/notes/intrinsic_others_data.md, "Evidence about the albedo").
     evidence_edge : float
         Canny's upper threshold of those luminance edges, in log luma per
@@ -1227,15 +1227,15 @@ def decompose(
         wants_r2 = cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(logging.DEBUG)
         if room_light is not None and wants_r2:
             fit_r2 = guide.fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
-                                    max(cfg.guide_residual_sigma * w, 6.0), (h, w))
+                                         max(cfg.guide_residual_sigma * w, 6.0), (h, w))
             log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
         if (cfg.evidence_prior > 0 and cfg.evidence_regions and fit_r2 is not None
                 and fit_r2 < cfg.evidence_r2):
             shd = room_light.shadow if room_light.lights else None
             reg, st = guide.paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
-                                     chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
-                                     min_region=cfg.evidence_min_region, close=cfg.evidence_close,
-                                     warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
+                                          chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
+                                          min_region=cfg.evidence_min_region, close=cfg.evidence_close,
+                                          warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
             reg = reg.ravel()
             log.debug("evidence regions: %s", st)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one

@@ -263,10 +263,10 @@ class RefineConfig:
         :func:`shading_normals`, window ``data_lighting_sigma``, ridge ``data_lighting_ridge`` toward the
         global model's direction), anchored at the global model's prediction ``rho H(N0) + beta``
         (:func:`_local_lighting`), so that the gradient of the shading with respect to the normal has the
-        light direction that holds for that object. Not the default: on ``make_room_scene`` at 640x480 it
-        lowers the image-wide error (mean of seeds 1-3 3.16 vs 3.23 degrees) but the curved-surface margin
-        over no shading term is negative on seeds 0, 2, 3, 4 and 6 (the rims of spheres and cylinders get
-        worse while their interiors gain; ``docs/notes/normals_facets.md``).
+        light direction that holds for that object. Not the default: on ``make_room_scene`` it lowers the
+        image-wide error but makes the curved-surface margin over no shading term more negative (the rims
+        of spheres and cylinders get worse while their interiors gain; figures in
+        ``docs/notes/normals_facets.md``).
     data_lighting_sigma : float
         Standard deviation of that fit's Gaussian window, pixels of a 640-wide image (48; 12 and 24 were
         worse over the image and on the curved surfaces).
