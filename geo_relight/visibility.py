@@ -253,12 +253,14 @@ def caster_arrays(depth: np.ndarray, valid: np.ndarray, intrinsics, *, max_jump:
     """
     from .geometry import depth_mesh_arrays
 
-    def off_shell(pts, tris):
-        shell = shell_mask(pts, valid).reshape(-1)
-        return ~np.all(shell[tris], axis=1)
-
     return depth_mesh_arrays(depth, valid, intrinsics, max_jump=max_jump,
-                             keep_triangle=off_shell if drop_shell else None)
+                             keep_triangle=(lambda pts, tris: _off_shell(pts, tris, valid)) if drop_shell else None)
+
+
+def _off_shell(points: np.ndarray, triangles: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(T,) bool: the triangles of a depth mesh not on the room shell (not all three vertices in :func:`shell_mask`)."""
+    shell = shell_mask(points, valid).reshape(-1)
+    return ~np.all(shell[triangles], axis=1)
 
 
 def _origins(points, normals, offset):
@@ -737,10 +739,18 @@ class ShadowCache:
                 and tris.dtype == np.uint32 and tris.ndim == 2 and tris.shape[1] == 3
                 and (tris.size == 0 or int(tris.max()) < h * w)):
             return pts, tris
+        # the whole mesh first: the distant-light caster is a subset of its triangles, and both are kept
+        # (a later process with a point light then reads its caster instead of triangulating again)
         pts_new, tris = caster_arrays(self.depth, self.valid, self.intrinsics, max_jump=self.max_jump,
-                                      drop_shell=drop_shell)
+                                      drop_shell=False)
         if pts is None or pts.shape != pts_new.shape or pts.dtype != np.float32:
             self.store.store(*points_entry, pts_new)
+        if drop_shell:
+            full_entry = entry("caster triangles", max_jump=self.max_jump, drop_shell=False)
+            if not self.store.path(full_entry[0]).is_file():
+                self.store.store(*full_entry, tris)
+            self._arrays.setdefault(False, (pts_new, tris))  # this process's point lights use it too
+            tris = tris[_off_shell(pts_new, tris, self.valid)]
         self.store.store(*tris_entry, tris)
         return pts_new, tris
 
