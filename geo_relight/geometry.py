@@ -408,17 +408,20 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
     if m.sum() < 3:
         return out
     h, w = m.shape
-    u = np.arange(w, dtype=np.float64)[None, :]
-    v = np.arange(h, dtype=np.float64)[:, None]
-    ray = np.stack(np.broadcast_arrays((u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
-                                       np.ones((h, w))), -1)
+    # Pixel offsets from the principal point; the viewing ray is (cu / fx, cv / fy, 1). The normals are kept
+    # as three (H, W) planes, not an (H, W, 3) stack: half the passes over memory, the same rounding.
+    cu = np.arange(w, dtype=np.float64)[None, :] - intrinsics.cx
+    cv = np.arange(h, dtype=np.float64)[:, None] - intrinsics.cy
+    rx, ry = cu / intrinsics.fx, cv / intrinsics.fy
+
+    def unit_facing(nx, ny, nz):
+        norm = np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        flip = (nx * rx + ny * ry + nz) > 0  # face the camera: n . p < 0
+        return [np.where(flip, -c, c) for c in (nx, ny, nz)]
 
     def plane_normal(disp, a, b):
-        n = np.stack([a * intrinsics.fx, b * intrinsics.fy,
-                      np.nan_to_num(disp) - a * (u - intrinsics.cx) - b * (v - intrinsics.cy)], -1)
-        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
-        n[np.sum(n * ray, -1) > 0] *= -1.0  # face the camera: n . p < 0
-        return n
+        return unit_facing(a * intrinsics.fx, b * intrinsics.fy, np.nan_to_num(disp) - a * cu - b * cv)
 
     if blend is None:
         disp, grad, res = side_window_planes(np.where(m, depth, 0.0), m, radius, min_count=min_count)
@@ -426,18 +429,20 @@ def side_window_normals(depth: np.ndarray, mask: np.ndarray | None, intrinsics: 
         fitted = m & np.isfinite(res)
     else:
         z = np.where(m, np.asarray(depth, dtype=np.float64), 0.0)
-        acc = np.zeros((h, w, 3))
+        acc = [np.zeros((h, w)) for _ in range(3)]
         # residuals are (1/m)^2 of disparity; the floor (1e-10 rms against disparities ~0.1-3 /m) keeps r^-p finite
 
         def weighted(ok, res, val, gu, gv):  # runs on the pool with the window's fit
             wt = np.where(ok, (np.maximum(res, 0.0) + 1e-20) ** -float(blend), 0.0)
-            return wt[..., None] * np.where(ok[..., None], plane_normal(np.where(ok, val, 1.0), gu, gv), 0.0)
+            return [wt * np.where(ok, c, 0.0) for c in plane_normal(np.where(ok, val, 1.0), gu, gv)]
 
         for contrib in _side_window_fits(z, m, radius, min_count, CENTRE_PREFERENCE, post=weighted):
-            acc += contrib
-        norm = np.linalg.norm(acc, axis=-1, keepdims=True)
-        fitted = m & (norm[..., 0] > 0)
-        n = acc / np.maximum(norm, 1e-300)
+            for a, c in zip(acc, contrib, strict=True):
+                a += c
+        norm = np.sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])
+        fitted = m & (norm > 0)
+        n = [a / np.maximum(norm, 1e-300) for a in acc]
+    n = np.stack(n, -1)
     out[fitted] = n[fitted]
     if (m & ~fitted).any():
         out[m & ~fitted] = estimate_normals(depth, m, intrinsics)[m & ~fitted]
