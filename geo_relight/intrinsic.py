@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -895,6 +896,7 @@ def decompose(
     *,
     structure: np.ndarray | None = None,
     shading_guide: np.ndarray | None = None,
+    on_core_free: Callable[[], None] | None = None,
 ) -> IntrinsicResult:
     """Split an RGB-D image into reflectance, shading and shadow (Bao et al. 2022, §3.2).
 
@@ -927,6 +929,13 @@ def decompose(
         with ``g`` its blurred log (``guide_blur``). Default: the shading of
         :func:`estimate_room_light` on the given geometry when
         ``config.room_light``, else none (plain eq. 17).
+    on_core_free : callable, optional
+        Called with no arguments (on this thread) once the light fit, which
+        runs on the thread pool beside the weights and the assembly, has
+        returned: the solve that follows leaves the second core mostly idle,
+        so a caller can start independent work there
+        (:func:`geo_relight.scene.run_pipeline` starts the lighting stage's
+        segmentation). Called exactly once, with or without a light fit.
 
     Returns
     -------
@@ -1203,6 +1212,8 @@ def decompose(
             shading_guide = room_light.shading
         except ValueError as exc:  # no usable lighting fit (e.g. a frame without positive shading)
             log.warning("room-light guide skipped: %s", exc)
+    if on_core_free is not None:
+        on_core_free()
     if room_light is not None and cfg.shadow_prior > 0 and room_light.lights:
         # cast shadows go to H: the guide is the unshadowed model, and h is drawn toward the predicted
         # soft shadow ratio, lambda_H sum_p (h_p - log H^_p)^2; predicted-shadow pixels leave N_b

@@ -357,46 +357,59 @@ class Scene:
         meta["arrays"] = [n for n in ARRAY_NAMES if getattr(self, n) is not None]
 
         def build(tmp: Path) -> None:
+            from .threads import in_parallel
+
+            def envmap():
+                self.export_envmap(tmp / "envmap.png")
+                meta["envmap_exposure"] = self.meta["envmap_exposure"]
+
+            # independent files, written side by side (PNG encoding and file writes release the GIL)
+            jobs = [lambda: io.write_ply(tmp / "cloud.ply", self.cloud())]
+            if self.irradiance is not None and self.reflectance is not None:
+                jobs.append(envmap)
+            jobs += self._preview_jobs(tmp, io)
             for name in ARRAY_NAMES:
                 arr = getattr(self, name)
                 if arr is not None:
-                    np.save(tmp / f"{name}.npy", arr)
+                    jobs.append(lambda name=name, arr=arr: np.save(tmp / f"{name}.npy", arr))
             if self.irradiance is not None:
-                (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2))
+                jobs.append(lambda: (tmp / "sh.json").write_text(json.dumps(_sh_json(self.irradiance), indent=2)))
             if self.local_irradiance is not None and self.segments is not None:
-                (tmp / "local_sh.json").write_text(json.dumps(_local_sh_json(self), indent=2))
-            self._write_previews(tmp, io)
-            if self.irradiance is not None and self.reflectance is not None:
-                self.export_envmap(tmp / "envmap.png")
-                meta["envmap_exposure"] = self.meta["envmap_exposure"]
-            io.write_ply(tmp / "cloud.ply", self.cloud())
+                jobs.append(lambda: (tmp / "local_sh.json").write_text(json.dumps(_local_sh_json(self), indent=2)))
+            in_parallel(lambda job: job(), jobs)
             (tmp / "scene.json").write_text(json.dumps(_jsonable(meta), indent=2))
 
         target = atomic_dir(directory, build, is_ours=is_bundle, what="geo_relight scene bundle (no scene.json)")
         self.meta = meta
         return target
 
-    def _write_previews(self, d: Path, io) -> None:
-        io.write_png8(d / "color.png", self.rgb)
-        io.write_png8(d / "normals_raw.png", normals_to_rgb(self.normals_raw), srgb=False)
-        io.write_png8(d / "normals.png", normals_to_rgb(self.normals), srgb=False)
-        io.write_png8(
-            d / "normals_compare.png",
-            np.concatenate([normals_to_rgb(self.normals_raw), normals_to_rgb(self.normals)], 1),
-            srgb=False,
-        )
+    def _preview_jobs(self, d: Path, io) -> list:
+        """One call per preview PNG of the bundle (each writes its file)."""
+        def png(name, image_fn, srgb=True):
+            return lambda: io.write_png8(d / name, image_fn(), srgb=srgb)
+
+        jobs = [
+            png("color.png", lambda: self.rgb),
+            png("normals_raw.png", lambda: normals_to_rgb(self.normals_raw), srgb=False),
+            png("normals.png", lambda: normals_to_rgb(self.normals), srgb=False),
+            png("normals_compare.png",
+                lambda: np.concatenate([normals_to_rgb(self.normals_raw), normals_to_rgb(self.normals)], 1),
+                srgb=False),
+        ]
         if self.structure is not None:
-            io.write_png8(d / "structure.png", self.structure)
+            jobs.append(png("structure.png", lambda: self.structure))
         if self.reflectance is not None:
-            io.write_png8(d / "reflectance.png", _display(self.reflectance))
+            jobs.append(png("reflectance.png", lambda: _display(self.reflectance)))
         for name in ("shading", "shadow", "detail"):
             arr = getattr(self, name)
             if arr is not None:
-                io.write_png8(d / f"{name}.png", _display(arr) if name != "shadow" else np.clip(arr, 0, 1))
+                jobs.append(png(f"{name}.png", lambda arr=arr, name=name: (
+                    _display(arr) if name != "shadow" else np.clip(arr, 0, 1))))
         if self.segments is not None:
             from .segments import labels_to_rgb
 
-            io.write_png8(d / "segments.png", labels_to_rgb(self.segments), srgb=False)
+            jobs.append(png("segments.png", lambda: labels_to_rgb(self.segments), srgb=False))
+        return jobs
 
     @classmethod
     def load(cls, directory, *, cache: bool = True) -> Scene:
@@ -518,13 +531,21 @@ def _local_sh_json(scene: Scene) -> dict:
 
 def _versions() -> dict:
     import platform
+    import sys
+    from importlib import metadata
 
     v = {"geo_relight": __version__, "python": platform.python_version(), "numpy": np.__version__}
-    for mod in ("scipy", "open3d", "cv2", "pyamg"):
-        try:
-            v[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001 - a missing optional module is only unreported
-            pass
+    for mod, dists in (("scipy", ("scipy",)), ("open3d", ("open3d", "open3d-cpu")),
+                       ("cv2", ("opencv-contrib-python-headless",)), ("pyamg", ("pyamg",))):
+        if mod in sys.modules:
+            v[mod] = getattr(sys.modules[mod], "__version__", None)
+            continue
+        for dist in dists:  # a module the run did not import is not imported for its version (pyamg: 50 ms)
+            try:
+                v[mod] = metadata.version(dist)
+                break
+            except metadata.PackageNotFoundError:  # a missing optional module is only unreported
+                continue
     return v
 
 
@@ -549,6 +570,12 @@ def _config_dict(cfg) -> dict | None:
         return asdict(cfg)
     except TypeError:
         return {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+
+
+def _timed(fn, *args):
+    """``(fn(*args), seconds it took)``."""
+    t0 = time.perf_counter()
+    return fn(*args), time.perf_counter() - t0
 
 
 def run_pipeline(
@@ -637,13 +664,30 @@ def run_pipeline(
             structure = np.asarray(res.structure, dtype=np.float32)
     else:
         depth_ref, normals = depth.copy(), normals_raw
+    # The lighting stage's geometric steps (the segmentation, the filled points) need only the refined
+    # geometry. They start on the background thread once the intrinsic stage's light fit is done: from
+    # then on that stage's solve leaves the second core mostly idle (its products are short).
+    early: dict = {}
+    wants_local = labels is not None or config.segments is not None
+
+    def geometric_lighting_steps():
+        from .geometry import backproject, fill_depth_holes
+        from .segments import segment_scene
+        from .threads import background
+
+        if labels is None and config.segments is not None:
+            early["segments"] = background(_timed, segment_scene, depth_ref, mask, normals, intrinsics,
+                                           config.segments)
+        early["points"] = background(lambda: backproject(fill_depth_holes(depth_ref, mask), intrinsics))
+
     with stage("intrinsic"):
-        ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure)
+        ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure,
+                       on_core_free=geometric_lighting_steps if wants_local else None)
     segments = local = None
     seg_meta: dict = {}
     with stage("lighting"):
         li = estimate_lighting(ir.shading, normals, mask, config.lighting)
-        if labels is not None or config.segments is not None:
+        if wants_local:
             from .geometry import backproject, fill_depth_holes
             from .lighting import estimate_local_lighting
             from .segments import relabel, segment_scene
@@ -655,14 +699,17 @@ def run_pipeline(
                     raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
                 segments = relabel(lab)
                 seg_meta = {"source": "user"}
+                seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
             else:
-                seg = segment_scene(depth_ref, mask, normals, intrinsics, config.segments)
+                seg, seg_time = (early["segments"].result() if "segments" in early
+                                 else _timed(segment_scene, depth_ref, mask, normals, intrinsics, config.segments))
                 segments = seg.labels
                 seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
-            seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
+                seg_meta["time_s"] = round(seg_time, 3)  # its own time, wherever it ran
             seg_meta["count"] = int(segments.max()) + 1
             t0 = time.perf_counter()
-            points = backproject(fill_depth_holes(depth_ref, mask), intrinsics)
+            points = (early["points"].result() if "points" in early
+                      else backproject(fill_depth_holes(depth_ref, mask), intrinsics))
             local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
                                             config.local, config.lighting, fx=intrinsics.fx)
             seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)

@@ -882,3 +882,28 @@ def test_evidence_regions_keep_a_paint_step_that_the_global_prior_flattens():
     np.testing.assert_array_equal(off, opt)
     with pytest.raises(ValueError, match="evidence_edge"):
         IntrinsicConfig(evidence_edge=0.0)
+
+
+@pytest.mark.parametrize("room_light", [True, False])
+def test_decompose_calls_on_core_free_once_and_its_work_changes_nothing(room_light):
+    # the hook runs once, after the light fit (or without one), on the calling thread; work started
+    # there on another thread (as run_pipeline's segmentation) leaves the decomposition bit-identical
+    import threading
+
+    from geo_relight.threads import background
+
+    sc = make_room_scene(1, 96, 72)
+    nrm = estimate_normals(sc.depth, sc.mask, sc.intrinsics)
+    cfg = IntrinsicConfig(room_light=room_light)
+    calls, jobs = [], []
+
+    def hook():
+        calls.append(threading.current_thread().name)
+        jobs.append(background(estimate_normals, sc.depth, sc.mask, sc.intrinsics))
+
+    a = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg, on_core_free=hook)
+    b = decompose(sc.rgb, sc.depth, sc.mask, nrm, sc.intrinsics, cfg)
+    assert calls == [threading.current_thread().name]
+    assert np.array_equal(jobs[0].result(), nrm)
+    for name in ("reflectance", "shading", "shadow"):
+        assert np.array_equal(getattr(a, name), getattr(b, name))
