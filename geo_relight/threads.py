@@ -13,7 +13,8 @@ the GIL in their C loops). Called from a pool thread they run serially, so a
 task on the pool (the intrinsic stage's light fit) can use them without
 waiting on its own pool. :func:`background` runs a whole step that the next
 ones do not need on a thread of its own (the refinement's structure image
-beside its depth fill); :func:`prefetch_imports` imports heavy modules there
+beside its depth fill, the lighting stage's segmentation beside the intrinsic
+solve); :func:`prefetch_imports` imports heavy modules there
 while the command reads its inputs.
 """
 
