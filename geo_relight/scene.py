@@ -673,8 +673,9 @@ def run_pipeline(
     def geometric_lighting_steps():
         from .geometry import backproject, fill_depth_holes
         from .segments import segment_scene
-        from .threads import background
+        from .threads import background, trim_heap
 
+        trim_heap()  # the background thread's arena cannot reuse the main thread's freed pages
         if labels is None and config.segments is not None:
             early["segments"] = background(_timed, segment_scene, depth_ref, mask, normals, intrinsics,
                                            config.segments)

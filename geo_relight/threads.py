@@ -25,7 +25,8 @@ import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap", "background", "prefetch_imports"]
+__all__ = ["ENV", "available_cpus", "n_threads", "pool", "in_parallel", "imap", "background", "prefetch_imports",
+           "trim_heap"]
 
 #: Environment variable that caps the library's threads.
 ENV = "GEO_RELIGHT_THREADS"
@@ -189,3 +190,24 @@ def prefetch_imports(*names: str):
     if not names or _serial():
         return None
     return background(_import_all, names)
+
+
+def trim_heap() -> bool:
+    """Return the C heap's free pages to the system (glibc ``malloc_trim(0)``); False where there is none.
+
+    Freed NumPy and SciPy buffers stay in the C allocator's heap, so the
+    process's resident memory holds at its high-water mark; a step started on
+    another thread (:func:`background`) allocates from that thread's own malloc
+    arena and cannot reuse those pages, so its memory adds to that mark.
+    :func:`geo_relight.scene.run_pipeline` trims before it starts the lighting
+    stage's segmentation beside the intrinsic solve (room seed 3 at 640x480,
+    peak RSS 922-946 MB without, 804 MB with; 874-882 MB before the
+    segmentation moved there; ``docs/notes/speed.md``). Written with ctypes
+    because no library wraps it; a no-op (False) off glibc.
+    """
+    import ctypes
+
+    try:
+        return bool(ctypes.CDLL(None).malloc_trim(0))
+    except (OSError, AttributeError):
+        return False

@@ -1,5 +1,8 @@
 """GEO_RELIGHT_THREADS caps the library's threads."""
 
+import platform
+
+import numpy as np
 import pytest
 
 from geo_relight import threads
@@ -52,3 +55,20 @@ def test_prefetch_imports_imports_beside_the_caller(monkeypatch):
     monkeypatch.setenv(threads.ENV, "1")
     monkeypatch.delitem(sys.modules, "colorsys")
     assert threads.prefetch_imports("colorsys") is None and "colorsys" not in sys.modules  # one thread: nothing
+
+
+@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc only")
+def test_trim_heap_returns_freed_pages():
+    # 2000 buffers of 64 kB come from the heap (under the mmap threshold); freed, they stay resident
+    # until trimmed (measured 149 -> 27 MB), because the last one pins the top of the heap
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+    bufs = [np.ones(8000) for _ in range(2000)]
+    keep = bufs[-1]
+    del bufs
+    before = rss_mb()
+    assert threads.trim_heap() is True
+    assert rss_mb() < before - 60
+    assert keep.sum() == 8000  # what is live is untouched
