@@ -1201,6 +1201,14 @@ def decompose(
     rhs_chi = (w_iw + cfg.lambda_c)[:, None] * kappa.reshape(n, 3)
     del a_rr, a_ss, a_hh, l_r, l_h  # memory: in big, blocks and a_chi now
     timings["assemble"] = time.perf_counter() - t2
+    solver_job = None
+    if guide_job is not None and cfg.shadow_prior <= 0 and cfg.evidence_prior <= 0:
+        # the matrix is final (only the shadow and evidence priors add to it below): its two-grid
+        # set-up (Galerkin product, SuperLU, which releases the GIL) starts beside the wait for the light
+        # fit and the guide, which change only the right-hand side
+        from .threads import background
+
+        solver_job = background(solvers.two_grid_solver, big, blocks, (h, w))
 
     # --- shading guide: eq. 17 on s - g instead of s (one right-hand-side term) --
     t_g = time.perf_counter()
@@ -1299,7 +1307,7 @@ def decompose(
     timings["guide"] = time.perf_counter() - t_g
 
     t3 = time.perf_counter()
-    solve = solvers.two_grid_solver(big, blocks, (h, w))
+    solve = solver_job.result() if solver_job is not None else solvers.two_grid_solver(big, blocks, (h, w))
     del big, blocks  # memory: the solver holds its float32 copy and the inverted blocks
     if w_sh is None:
         x0 = None
