@@ -93,6 +93,8 @@ def decompose(name: str, color, depth, extra: list[str], out: Path, env=None) ->
     if res["rc"] == 0:
         meta = json.loads((bundle / "scene.json").read_text())
         res["timings"] = meta["timings_s"]
+        res["steps"] = meta.get("step_timings_s") or {}
+        res["segments_meta"] = meta.get("segments") or {}
         res["size"] = tuple(meta["size"])
         res["bundle"] = bundle
     return res
@@ -204,6 +206,16 @@ def _lime_rows(color: Path, out: Path) -> list[list]:
     return rows
 
 
+def _step_row(r: dict) -> list:
+    def top(steps):
+        items = sorted(((k, v) for k, v in (steps or {}).items() if k != "total"), key=lambda kv: -kv[1])[:3]
+        return ", ".join(f"{k} {v:.2f}" for k, v in items)
+
+    seg = r.get("segments_meta", {})
+    return [r["name"], top(r["steps"].get("refine")), top(r["steps"].get("intrinsic")), seg.get("time_s", ""),
+            seg.get("local_time_s", "")]
+
+
 def run(out_dir: Path) -> str:
     out = Path(out_dir) / "speed"
     out.mkdir(parents=True, exist_ok=True)
@@ -250,6 +262,14 @@ def run(out_dir: Path) -> str:
                "RSS lighting"], rows),
         "",
     ]
+    lines += ["### Where each stage's time goes", "",
+              "The three costliest steps of `refine_depth` and of `intrinsic.decompose` (their own timings, "
+              "`scene.json` `step_timings_s`; refine's `rtv` is what the stage waited for its structure image, "
+              "which runs beside the depth fill; intrinsic's `solve_gray` includes the wait for its set-up, "
+              "which runs beside the light fit and the guide), and the lighting stage's segmentation and local "
+              "fit (the segmentation runs beside the intrinsic solve).", "",
+              table(["frame", "refine: top steps (s)", "intrinsic: top steps (s)", "segmentation s", "local fit s"],
+                    [_step_row(r) for r in ok]), ""]
     bundle = ref[0]["bundle"] if ref else None
     if bundle is not None:
         lines += ["### `relight` processes on a saved 640x480 bundle", "",

@@ -726,6 +726,11 @@ def run_pipeline(
             "local": _config_dict(config.local) if segments is not None else None,
         },
         "timings_s": timings,
+        # each stage's own steps (refine_depth's and decompose's timings): where a stage's time goes
+        "step_timings_s": {
+            "refine": None if config.refine is None else {k: round(float(v), 3) for k, v in res.timings.items()},
+            "intrinsic": {k: round(float(v), 3) for k, v in ir.timings.items()},
+        },
         "reconstruction_error": float(ir.reconstruction_error),
         # the lighting fitted for the decomposition's guide (intensities up to the albedo scale)
         "room_light": None if ir.room_light is None else {
