@@ -7,7 +7,9 @@ does not explain is split by chromaticity into albedo levels
 evidence priors of ``IntrinsicConfig`` (``evidence_prior``,
 ``evidence_regions``) use how much of the image's low-frequency luma the fit
 explains (:func:`fit_explained`) and regions bounded by paint edges
-(:func:`paint_regions`). Pure array functions; what was tried with them and the
+(:func:`paint_regions`; optionally at a capped width, :func:`block_mean` /
+:func:`block_expand`, and closed by a partition, :func:`watershed_cells` or
+:func:`superpixels` merged by :func:`merge_partition`). Pure array functions; what was tried with them and the
 numbers are in ``docs/notes/intrinsic_others_data.md``.
 """
 
@@ -82,10 +84,177 @@ def fit_explained(i_log: np.ndarray, g_log: np.ndarray, weights: np.ndarray, chr
     return float(np.clip(1.0 - np.sum(weights * (lr - lq) ** 2) / tot, 0.0, 1.0))
 
 
+def block_mean(a: np.ndarray, f: int, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (weighted) mean of ``a`` over ``f`` x ``f`` blocks, and each block's total weight.
+
+    Parameters
+    ----------
+    a : (H, W) or (H, W, C) array
+        The image; rows and columns past the last whole block are dropped.
+    f : int
+        Block side in pixels (>= 1).
+    weights : (H, W) array, optional
+        Per-pixel weights (e.g. a validity mask); None: all 1.
+
+    Returns
+    -------
+    mean : (H // f, W // f) or (H // f, W // f, C) float64
+        The weighted block means (0 where a block's weight is 0).
+    weight : (H // f, W // f) float64
+        The blocks' summed weights.
+    """
+    f = int(f)
+    if f < 1:
+        raise ValueError(f"block_mean: f must be an integer >= 1, got {f!r}")
+    a = np.asarray(a, np.float64)
+    h, w = a.shape[0] // f, a.shape[1] // f
+    if h == 0 or w == 0:
+        raise ValueError(f"block_mean: the image {a.shape[:2]} is smaller than one block of {f} px")
+    wt = np.ones(a.shape[:2]) if weights is None else np.asarray(weights, np.float64)
+    wt = wt[: h * f, : w * f].reshape(h, f, w, f).sum(axis=(1, 3))
+    wa = a * (np.ones(a.shape[:2]) if weights is None else np.asarray(weights, np.float64)).reshape(
+        a.shape[:2] + (1,) * (a.ndim - 2))
+    tot = wa[: h * f, : w * f].reshape((h, f, w, f) + a.shape[2:]).sum(axis=(1, 3))
+    den = wt.reshape(wt.shape + (1,) * (a.ndim - 2))
+    return np.where(den > 0, tot / np.where(den > 0, den, 1.0), 0.0), wt
+
+
+def block_expand(labels: np.ndarray, f: int, shape: tuple[int, int]) -> np.ndarray:
+    """Labels of ``f`` x ``f`` blocks back to ``shape`` by nearest: each block's pixels take its label.
+
+    Rows and columns past the last whole block (``shape`` need not be a multiple of ``f``) take
+    the label of the last block row / column.
+    """
+    f = int(f)
+    up = np.repeat(np.repeat(np.asarray(labels), f, axis=0), f, axis=1)
+    h, w = shape
+    if up.shape[0] < h:
+        up = np.concatenate([up, np.repeat(up[-1:], h - up.shape[0], axis=0)], axis=0)
+    if up.shape[1] < w:
+        up = np.concatenate([up, np.repeat(up[:, -1:], w - up.shape[1], axis=1)], axis=1)
+    return up[:h, :w]
+
+
+def merge_partition(parts: np.ndarray, edges: np.ndarray, share: float) -> np.ndarray:
+    """(H, W) int64 regions: the cells of a partition merged across boundaries that are not edges.
+
+    Two 4-adjacent cells of ``parts`` stay apart when at least ``share`` of the neighbouring
+    pixel pairs on their common boundary touch an ``edges`` pixel (either pixel of the pair);
+    across every other boundary they merge (connected components of the merge graph). The
+    result is numbered 0 .. n-1 in the order of each region's first pixel (row-major).
+
+    Parameters
+    ----------
+    parts : (H, W) int array
+        A partition (e.g. superpixels), any non-negative labels.
+    edges : (H, W) bool
+        The pixels of the edges that separate (paint edges).
+    share : float
+        In (0, 1]: the share of a boundary's pixel pairs that must be edges for it to separate.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    parts = np.asarray(parts, np.int64)
+    edges = np.asarray(edges, bool)
+    if parts.shape != edges.shape:
+        raise ValueError(f"merge_partition: parts {parts.shape} and edges {edges.shape} must have one shape")
+    _, cells = np.unique(parts.ravel(), return_inverse=True)
+    cells = cells.reshape(parts.shape)
+    n = int(cells.max()) + 1
+    a_l, b_l, e_l = [], [], []
+    for sa, sb in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                   ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        ca, cb = cells[sa], cells[sb]
+        d = ca != cb
+        a_l.append(np.minimum(ca[d], cb[d]))
+        b_l.append(np.maximum(ca[d], cb[d]))
+        e_l.append(edges[sa][d] | edges[sb][d])
+    a_, b_, e_ = np.concatenate(a_l), np.concatenate(b_l), np.concatenate(e_l)
+    if a_.size == 0:
+        return np.zeros(parts.shape, np.int64)
+    uk, inv = np.unique(a_ * n + b_, return_inverse=True)
+    tot = np.bincount(inv, minlength=uk.size)
+    hit = np.bincount(inv, weights=e_.astype(np.float64), minlength=uk.size)
+    join = hit < share * tot
+    g = sp.coo_matrix((np.ones(int(join.sum())), (uk[join] // n, uk[join] % n)), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    lab = comp[cells]
+    _, first = np.unique(lab.ravel(), return_index=True)  # renumber by first pixel
+    order = np.empty(first.size, np.int64)
+    order[np.argsort(first)] = np.arange(first.size)
+    return order[lab]
+
+
+def superpixels(rgb: np.ndarray, size: float, *, iterations: int = 10) -> np.ndarray:
+    """(H, W) int32 SLICO superpixels (OpenCV contrib ``ximgproc``) of a linear RGB image, about ``size`` px wide.
+
+    The image is scaled by its 99th-percentile luma, sRGB-encoded, blurred 3x3 and turned to
+    CIELAB before the segmentation, as OpenCV recommends; connectivity is enforced (cells below
+    a quarter of ``size``^2 join a neighbour).
+    """
+    import cv2
+
+    from .io import linear_to_srgb
+
+    y99 = max(float(np.percentile(np.asarray(rgb) @ LUMA_WEIGHTS, 99)), 1e-12)
+    s = linear_to_srgb(np.clip(np.asarray(rgb, np.float64) / y99, 0.0, 1.0)).astype(np.float32)
+    lab = cv2.cvtColor(cv2.GaussianBlur(s, (3, 3), 0), cv2.COLOR_RGB2Lab)
+    sz = max(2, int(round(size)))
+    slic = cv2.ximgproc.createSuperpixelSLIC(lab, cv2.ximgproc.SLICO, sz)
+    slic.iterate(int(iterations))
+    slic.enforceLabelConnectivity(25)
+    return slic.getLabels().astype(np.int32)
+
+
+def watershed_cells(image: np.ndarray, grad: np.ndarray, size: float) -> np.ndarray:
+    """(H, W) int32 cells of a marker watershed (``cv2.watershed``) from one seed per ``size`` x ``size`` block.
+
+    Each block's seed is its pixel of lowest ``grad`` (not on the image's frame; ties go to the
+    pixel nearest the block's centre); the basins grow over the 8-bit
+    3-channel ``image`` by OpenCV's colour-difference priority, so that they meet where it
+    changes fastest, i.e. on its edges. The watershed lines (OpenCV's -1) join the nearest cell.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+        What the basins flood (e.g. scaled log luma and chromaticity).
+    grad : (H, W) float
+        Where seeds must not lie (high on the edges).
+    size : float
+        Cell width in pixels (>= 2).
+    """
+    import cv2
+
+    h, w = grad.shape
+    s = max(2, int(round(size)))
+    hb, wb = -(-h // s), -(-w // s)
+    pad = np.full((hb * s, wb * s), np.inf)
+    yy, xx = np.mgrid[:h, :w]
+    off = ((yy % s) - 0.5 * (s - 1)) ** 2 + ((xx % s) - 0.5 * (s - 1)) ** 2
+    pad[:h, :w] = np.asarray(grad, np.float64) + 1e-9 * off  # ties: the pixel nearest the block's centre
+    pad[[0, h - 1], :w] = np.inf  # not on the image's frame, which cv2.watershed overwrites
+    pad[:h, [0, w - 1]] = np.inf
+    blocks = pad.reshape(hb, s, wb, s).transpose(0, 2, 1, 3).reshape(hb, wb, s * s)
+    arg = np.argmin(blocks, axis=2)
+    yy = (np.arange(hb)[:, None] * s + arg // s).ravel()
+    xx = (np.arange(wb)[None, :] * s + arg % s).ravel()
+    ok = (yy < h) & (xx < w) & np.isfinite(blocks.min(axis=2).ravel())
+    markers = np.zeros((h, w), np.int32)
+    markers[yy[ok], xx[ok]] = np.arange(1, int(ok.sum()) + 1)
+    cv2.watershed(np.ascontiguousarray(image), markers)
+    line = markers <= 0
+    if line.any():
+        _, (iy, ix) = ndimage.distance_transform_edt(line, return_indices=True)
+        markers = markers[iy, ix]
+    return (markers - 1).astype(np.int32)
+
+
 def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: np.ndarray,
                    shadow: np.ndarray | None, *, edge: float, chroma_edge: float, radius: float,
                    min_region: float = 0.0, close: int = 0, warm: float | None = None,
-                   depth_jump: float = 0.05, crease_cos: float = 0.85) -> tuple[np.ndarray, dict]:
+                   depth_jump: float = 0.05, crease_cos: float = 0.85, max_width: int = 0,
+                   partition: str = "none", superpixel: float = 8.0,
+                   boundary_share: float = 0.5) -> tuple[np.ndarray, dict]:
     """(H, W) int32 regions bounded by *paint* edges, and edge statistics (``evidence_regions``).
 
     Paint is told from shading by where its edges lie: cast shadows and shading steps come from
@@ -98,10 +267,44 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
     chromaticity edge (rg gradient above ``chroma_edge``) is a paint edge wherever it lies. The
     regions are the 4-connected components of the rest (scipy.ndimage.label); edge pixels join
     the nearest region (a Euclidean distance transform).
+
+    With ``max_width`` > 0 and an image wider than it, the rule runs on the inputs block-averaged
+    by ``f = ceil(W / max_width)`` (:func:`block_mean`; depth and normals over the valid pixels,
+    a block valid when at least half its pixels are, the normals renormalised) and the labels
+    come back by nearest (:func:`block_expand`), so that the rule sees the same scale at any
+    input size (at or below ``max_width`` wide nothing changes). With ``partition="slic"`` the
+    regions are SLICO superpixels (:func:`superpixels`, ``superpixel`` px wide at 320) merged
+    across every boundary of which less than ``boundary_share`` of the pixel pairs touch a paint
+    edge pixel (the paint edges dilated by one pixel, as the superpixels' boundaries need not lie
+    on them; :func:`merge_partition`), instead of the components between thin edge lines, which
+    leak through the lines' gaps; cells mostly on those edges join the nearest region, as edge
+    pixels do. ``partition="watershed"``: the same with marker-watershed cells
+    (:func:`watershed_cells`, one seed per ``superpixel`` block at 320) flooding the log luma and
+    the chromaticity (8 grey levels per ``edge`` and per ``chroma_edge``), whose boundaries lie on
+    the edges, so the paint edges are not dilated.
     """
     import cv2
 
+    if partition not in ("none", "slic", "watershed"):
+        raise ValueError(f"paint_regions: partition must be 'none', 'slic' or 'watershed', got {partition!r}")
     h, w = depth.shape
+    if max_width and w > max_width:
+        f = int(np.ceil(w / float(max_width)))
+        valid = np.asarray(geo, bool)
+        rgb_s, _ = block_mean(rgb, f)
+        z_s, wz = block_mean(np.where(valid, depth, 0.0), f, valid)
+        n_s, _ = block_mean(np.where(valid[..., None], normals, 0.0), f, valid)
+        geo_s = wz >= 0.5 * f * f
+        n_s /= np.maximum(np.linalg.norm(n_s, axis=2, keepdims=True), 1e-12)
+        n_s = np.where(geo_s[..., None], n_s, 0.0)
+        sh_s = None if shadow is None else block_mean(shadow, f)[0]
+        lab_s, stats = paint_regions(rgb_s.astype(np.float32), np.where(geo_s, z_s, 0.0).astype(np.float32),
+                                     n_s.astype(np.float32), geo_s, sh_s, edge=edge, chroma_edge=chroma_edge,
+                                     radius=radius, min_region=min_region, close=close, warm=warm,
+                                     depth_jump=depth_jump, crease_cos=crease_cos, max_width=0,
+                                     partition=partition, superpixel=superpixel, boundary_share=boundary_share)
+        stats["block"] = f
+        return block_expand(lab_s, f, (h, w)).astype(np.int32), stats
     k = w / 320.0
     luma = (rgb @ LUMA_WEIGHTS).astype(np.float32)
     y99 = max(float(np.percentile(luma, 99)), 1e-12)
@@ -139,7 +342,29 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
     paint = (lum & ~near) | chroma
     if close > 0:
         paint = ndimage.binary_dilation(paint, iterations=int(close))
-    labels, count = ndimage.label(~paint)
+    if partition != "none":  # closed cells whose boundaries follow the edges, merged where no paint edge runs
+        band = ndimage.binary_dilation(paint) if partition == "slic" else paint
+        if partition == "slic":
+            cells = superpixels(rgb, superpixel * k)
+        else:  # flood log luma and chromaticity, scaled so that the luma and chroma edge thresholds are 8 levels
+            gm = np.hypot(gx.astype(np.float32), gy.astype(np.float32)) / (1000.0 * edge)
+            lo = float(np.percentile(lg, 0.5))
+            img = np.stack([(lg - lo) * (8.0 * k / edge), (ch[..., 0] - ch[..., 0].mean()) * (8.0 * k / chroma_edge),
+                            (ch[..., 1] - ch[..., 1].mean()) * (8.0 * k / chroma_edge)], axis=2)
+            img[..., 1:] += 128.0
+            cells = watershed_cells(np.clip(img, 0, 255).astype(np.uint8), np.maximum(gm, cg / chroma_edge),
+                                    superpixel * k)
+        labels = merge_partition(cells, band, boundary_share) + 1
+        # cells lying mostly on the edges (slivers between the lines) are edge pixels: they join the nearest
+        # region below, as the edge pixels of the components do
+        size = np.bincount(labels.ravel())
+        keep = np.bincount(labels.ravel(), weights=band.ravel().astype(np.float64)) <= 0.5 * size
+        keep[0] = False
+        remap = np.zeros(keep.size, np.int64)
+        remap[keep] = np.arange(1, int(keep.sum()) + 1)
+        labels, count = remap[labels], int(keep.sum())
+    else:
+        labels, count = ndimage.label(~paint)
     if count == 0:
         return np.zeros((h, w), np.int32), {}
     if min_region > 0:  # regions below min_region of the pixels join their nearest large region

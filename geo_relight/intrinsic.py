@@ -433,6 +433,25 @@ class IntrinsicConfig:
         The guide residual also removes the paint regions' levels (instead of
         the chromaticity levels) before its low-pass, so that a same-hue
         paint step is not taken into the guide's shading.
+    evidence_max_width : int
+        ``max_width`` of :func:`geo_relight.guide.paint_regions`: the paint
+        regions are computed on the inputs block-averaged to at most this
+        width (as the light fit's ``room_light_max_width``), labels back by
+        nearest, so that the rule does not change with the resolution. 0
+        (default): at the input size.
+    evidence_partition : str
+        ``"none"`` (default): the regions are the components between the thin
+        paint-edge lines; ``"slic"``: SLICO superpixels merged across the
+        boundaries that are not paint edges (closed regions that do not leak
+        through gaps of the lines; :func:`geo_relight.guide.merge_partition`);
+        ``"watershed"``: the same with marker-watershed cells
+        (:func:`geo_relight.guide.watershed_cells`) flooding the log luma and
+        chromaticity, whose boundaries lie on the edges.
+    evidence_superpixel : float
+        Cell width (px at 320 wide) of ``evidence_partition`` "slic" or "watershed".
+    evidence_boundary : float
+        Share of a superpixel boundary's pixel pairs that must touch a paint
+        edge for the boundary to separate two regions, in (0, 1].
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -512,6 +531,10 @@ class IntrinsicConfig:
     evidence_close: int = 0
     evidence_warm: float = 0.0
     evidence_region_guide: bool = False
+    evidence_max_width: int = 0
+    evidence_partition: str = "none"
+    evidence_superpixel: float = 8.0
+    evidence_boundary: float = 0.5
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -614,6 +637,17 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.evidence_min_region must be in [0, 1), got {self.evidence_min_region!r}")
         if int(self.evidence_close) != self.evidence_close or self.evidence_close < 0:
             raise ValueError(f"IntrinsicConfig.evidence_close must be an int >= 0, got {self.evidence_close!r}")
+        if int(self.evidence_max_width) != self.evidence_max_width or not (
+                self.evidence_max_width == 0 or self.evidence_max_width >= 16):
+            raise ValueError(
+                f"IntrinsicConfig.evidence_max_width must be 0 or an integer >= 16, got {self.evidence_max_width!r}")
+        if self.evidence_partition not in ("none", "slic", "watershed"):
+            raise ValueError(f"IntrinsicConfig.evidence_partition must be 'none', 'slic' or 'watershed', "
+                             f"got {self.evidence_partition!r}")
+        if not (np.isfinite(self.evidence_superpixel) and self.evidence_superpixel >= 2):
+            raise ValueError(f"IntrinsicConfig.evidence_superpixel must be >= 2, got {self.evidence_superpixel!r}")
+        if not (np.isfinite(self.evidence_boundary) and 0 < self.evidence_boundary <= 1):
+            raise ValueError(f"IntrinsicConfig.evidence_boundary must be in (0, 1], got {self.evidence_boundary!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
@@ -1235,7 +1269,10 @@ def decompose(
             reg, st = guide.paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
                                           chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
                                           min_region=cfg.evidence_min_region, close=cfg.evidence_close,
-                                          warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None)
+                                          warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None,
+                                          max_width=int(cfg.evidence_max_width), partition=cfg.evidence_partition,
+                                          superpixel=float(cfg.evidence_superpixel),
+                                          boundary_share=float(cfg.evidence_boundary))
             reg = reg.ravel()
             log.debug("evidence regions: %s", st)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one

@@ -851,6 +851,98 @@ def test_paint_regions_tell_paint_from_geometry_and_from_a_warm_light():
     assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm=None))[0])) == 2
 
 
+def test_block_mean_and_block_expand_known_answers():
+    from geo_relight.guide import block_expand, block_mean
+
+    a = np.arange(20, dtype=np.float64).reshape(4, 5)  # the last column is past the last whole 2x2 block
+    m, wt = block_mean(a, 2)
+    np.testing.assert_allclose(m, [[3.0, 5.0], [13.0, 15.0]])
+    np.testing.assert_allclose(wt, 4.0)
+    valid = np.ones((4, 5), bool)
+    valid[0, 0] = False  # the weighted mean of the first block leaves it out: (1 + 5 + 6) / 3
+    m, wt = block_mean(a, 2, valid)
+    assert m[0, 0] == pytest.approx(4.0) and wt[0, 0] == 3.0
+    m3, _ = block_mean(np.stack([a, 2 * a], axis=2), 2)
+    np.testing.assert_allclose(m3[..., 1], 2 * m3[..., 0])
+    assert block_mean(np.ones((2, 2)), 2, np.zeros((2, 2)))[0][0, 0] == 0.0
+    up = block_expand(np.array([[0, 1], [2, 3]]), 2, (5, 5))
+    np.testing.assert_array_equal(up, [[0, 0, 1, 1, 1], [0, 0, 1, 1, 1], [2, 2, 3, 3, 3], [2, 2, 3, 3, 3],
+                                       [2, 2, 3, 3, 3]])
+    with pytest.raises(ValueError, match="f must be"):
+        block_mean(a, 0)
+    with pytest.raises(ValueError, match="smaller than one block"):
+        block_mean(a, 8)
+
+
+def test_merge_partition_keeps_apart_only_cells_split_by_enough_edge():
+    from geo_relight.guide import merge_partition
+
+    parts = np.repeat(np.arange(4)[None, :], 2, axis=1).repeat(8, axis=0)  # 8x8, four vertical strips 2 px wide
+    edges = np.zeros((8, 8), bool)
+    np.testing.assert_array_equal(merge_partition(parts, edges, 0.5), 0)  # no edge: one region
+    edges[:, 4] = True  # the line between strips 1 and 2 (the first column of strip 2)
+    lab = merge_partition(parts, edges, 0.5)
+    np.testing.assert_array_equal(lab[0], [0, 0, 0, 0, 1, 1, 1, 1])
+    edges[4:, 4] = False  # half of that boundary's 8 pixel pairs touch the edge
+    assert merge_partition(parts, edges, 0.5).max() == 1  # 4 of 8 >= 0.5: still apart
+    assert merge_partition(parts, edges, 0.6).max() == 0  # 4 of 8 < 0.6: merged
+    with pytest.raises(ValueError, match="one shape"):
+        merge_partition(parts, edges[:4], 0.5)
+
+
+def test_watershed_cells_follow_the_edge_not_the_seed_grid():
+    from geo_relight.guide import watershed_cells
+
+    img = np.zeros((16, 24, 3), np.uint8)
+    img[:, 10:] = 100  # a step at column 10; the seed blocks are 8 px wide (their border at 8 and 16)
+    grad = np.zeros((16, 24))
+    grad[:, 9:11] = 1.0
+    cells = watershed_cells(img, grad, 8)
+    assert cells.shape == (16, 24) and cells.dtype == np.int32 and cells.max() == 5  # 2 x 3 seeds
+    assert len(np.unique(cells[:, :10])) == 2 and len(np.unique(cells[:, 10:16])) == 2
+    assert not np.intersect1d(cells[:, :10], cells[:, 10:]).size  # no cell crosses the step
+    np.testing.assert_array_equal(cells[0, 16:], cells[0, 16])  # flat: the blocks' own borders
+
+
+def test_paint_regions_at_a_capped_width_and_on_superpixels():
+    """``max_width``: at or below it nothing changes; above it the regions of a 2x image are those of the image
+    (block-averaged inputs, labels back by nearest). ``partition="slic"``: the same paint / geometry decisions
+    on merged superpixels."""
+    from geo_relight.guide import paint_regions
+    from geo_relight.synthetic import make_plane
+
+    kw = dict(edge=0.08, chroma_edge=0.01, radius=3.0, warm=0.15)
+    out = []
+    for wd in (128, 256):
+        p = make_plane(1.5, width=wd, height=wd * 3 // 4, noise=False)
+        n = estimate_normals(p.depth, p.mask, p.intrinsics)
+        right = np.broadcast_to(np.arange(wd)[None, :] >= wd * 80 // 128, p.mask.shape)
+        paint = (p.rgb * np.where(right, 0.45, 1.0)[..., None]).astype(np.float32)
+        out.append((p, n, right, paint))
+    p, n, right, paint = out[0]
+    a, _ = paint_regions(paint, p.depth, n, p.mask, None, **kw)
+    b, _ = paint_regions(paint, p.depth, n, p.mask, None, max_width=128, **kw)
+    np.testing.assert_array_equal(a, b)  # at max_width: the same call
+    p2, n2, right2, paint2 = out[1]
+    c, st = paint_regions(paint2, p2.depth, n2, p2.mask, None, max_width=128, **kw)
+    assert st["block"] == 2 and c.shape == (192, 256)
+    np.testing.assert_array_equal(c[::2, ::2], a)
+    for part in ("slic", "watershed"):
+        for dep in (p.depth, np.where(right, 1.8, p.depth).astype(np.float32)):
+            lab, _ = paint_regions(paint, dep, n, p.mask, None, partition=part, **kw)
+            if dep is p.depth:  # a paint step: two regions, split at the step
+                assert len(np.unique(lab)) == 2 and len(np.unique(lab[:, 84:])) == 1
+                assert len(np.unique(lab[:, :76])) == 1
+            else:  # the same step on an occlusion edge: shading, one region
+                assert len(np.unique(lab)) == 1
+    with pytest.raises(ValueError, match="partition"):
+        paint_regions(paint, p.depth, n, p.mask, None, partition="seeds", **kw)
+    with pytest.raises(ValueError, match="evidence_partition"):
+        IntrinsicConfig(evidence_partition="seeds")
+    with pytest.raises(ValueError, match="evidence_max_width"):
+        IntrinsicConfig(evidence_max_width=8)
+
+
 def test_evidence_regions_keep_a_paint_step_that_the_global_prior_flattens():
     # a flat plane with a soft dark band (a shadow from outside the frame) and a same-hue paint step (x >= 80
     # at 0.45 of the albedo). The fit explains neither (R^2 < evidence_r2). The global evidence prior takes
