@@ -110,12 +110,11 @@ def block_mean(a: np.ndarray, f: int, weights: np.ndarray | None = None) -> tupl
     h, w = a.shape[0] // f, a.shape[1] // f
     if h == 0 or w == 0:
         raise ValueError(f"block_mean: the image {a.shape[:2]} is smaller than one block of {f} px")
-    wt = np.ones(a.shape[:2]) if weights is None else np.asarray(weights, np.float64)
-    wt = wt[: h * f, : w * f].reshape(h, f, w, f).sum(axis=(1, 3))
-    wa = a * (np.ones(a.shape[:2]) if weights is None else np.asarray(weights, np.float64)).reshape(
-        a.shape[:2] + (1,) * (a.ndim - 2))
-    tot = wa[: h * f, : w * f].reshape((h, f, w, f) + a.shape[2:]).sum(axis=(1, 3))
-    den = wt.reshape(wt.shape + (1,) * (a.ndim - 2))
+    px = np.ones(a.shape[:2]) if weights is None else np.asarray(weights, np.float64)
+    px = px.reshape(a.shape[:2] + (1,) * (a.ndim - 2))[: h * f, : w * f]
+    tot = (a[: h * f, : w * f] * px).reshape((h, f, w, f) + a.shape[2:]).sum(axis=(1, 3))
+    den = px.reshape((h, f, w, f) + px.shape[2:]).sum(axis=(1, 3))
+    wt = den.reshape(h, w)
     return np.where(den > 0, tot / np.where(den > 0, den, 1.0), 0.0), wt
 
 
