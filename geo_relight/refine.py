@@ -294,6 +294,14 @@ class RefineConfig:
         A pixel is corrected only where that local fit explains at least this
         fraction of the variance of ``log S`` in its window (0.8), i.e. where
         shading and not albedo or shadows drives the structure image.
+    local_fit_grid : int or None
+        Grid of the local shading fits of ``data_confidence`` and ``normal_shading``
+        (:func:`_local_shading_fit`): their window's moments and per-pixel solves are computed on a
+        grid this many times coarser and interpolated back (``coarse_solve``). ``None`` (default):
+        ``max(1, int(sigma // 6))``: 2 for the 12 px windows at 640 wide, 1 (the full fit) below 640
+        wide; 1: the full-resolution fit (the only one before 2026-12-22, about 3.7 times the cost at
+        640x480; on ``make_room_scene`` seeds 0-6 at 640x480 the normal errors of the two agree to
+        0.003 degrees, ``docs/notes/normals_facets.md``). Without those options it changes nothing.
     edge_jump : float
         Relative depth jump ``|z_p - z_q| / min(z_p, z_q)`` above which the
         4-neighbours p, q are taken as separated by a depth edge: the
@@ -371,6 +379,7 @@ class RefineConfig:
     normal_shading: float = 0.0
     normal_shading_sigma: float = 12.0
     normal_shading_r2: float = 0.8
+    local_fit_grid: int | None = None
     edge_jump: float = 0.03
     min_view_cos: float = 0.1
     rtol: float = 1e-3
@@ -406,6 +415,10 @@ class RefineConfig:
             raise ValueError(f"RefineConfig.data_lighting must be 'global' or 'local', got {self.data_lighting!r}")
         if self.output_normals not in ("side_window", "pca"):
             raise ValueError(f"RefineConfig.output_normals must be 'side_window' or 'pca', got {self.output_normals!r}")
+        if self.local_fit_grid is not None and (isinstance(self.local_fit_grid, bool)
+                                                 or not isinstance(self.local_fit_grid, (int, np.integer))
+                                                 or self.local_fit_grid < 1):
+            raise ValueError(f"RefineConfig.local_fit_grid must be None or an int >= 1, got {self.local_fit_grid!r}")
         if not 0 <= self.normal_shading_r2 <= 1:
             raise ValueError(f"RefineConfig.normal_shading_r2 must be in [0, 1], got {self.normal_shading_r2!r}")
         for name in ("prefilter_window", "normal_window", "normal_shading_sigma", "data_confidence_sigma",
@@ -1010,7 +1023,7 @@ def _coarse_blur(x, sigma, f):
     return out
 
 
-def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1):
+def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1, coarse_solve=False):
     """The local first-order fit ``log S ~ a0(p) + a1(p) . N`` of :func:`shading_normals` (steps 1).
 
     Returns ``(log S, a (H, W, 4), R^2 (H, W), gate (H, W) bool, mse (H, W), cover (H, W))``, ``gate``
@@ -1018,6 +1031,11 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1):
     residual of the fit in ``log S`` (NaN off the fitted surfaces), ``cover`` the fraction of the
     window's weight on the pixel's own surface that the fit used (0 off the fitted surfaces), or None
     when fewer than ``_SN_MIN_PIXELS`` pixels are valid. ``R^2`` is 0 on surfaces smaller than that.
+    ``coarse > 1`` blurs the window's moments on a grid ``coarse`` times coarser and interpolates them
+    back (:func:`_coarse_blur`); with ``coarse_solve`` the per-pixel fit is solved on that grid as well,
+    where the surface's pixels read it, and ``a``, ``R^2``, ``mse`` and ``cover`` are interpolated
+    bilinearly (:func:`_fit_coarse`: ``coarse**2`` times fewer solves and no full-resolution moment
+    images; no ``prior``).
     """
     import cv2
     from scipy import ndimage
@@ -1048,17 +1066,40 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1):
     _, lab = connected_components(graph, directed=False)
     lab = np.where(v, lab.reshape(h, w) + 1, 0)
     # per-pixel moments of b = (1, N) and t over the Gaussian window, inside each surface
-    b = np.concatenate([np.ones((h, w, 1)), n0], -1)
-    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
-    chans = np.stack([b[..., i] * b[..., j] for i, j in pairs] + [b[..., i] * t for i in range(4)] + [t * t], -1)
     a = np.zeros((h, w, 4))
     r2 = np.zeros((h, w))
     mse = np.full((h, w), np.nan)
     cover = np.zeros((h, w))
     pad = int(math.ceil(3 * sigma)) + 1
-    lab_c, counts = np.unique(lab[lab > 0], return_counts=True)
+    counts = np.bincount(lab.ravel())
+    counts[0] = 0  # 0: not valid
+    big = np.flatnonzero(counts >= _SN_MIN_PIXELS)  # the labels of the surfaces to fit, in increasing order
     objs = ndimage.find_objects(lab)
-    for k in lab_c[counts >= _SN_MIN_PIXELS]:
+    if coarse_solve and coarse > 1:
+        if prior is not None:
+            raise ValueError("coarse_solve does not take a prior")
+        f = int(coarse)
+        for k in big:
+            sl = objs[k - 1]
+            y0, y1 = max(0, sl[0].start - pad), min(h, sl[0].stop + pad)
+            x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
+            # a crop of whole f x f blocks where the image allows it (no padding to copy)
+            y1 = min(h, y1 + (-(y1 - y0)) % f)
+            y0 = max(0, y0 - (-(y1 - y0)) % f)
+            x1 = min(w, x1 + (-(x1 - x0)) % f)
+            x0 = max(0, x0 - (-(x1 - x0)) % f)
+            own = lab[y0:y1, x0:x1] == k
+            m = (own & gate[y0:y1, x0:x1]).astype(np.float64)
+            ak, r2k, msek, coverk = _fit_coarse(n0[y0:y1, x0:x1], t[y0:y1, x0:x1], m, own, sigma, f)
+            a[y0:y1, x0:x1][own] = ak
+            r2[y0:y1, x0:x1][own] = r2k
+            mse[y0:y1, x0:x1][own] = msek
+            cover[y0:y1, x0:x1][own] = coverk
+        return t, a, r2, gate, mse, cover
+    b = np.concatenate([np.ones((h, w, 1)), n0], -1)
+    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
+    chans = np.stack([b[..., i] * b[..., j] for i, j in pairs] + [b[..., i] * t for i in range(4)] + [t * t], -1)
+    for k in big:
         sl = objs[k - 1]
         y0, y1 = max(0, sl[0].start - pad), min(h, sl[0].stop + pad)
         x0, x1 = max(0, sl[1].start - pad), min(w, sl[1].stop + pad)
@@ -1095,9 +1136,66 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1):
     return t, a, r2, gate, mse, cover
 
 
+def _fit_coarse(n0, t, m, own, sigma, f):
+    """The window fit of :func:`_local_shading_fit` solved on a grid ``f`` times coarser, read at ``own``.
+
+    On one crop: ``n0`` (h, w, 3) normals, ``t`` (h, w) ``log S``, ``m`` (h, w) float the pixels used
+    (1 / 0), ``own`` (h, w) bool the surface. The ``f x f`` block means of the moments of ``b = (1, N)``
+    and ``t`` (the crop padded, mirrored, to a multiple of ``f``) are blurred with ``sigma / f`` on the
+    coarse grid, the fit is solved on the coarse pixels that bilinear interpolation of ``own`` reads, and
+    ``(a, R^2, mse, cover)`` are interpolated back (the coarse pixel ``(i, j)`` sits at the centre of its
+    block). Returns them at ``own``.
+    """
+    import cv2
+
+    h, w = t.shape
+    hc, wc = -(-h // f), -(-w // f)
+    ph, pw = hc * f - h, wc * f - w
+
+    def pad(x):
+        return np.pad(x, ((0, ph), (0, pw)), mode="symmetric") if ph or pw else x
+
+    def down(x):  # f x f block mean, then the window on the coarse grid
+        return cv2.GaussianBlur(cv2.resize(x, (wc, hc), interpolation=cv2.INTER_AREA), (0, 0), sigma / f)
+
+    b = [None] + [pad(np.ascontiguousarray(n0[..., i])) for i in range(3)]  # b_0 = 1
+    t, m = pad(t), pad(m)
+    mb = [m] + [m * b[i] for i in range(1, 4)]
+    mt = m * t
+    # channels as in _local_shading_fit: (i, j) for i <= j of b, then b_i t, then t t
+    mom = np.empty((hc, wc, 15))
+    c = 0
+    for i in range(4):
+        for j in range(i, 4):
+            mom[..., c] = down(mb[j] if i == 0 else mb[i] * b[j])
+            c += 1
+    for i in range(4):
+        mom[..., 10 + i] = down(mt if i == 0 else mb[i] * t)
+    mom[..., 14] = down(mt * t)
+    small_own = cv2.resize(pad(own.astype(np.float64)), (wc, hc), interpolation=cv2.INTER_AREA)
+    mass = cv2.GaussianBlur(small_own, (0, 0), sigma / f)
+    foot = cv2.dilate((small_own > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    mom, mass = mom[foot], mass[foot]
+    sym = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
+    mm = mom[:, sym.ravel()].reshape(-1, 4, 4)
+    vt = mom[:, 10:14]
+    stt = mom[:, 14]
+    m00 = np.maximum(mm[:, 0, 0], 1e-12)
+    reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+    ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+    ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
+    sst = stt - vt[:, 0] ** 2 / m00
+    out = np.zeros((hc, wc, 7))
+    out[foot] = np.concatenate([ak, np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)[:, None],
+                                (np.maximum(ssr, 0.0) / m00)[:, None],
+                                np.clip(mom[:, 0] / np.maximum(mass, 1e-12), 0.0, 1.0)[:, None]], -1)
+    up = cv2.resize(out, (wc * f, hc * f), interpolation=cv2.INTER_LINEAR)[:h, :w][own]
+    return up[:, :4], up[:, 4], up[:, 5], up[:, 6]
+
+
 def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarray, valid: np.ndarray, *,
                     weight: float = 10.0, sigma: float = 6.0, min_r2: float = 0.8,
-                    edge_jump: float = 0.03) -> np.ndarray:
+                    edge_jump: float = 0.03, coarse: int = 1) -> np.ndarray:
     """Correct normals by the local shading ratio of the structure image (a shading term on the output normals).
 
     Parameters
@@ -1119,6 +1217,9 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
         window are not corrected.
     edge_jump : float
         Relative depth jump separating two surfaces (as ``RefineConfig.edge_jump``).
+    coarse : int
+        The local fit (step 1) on a grid this many times coarser, interpolated back (1, default: at
+        every pixel; ``RefineConfig.local_fit_grid``).
 
     Returns
     -------
@@ -1169,8 +1270,10 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
             raise ValueError(f"{name} must be finite and > 0, got {val!r}")
     if not 0 <= min_r2 <= 1:
         raise ValueError(f"min_r2 must be in [0, 1], got {min_r2!r}")
+    if isinstance(coarse, bool) or not isinstance(coarse, (int, np.integer)) or coarse < 1:
+        raise ValueError(f"coarse must be an int >= 1, got {coarse!r}")
     out = np.asarray(normals, dtype=np.float32).copy()
-    fit = _local_shading_fit(s, n0, z, vm, sigma, edge_jump)
+    fit = _local_shading_fit(s, n0, z, vm, sigma, edge_jump, coarse=int(coarse), coarse_solve=coarse > 1)
     if fit is None:
         return out
     t, a, r2, gate, _, _ = fit
@@ -1191,6 +1294,11 @@ def shading_normals(structure: np.ndarray, normals: np.ndarray, depth: np.ndarra
 # --- depth update (Or-El et al. 2015) --------------------------------------------------------------
 
 
+def _fit_grid(cfg, sigma):
+    """The grid factor of the local shading fits (``RefineConfig.local_fit_grid``) for a window ``sigma`` px."""
+    return max(1, int(sigma // 6)) if cfg.local_fit_grid is None else int(cfg.local_fit_grid)
+
+
 def _data_confidence(structure, normals, depth_mm, valid, cfg):
     """Per-pixel confidence in [0, 1] of the depth update's shading term (``RefineConfig.data_confidence``).
 
@@ -1198,8 +1306,9 @@ def _data_confidence(structure, normals, depth_mm, valid, cfg):
     for the fit (as without the confidence).
     """
     h, w = structure.shape
-    fit = _local_shading_fit(structure, normals, depth_mm, valid, cfg.data_confidence_sigma * w / 640.0,
-                             cfg.edge_jump)
+    sigma = cfg.data_confidence_sigma * w / 640.0
+    f = _fit_grid(cfg, sigma)
+    fit = _local_shading_fit(structure, normals, depth_mm, valid, sigma, cfg.edge_jump, coarse=f, coarse_solve=f > 1)
     if fit is None:
         return 1.0
     mse, cover = fit[4], fit[5]
@@ -1594,9 +1703,10 @@ def refine_depth(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsic
     else:
         normals = estimate_normals(z_m, m_out & (z_m > 0), intrinsics, ncfg)
     if config.normal_shading > 0:
+        sigma = config.normal_shading_sigma * w / 640.0
         normals = shading_normals(structure, normals, z_m, m_out & (z_m > 0), weight=config.normal_shading,
-                                  sigma=config.normal_shading_sigma * w / 640.0, min_r2=config.normal_shading_r2,
-                                  edge_jump=config.edge_jump)
+                                  sigma=sigma, min_r2=config.normal_shading_r2, edge_jump=config.edge_jump,
+                                  coarse=_fit_grid(config, sigma))
     timings["normals"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all
     log.debug("refine_depth %dx%d timings %s", w, h, {k: round(v, 3) for k, v in timings.items()})

@@ -557,6 +557,59 @@ def test_data_confidence_rejects_bad_config(kwargs, match):
         R.RefineConfig(**kwargs)
 
 
+# --- the local shading fit on a coarse grid (RefineConfig.local_fit_grid) ------------------------------
+
+
+def test_local_shading_fit_on_a_coarse_grid_agrees_with_the_full_fit():
+    """The exact model ``log S = a0 + a1 . N`` on a 240x320 sphere (12 px window, the one used at 640x480):
+    solved on grids 2 and 3 times coarser, the fit gives the full-resolution fit's ``(a0, a1)`` (the true one
+    up to the 1e-6 ridge's shrinkage, 2.5e-3 at most here), a near-zero residual and full cover inside the
+    sphere; along the silhouette, where the window is cut, the cover agrees with the full fit's."""
+    from scipy import ndimage
+
+    n, s, depth, inside = _lit_sphere(240, 320)
+    truth = np.array([-1.0, 0.3, -0.4, -0.6])
+    full = R._local_shading_fit(s, n, depth, inside, 12.0, 0.03)
+    core = ndimage.binary_erosion(inside, iterations=40)
+    band = inside & ~ndimage.binary_erosion(inside, iterations=6)
+    assert np.abs(full[1][core] - truth).max() < 5e-3
+    for f in (2, 3):
+        fit = R._local_shading_fit(s, n, depth, inside, 12.0, 0.03, coarse=f, coarse_solve=True)
+        assert fit[3].tolist() == full[3].tolist()  # the same gate
+        assert np.abs(fit[1][core] - full[1][core]).max() < 1e-4  # measured 1.3e-5 (grid 2), 3.2e-5 (grid 3)
+        assert np.nanmax(fit[4][core]) < 1e-8 and fit[5][core].min() > 0.99  # measured 1.8e-9, 0.997 (as full)
+        assert np.all(np.isfinite(fit[4][inside])) and np.all(np.isnan(fit[4][~inside]))
+        band_diff = np.abs(fit[5][band] - full[5][band]).mean()
+        assert band_diff < 2e-3, band_diff  # measured 4e-5 (grid 2), 1.4e-4 (grid 3)
+    with pytest.raises(ValueError, match="prior"):
+        R._local_shading_fit(s, n, depth, inside, 12.0, 0.03, prior=(0.1, np.zeros(n.shape)), coarse=2,
+                             coarse_solve=True)
+
+
+def test_shading_normals_on_a_coarse_grid():
+    """``coarse=2`` keeps the normals that explain the shading, as ``coarse=1`` does."""
+    n, s, depth, inside = _lit_sphere(240, 320)
+    out = R.shading_normals(s, n, depth, inside, weight=30.0, sigma=12.0, coarse=2)
+    ang = np.degrees(np.arccos(np.clip(np.sum(out * n, -1)[inside], -1, 1)))
+    assert ang.max() < 0.1, ang.max()  # measured 0.018 degrees (coarse=1: 0.018)
+    with pytest.raises(ValueError, match="coarse must be an int"):
+        R.shading_normals(s, n, depth, inside, coarse=0)
+
+
+@pytest.mark.parametrize("grid", [0, 1.5, True, "2"])
+def test_local_fit_grid_rejects_bad_values(grid):
+    with pytest.raises(ValueError, match="local_fit_grid"):
+        R.RefineConfig(local_fit_grid=grid)
+
+
+def test_local_fit_grid_is_the_fits_grid():
+    """``None``: ``max(1, sigma // 6)`` (2 for the 12 px windows at 640, 1 at 128 wide); an int: that grid."""
+    assert R._fit_grid(R.RefineConfig(), 12.0) == 2
+    assert R._fit_grid(R.RefineConfig(), 2.4) == 1
+    assert R._fit_grid(R.RefineConfig(local_fit_grid=1), 12.0) == 1
+    assert R._fit_grid(R.RefineConfig(local_fit_grid=3), 2.4) == 3
+
+
 # --- local lighting of the depth update's shading term (RefineConfig.data_lighting) ----------------
 
 
