@@ -36,6 +36,8 @@ __all__ = [
     "LocalLightingConfig",
     "LocalLighting",
     "estimate_local_lighting",
+    "LocalGeometry",
+    "prepare_local_lighting",
     "blend_sh_image",
     "assemble_local_lighting",
     "local_sh_json",
@@ -339,6 +341,40 @@ def blend_sh_image(irradiance: np.ndarray, weights, basis_t: np.ndarray) -> np.n
     return np.einsum("pk,kp->p", coef, basis_t)
 
 
+class LocalGeometry(NamedTuple):
+    """What :func:`estimate_local_lighting` needs of the geometry and the segments alone.
+
+    ``valid`` the pixels with a normal (before the shading's own finiteness
+    check), ``filled`` the normals with every other pixel given its nearest
+    valid one (:func:`fill_normals`), ``basis`` their order-2 SH basis
+    ``(H W, 9)``, ``weights`` the segments' 3-D membership weights
+    (:func:`geo_relight.segments.membership_weights`).
+    """
+
+    valid: np.ndarray
+    filled: np.ndarray
+    basis: np.ndarray
+    weights: object
+
+
+def prepare_local_lighting(normals: np.ndarray, mask: np.ndarray, labels: np.ndarray, points: np.ndarray,
+                           config: LocalLightingConfig = LocalLightingConfig(),  # noqa: B008 - frozen
+                           *, fx: float | None = None) -> LocalGeometry:
+    """The shading-independent part of :func:`estimate_local_lighting`, to compute before the shading exists.
+
+    :func:`geo_relight.scene.run_pipeline` computes it beside the intrinsic
+    solve, with the segmentation; :func:`estimate_local_lighting` then uses
+    it when its own valid pixels (``valid`` and a finite shading) are the
+    same, so the result is the one it would compute itself.
+    """
+    from .segments import membership_weights
+
+    n, valid = _check_normals_mask(normals, mask, np.asarray(labels).shape)
+    filled = fill_normals(n, valid)
+    return LocalGeometry(valid, filled, _sh.sh_basis(filled.reshape(-1, 3), 2),
+                         membership_weights(np.asarray(labels), points, config.blend_radius_m, fx=fx))
+
+
 def estimate_local_lighting(
     shading: np.ndarray,
     normals: np.ndarray,
@@ -350,6 +386,7 @@ def estimate_local_lighting(
     lighting_config: LightingConfig = LightingConfig(),  # noqa: B008
     *,
     fx: float | None = None,
+    prepared: LocalGeometry | None = None,
 ) -> LocalLighting:
     """Fit one order-2 SH per segment, with a prior toward the global SH, and blend them per pixel (§3.3).
 
@@ -371,6 +408,10 @@ def estimate_local_lighting(
         ``detail_eps`` and ``detail_max`` of the local detail map.
     fx : float, optional
         Focal length in pixels (bounds the blend's image-space search).
+    prepared : LocalGeometry, optional
+        :func:`prepare_local_lighting` of the same normals, mask, labels and
+        points: used where its valid pixels equal this call's (ignored
+        otherwise), so only the shading-dependent fits are left.
 
     Returns
     -------
@@ -400,8 +441,12 @@ def estimate_local_lighting(
     hg = np.asarray(global_irradiance, dtype=np.float64).reshape(-1)[:9]
     if hg.shape != (9,):
         raise ValueError(f"global_irradiance must have at least 9 coefficients, got {hg.shape[0]}")
-    filled = fill_normals(n, valid)
-    basis = _sh.sh_basis(filled.reshape(-1, 3), 2)  # (H W, 9)
+    weights = None
+    if prepared is not None and np.array_equal(prepared.valid, valid):
+        filled, basis, weights = prepared.filled, prepared.basis, prepared.weights
+    else:
+        filled = fill_normals(n, valid)
+        basis = _sh.sh_basis(filled.reshape(-1, 3), 2)  # (H W, 9)
     k = int(lab.max()) + 1
     flat_lab = lab.reshape(-1)
     flat_valid = valid.reshape(-1)
@@ -420,7 +465,7 @@ def estimate_local_lighting(
         irr[seg], fallback[seg] = h, False
     log.debug("local lighting: %d segments, %d fall back to the global SH", k, int(fallback.sum()))
     return assemble_local_lighting(lab, irr, fallback, s, filled, valid, points, hg, config.blend_radius_m,
-                                   lighting_config, fx=fx, basis=basis)
+                                   lighting_config, fx=fx, basis=basis, weights=weights)
 
 
 def assemble_local_lighting(
@@ -437,6 +482,7 @@ def assemble_local_lighting(
     *,
     fx: float | None = None,
     basis: np.ndarray | None = None,
+    weights=None,
 ) -> LocalLighting:
     """Blend given per-segment SH into a :class:`LocalLighting` (weights, blended shading, local detail).
 
@@ -460,6 +506,9 @@ def assemble_local_lighting(
     blend_radius_m : float
     lighting_config : LightingConfig
         ``detail_eps``, ``detail_max``.
+    basis, weights : optional
+        The SH basis of the filled normals and the membership weights, when
+        already computed (:func:`prepare_local_lighting`).
     """
     from .segments import membership_weights
 
@@ -473,7 +522,8 @@ def assemble_local_lighting(
     valid &= np.isfinite(s)
     if basis is None:
         basis = _sh.sh_basis(fill_normals(n, valid).reshape(-1, 3), 2)
-    weights = membership_weights(lab, points, blend_radius_m, fx=fx)
+    if weights is None:
+        weights = membership_weights(lab, points, blend_radius_m, fx=fx)
     basis_t = np.ascontiguousarray(basis.T, dtype=np.float32)
     sh_img = blend_sh_image(irr, weights, basis_t).reshape(s.shape).astype(np.float32)
     mean_sh = float(np.mean(sh_img[valid])) if valid.any() else 0.0

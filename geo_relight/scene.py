@@ -664,22 +664,30 @@ def run_pipeline(
             structure = np.asarray(res.structure, dtype=np.float32)
     else:
         depth_ref, normals = depth.copy(), normals_raw
-    # The lighting stage's geometric steps (the segmentation, the filled points) need only the refined
-    # geometry. They start on the background thread once the intrinsic stage's light fit is done: from
-    # then on that stage's solve leaves the second core mostly idle (its products are short).
+    # The lighting stage's geometric steps (the segmentation, the filled points, the local fit's SH basis
+    # and blend weights) need only the refined geometry. They start on the background thread once the
+    # intrinsic stage's light fit is done: from then on that stage's solve leaves the second core mostly
+    # idle (its products are short).
     early: dict = {}
     wants_local = labels is not None or config.segments is not None
 
+    def auto_segments_and_local_geometry(points_job):
+        from .lighting import prepare_local_lighting
+        from .segments import segment_scene
+
+        seg, seg_time = _timed(segment_scene, depth_ref, mask, normals, intrinsics, config.segments)
+        prepared = prepare_local_lighting(normals, mask, seg.labels, points_job.result(), config.local,
+                                          fx=intrinsics.fx)
+        return seg, seg_time, prepared
+
     def geometric_lighting_steps():
         from .geometry import backproject, fill_depth_holes
-        from .segments import segment_scene
         from .threads import background, trim_heap
 
         trim_heap()  # the background thread's arena cannot reuse the main thread's freed pages
-        if labels is None and config.segments is not None:
-            early["segments"] = background(_timed, segment_scene, depth_ref, mask, normals, intrinsics,
-                                           config.segments)
         early["points"] = background(lambda: backproject(fill_depth_holes(depth_ref, mask), intrinsics))
+        if labels is None and config.segments is not None:
+            early["segments"] = background(auto_segments_and_local_geometry, early["points"])
 
     with stage("intrinsic"):
         ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure,
@@ -698,12 +706,13 @@ def run_pipeline(
                 lab = np.asarray(labels)
                 if lab.shape != depth.shape or lab.dtype.kind not in "iu":
                     raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
-                segments = relabel(lab)
+                segments, prepared = relabel(lab), None
                 seg_meta = {"source": "user"}
                 seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
             else:
-                seg, seg_time = (early["segments"].result() if "segments" in early
-                                 else _timed(segment_scene, depth_ref, mask, normals, intrinsics, config.segments))
+                seg, seg_time, prepared = (early["segments"].result() if "segments" in early else
+                                           (*_timed(segment_scene, depth_ref, mask, normals, intrinsics,
+                                                    config.segments), None))
                 segments = seg.labels
                 seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
                 seg_meta["time_s"] = round(seg_time, 3)  # its own time, wherever it ran
@@ -712,7 +721,7 @@ def run_pipeline(
             points = (early["points"].result() if "points" in early
                       else backproject(fill_depth_holes(depth_ref, mask), intrinsics))
             local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
-                                            config.local, config.lighting, fx=intrinsics.fx)
+                                            config.local, config.lighting, fx=intrinsics.fx, prepared=prepared)
             seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)
             seg_meta["fallback"] = int(local.fallback.sum())
     meta = {

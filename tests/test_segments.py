@@ -167,3 +167,21 @@ def test_labels_png_round_trip_and_errors(tmp_path):
         segments.SegmentConfig(rest="kmeans")
     with pytest.raises(ValueError, match="labels must be >= 0"):
         segments.membership_weights(np.full((4, 4), -1), np.ones((4, 4, 3)), 0.1)
+
+
+def test_prepared_local_geometry_gives_the_same_local_lighting():
+    # prepare_local_lighting (run beside the intrinsic solve) + estimate_local_lighting equals the plain call,
+    # and a prepared geometry whose valid pixels differ (a non-finite shading pixel) is not used
+    depth, mask, n, intr, s, which = two_spheres()
+    lab = np.where(which < 0, 0, which + 1).astype(np.int32)
+    pts = backproject(depth, intr)
+    glob = lighting.estimate_lighting(s, n, mask)
+    cfg = lighting.LocalLightingConfig(blend_radius_m=0.1)
+    prep = lighting.prepare_local_lighting(n, mask, lab, pts, cfg, fx=intr.fx)
+    for shading in (s, np.where(np.arange(s.size).reshape(s.shape) == np.flatnonzero(mask)[7], np.nan, s)):
+        plain = lighting.estimate_local_lighting(shading, n, mask, lab, pts, glob.irradiance, cfg, fx=intr.fx)
+        fast = lighting.estimate_local_lighting(shading, n, mask, lab, pts, glob.irradiance, cfg, fx=intr.fx,
+                                                prepared=prep)
+        for name in ("irradiance", "sh_image", "detail"):
+            assert np.array_equal(getattr(plain, name), getattr(fast, name), equal_nan=True)
+        assert (plain.weights != fast.weights).nnz == 0
