@@ -671,55 +671,51 @@ def run_pipeline(
     early: dict = {}
     wants_local = labels is not None or config.segments is not None
 
-    def auto_segments_and_local_geometry(points_job):
+    def lighting_geometry():
+        """``(points, None)``, or with automatic segments ``(points, (segmentation, its seconds, prepared))``."""
+        from .geometry import backproject, fill_depth_holes
         from .lighting import prepare_local_lighting
         from .segments import segment_scene
 
+        points = backproject(fill_depth_holes(depth_ref, mask), intrinsics)
+        if labels is not None:
+            return points, None
         seg, seg_time = _timed(segment_scene, depth_ref, mask, normals, intrinsics, config.segments)
-        prepared = prepare_local_lighting(normals, mask, seg.labels, points_job.result(), config.local,
-                                          fx=intrinsics.fx)
-        return seg, seg_time, prepared
+        return points, (seg, seg_time, prepare_local_lighting(normals, mask, seg.labels, points, config.local,
+                                                              fx=intrinsics.fx))
 
-    def geometric_lighting_steps():
-        from .geometry import backproject, fill_depth_holes
+    def start_lighting_geometry():
         from .threads import background, trim_heap
 
         trim_heap()  # the background thread's arena cannot reuse the main thread's freed pages
-        early["points"] = background(lambda: backproject(fill_depth_holes(depth_ref, mask), intrinsics))
-        if labels is None and config.segments is not None:
-            early["segments"] = background(auto_segments_and_local_geometry, early["points"])
+        early["geometry"] = background(lighting_geometry)
 
     with stage("intrinsic"):
         ir = decompose(rgb, depth_ref, mask, normals, intrinsics, config.intrinsic, structure=structure,
-                       on_core_free=geometric_lighting_steps if wants_local else None)
+                       on_core_free=start_lighting_geometry if wants_local else None)
     segments = local = None
     seg_meta: dict = {}
     with stage("lighting"):
         li = estimate_lighting(ir.shading, normals, mask, config.lighting)
         if wants_local:
-            from .geometry import backproject, fill_depth_holes
             from .lighting import estimate_local_lighting
-            from .segments import relabel, segment_scene
+            from .segments import relabel
 
+            points, auto = early["geometry"].result() if "geometry" in early else lighting_geometry()
             t0 = time.perf_counter()
             if labels is not None:
                 lab = np.asarray(labels)
                 if lab.shape != depth.shape or lab.dtype.kind not in "iu":
                     raise ValueError(f"labels must be an integer {depth.shape} image, got {lab.dtype} {lab.shape}")
                 segments, prepared = relabel(lab), None
-                seg_meta = {"source": "user"}
-                seg_meta["time_s"] = round(time.perf_counter() - t0, 3)
+                seg_meta = {"source": "user", "time_s": round(time.perf_counter() - t0, 3)}
             else:
-                seg, seg_time, prepared = (early["segments"].result() if "segments" in early else
-                                           (*_timed(segment_scene, depth_ref, mask, normals, intrinsics,
-                                                    config.segments), None))
+                seg, seg_time, prepared = auto
                 segments = seg.labels
-                seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds))}
-                seg_meta["time_s"] = round(seg_time, 3)  # its own time, wherever it ran
+                seg_meta = {"source": "auto", "planes": int(sum(k == "plane" for k in seg.kinds)),
+                            "time_s": round(seg_time, 3)}  # its own time, wherever it ran
             seg_meta["count"] = int(segments.max()) + 1
             t0 = time.perf_counter()
-            points = (early["points"].result() if "points" in early
-                      else backproject(fill_depth_holes(depth_ref, mask), intrinsics))
             local = estimate_local_lighting(ir.shading, normals, mask, segments, points, li.irradiance,
                                             config.local, config.lighting, fx=intrinsics.fx, prepared=prepared)
             seg_meta["local_time_s"] = round(time.perf_counter() - t0, 3)
