@@ -1112,28 +1112,41 @@ def _local_shading_fit(s, n0, z, vm, sigma, edge_jump, prior=None, coarse=1, coa
             mom = np.stack([cv2.GaussianBlur(np.ascontiguousarray(chans[y0:y1, x0:x1, c] * m), (0, 0), sigma)
                             for c in range(chans.shape[-1])], -1)[own]
             mass = cv2.GaussianBlur(own.astype(np.float64), (0, 0), sigma)[own]
-        mm = np.zeros((len(mom), 4, 4))
-        for c, (i, j) in enumerate(pairs):
-            mm[:, i, j] = mm[:, j, i] = mom[:, c]
-        vt = mom[:, 10:14]
-        stt = mom[:, 14]
-        m00 = np.maximum(mm[:, 0, 0], 1e-12)
-        reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
-        if prior is None:
-            ak = np.linalg.solve(reg, vt[..., None])[..., 0]
-        else:  # a ridge of weight lam toward a prior light vector (the data term's local lighting)
-            lam, a1p = prior
-            reg = reg + lam * np.diag([0.0, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
-            rhs = vt.copy()
-            rhs[:, 1:] += lam * m00[:, None] * a1p[y0:y1, x0:x1][own]
-            ak = np.linalg.solve(reg, rhs[..., None])[..., 0]
-        ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
-        sst = stt - vt[:, 0] ** 2 / m00
-        a[y0:y1, x0:x1][own] = ak
-        r2[y0:y1, x0:x1][own] = np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)
-        mse[y0:y1, x0:x1][own] = np.maximum(ssr, 0.0) / m00
-        cover[y0:y1, x0:x1][own] = np.clip(mom[:, 0] / np.maximum(mass, 1e-12), 0.0, 1.0)
+        ridge_to = None if prior is None else (prior[0], prior[1][y0:y1, x0:x1][own])
+        a[y0:y1, x0:x1][own], r2[y0:y1, x0:x1][own], mse[y0:y1, x0:x1][own], cover[y0:y1, x0:x1][own] = (
+            _moment_fit(mom, mass, ridge_to))
     return t, a, r2, gate, mse, cover
+
+
+#: Where each entry of the 4x4 moment matrix of ``b = (1, N)`` sits among the 10 moments ``b_i b_j``, ``i <= j``.
+_SN_SYM = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
+
+
+def _moment_fit(mom: np.ndarray, mass: np.ndarray, prior=None):
+    """``(a, R^2, mse, cover)`` of the fit ``log S = a0 + a1 . N`` from each window's 15 moments.
+
+    ``mom`` (P, 15): the window sums of ``b_i b_j`` (``i <= j``), ``b_i t`` and ``t t`` with ``b = (1, N)``,
+    ``t = log S`` (the order of :func:`_local_shading_fit`); ``mass`` (P,) the window's weight on the
+    surface. The 4x4 system carries the ridge ``_SN_RIDGE`` (a thousandth on ``a0``); ``prior = (lam,
+    a1p)`` adds a ridge of weight ``lam`` toward the light vectors ``a1p`` (P, 3).
+    """
+    mm = mom[:, _SN_SYM.ravel()].reshape(-1, 4, 4)
+    vt = mom[:, 10:14]
+    stt = mom[:, 14]
+    m00 = np.maximum(mm[:, 0, 0], 1e-12)
+    reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+    if prior is None:
+        ak = np.linalg.solve(reg, vt[..., None])[..., 0]
+    else:  # a ridge of weight lam toward a prior light vector (the data term's local lighting)
+        lam, a1p = prior
+        reg = reg + lam * np.diag([0.0, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
+        rhs = vt.copy()
+        rhs[:, 1:] += lam * m00[:, None] * a1p
+        ak = np.linalg.solve(reg, rhs[..., None])[..., 0]
+    ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
+    sst = stt - vt[:, 0] ** 2 / m00
+    return (ak, np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0), np.maximum(ssr, 0.0) / m00,
+            np.clip(mom[:, 0] / np.maximum(mass, 1e-12), 0.0, 1.0))
 
 
 def _fit_coarse(n0, t, m, own, sigma, f):
@@ -1175,20 +1188,9 @@ def _fit_coarse(n0, t, m, own, sigma, f):
     small_own = cv2.resize(pad(own.astype(np.float64)), (wc, hc), interpolation=cv2.INTER_AREA)
     mass = cv2.GaussianBlur(small_own, (0, 0), sigma / f)
     foot = cv2.dilate((small_own > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    mom, mass = mom[foot], mass[foot]
-    sym = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
-    mm = mom[:, sym.ravel()].reshape(-1, 4, 4)
-    vt = mom[:, 10:14]
-    stt = mom[:, 14]
-    m00 = np.maximum(mm[:, 0, 0], 1e-12)
-    reg = mm + _SN_RIDGE * np.diag([1e-3, 1.0, 1.0, 1.0])[None] * m00[:, None, None]
-    ak = np.linalg.solve(reg, vt[..., None])[..., 0]
-    ssr = stt - 2 * np.sum(ak * vt, -1) + np.einsum("ni,nij,nj->n", ak, mm, ak)
-    sst = stt - vt[:, 0] ** 2 / m00
+    ak, r2k, msek, coverk = _moment_fit(mom[foot], mass[foot])
     out = np.zeros((hc, wc, 7))
-    out[foot] = np.concatenate([ak, np.clip(1.0 - ssr / np.maximum(sst, 1e-12), 0.0, 1.0)[:, None],
-                                (np.maximum(ssr, 0.0) / m00)[:, None],
-                                np.clip(mom[:, 0] / np.maximum(mass, 1e-12), 0.0, 1.0)[:, None]], -1)
+    out[foot] = np.concatenate([ak, r2k[:, None], msek[:, None], coverk[:, None]], -1)
     up = cv2.resize(out, (wc * f, hc * f), interpolation=cv2.INTER_LINEAR)[:h, :w][own]
     return up[:, :4], up[:, 4], up[:, 5], up[:, 6]
 
