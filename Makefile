@@ -33,7 +33,7 @@ $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@# an editable install leaves our own modules uncompiled, and with PYTHONDONTWRITEBYTECODE=1 every
-	@# process would compile them again (0.1-0.15 s of each relight / decompose process)
+	@# process would compile them again at start-up
 	$(PY) -m compileall -q geo_relight viewers
 	@touch $@
 

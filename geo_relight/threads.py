@@ -200,9 +200,8 @@ def trim_heap() -> bool:
     another thread (:func:`background`) allocates from that thread's own malloc
     arena and cannot reuse those pages, so its memory adds to that mark.
     :func:`geo_relight.scene.run_pipeline` trims before it starts the lighting
-    stage's segmentation beside the intrinsic solve (room seed 3 at 640x480,
-    peak RSS 922-946 MB without, 804 MB with; 874-882 MB before the
-    segmentation moved there; ``docs/notes/speed.md``). Written with ctypes
+    stage's segmentation beside the intrinsic solve, which keeps the peak at
+    what is live (measured in ``docs/notes/speed.md``). Written with ctypes
     because no library wraps it; a no-op (False) off glibc.
     """
     import ctypes
