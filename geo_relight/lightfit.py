@@ -190,28 +190,58 @@ def _segment_als(y: np.ndarray, basis: np.ndarray, seg: np.ndarray, k: int, w: n
     the true geometry 30 rounds still had the ambient's band 1 wrong
     (y, z: -0.31, 0.36 of the constant term against the true -0.47, 0.08),
     300 rounds had it right (-0.51, 0.05).
+
+    Both half-steps need only per-segment moments, computed once:
+    ``G_k = sum_{p in k} w_p b_p b_p^T`` and ``c_k = sum_{p in k} w_p y_p b_p``.
+    With ``a_p = rho_{k(p)} b_p`` the normal matrix is ``sum_k rho_k^2 G_k``
+    and its right-hand side ``sum_k rho_k c_k``; for fixed ``theta`` the
+    segment ratio is ``rho_k = c_k . theta / (theta^T G_k theta)``. So a round
+    costs ``O(k q^2)`` plus one residual for the stopping test, instead of
+    rebuilding the ``(P, q)`` design: the same iterates to rounding, a few
+    times faster (``docs/notes/speed.md``).
     """
     rho = np.ones(k)
     q = basis.shape[1]
     pen = np.zeros(q) if penalty is None else np.asarray(penalty, dtype=np.float64)
+    bw = basis * w[:, None]
+    g_k = np.zeros((k, q, q))
+    c_k = np.zeros((k, q))
+    for j in range(k):
+        sel = seg == j
+        g_k[j] = bw[sel].T @ basis[sel]
+        c_k[j] = y[sel] @ bw[sel]
+    g_flat = g_k.reshape(k, q * q)
+    pen_q = pen / q
+    tiny = 1e-9 * np.eye(q)
     prev = np.inf
     for _ in range(iters):
-        a = rho[seg, None] * basis
-        aw = a * w[:, None]
-        gram = aw.T @ a
-        theta = np.linalg.solve(gram + np.diag(pen * np.trace(gram) / q) + 1e-9 * np.eye(q), aw.T @ y)
-        sfit = basis @ theta
-        rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
-        r = y - rho[seg] * sfit
-        sse = float(np.sum(w * r * r))
-        pos = rho[rho > 0]
-        scale = float(np.median(pos)) if pos.size else 1.0
+        gram = ((rho * rho) @ g_flat).reshape(q, q)
+        theta = np.linalg.solve(gram + np.diag(pen_q * np.trace(gram)) + tiny, rho @ c_k)
+        rho = (c_k @ theta) / ((g_k @ theta) @ theta + 1e-12)
+        r = y - rho[seg] * (basis @ theta)
+        sse = float(w @ (r * r))
+        pos = np.sort(rho[rho > 0])  # the median of at most k values (np.median's overhead dominates here)
+        m = pos.size
+        scale = (float(pos[m // 2]) if m % 2 else float((pos[m // 2 - 1] + pos[m // 2]) / 2)) if m else 1.0
         rho, theta = rho / scale, theta * scale  # the product is unchanged: only the gauge is fixed
         if prev - sse <= tol * max(sse, 1e-300):
             break
         prev = sse
     r = y - rho[seg] * (basis @ theta)
     return theta, rho, float(np.sum(w * r * r))
+
+
+def _distinct_rows(x: np.ndarray, at_most: int) -> int:
+    """``min(at_most, number of distinct rows of x)`` for an (N, 2) float array, without sorting all N rows.
+
+    ``np.unique(x, axis=0)`` sorts every row as a structured value (0.3 s for the 300k chromaticities
+    of a 640x480 frame); the rows viewed as complex numbers sort in 1-D, and a prefix that already has
+    ``at_most`` distinct rows settles it.
+    """
+    z = np.ascontiguousarray(x, dtype=np.float64).view(np.complex128).ravel()
+    if np.unique(z[:4096]).size >= at_most:
+        return at_most
+    return min(at_most, int(np.unique(z).size))
 
 
 def _kmeans_labels(points: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -526,7 +556,7 @@ def estimate_room_light(
     pts_c = chrom[flat_geo]
     # a gray or one-coloured image has fewer distinct chromaticities than clusters: k-means++ would divide
     # by zero and leave clusters empty (warnings for the user, nothing wrong with the labels)
-    k_c = max(1, min(int(clusters), len(np.unique(np.round(pts_c, 4), axis=0))))
+    k_c = max(1, _distinct_rows(np.round(pts_c, 4), int(clusters)))
     lab = _kmeans_labels(pts_c, k_c, seed)
     seg_full = np.full(h * w, -1)
     seg_full[flat_geo] = lab

@@ -528,13 +528,17 @@ def point_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, positions: np.nda
     """
     import open3d as o3d
 
-    to = positions[:, None, :] - pts[None, :, :]  # (C, P, 3)
-    d2 = np.maximum(np.sum(to * to, axis=2), 1e-6)
-    g = np.maximum(0.0, np.sum(nrm[None] * to, axis=2)) / (d2 * np.sqrt(d2))
+    # per coordinate, (C, P) each: the same sums in the same order as over a (C, P, 3) stack, without it
+    tx, ty, tz = (positions[:, j, None] - pts[None, :, j] for j in range(3))
+    d2 = np.maximum(tx * tx + ty * ty + tz * tz, 1e-6)
+    g = np.maximum(0.0, nrm[None, :, 0] * tx + nrm[None, :, 1] * ty + nrm[None, :, 2] * tz) / (d2 * np.sqrt(d2))
+    del tx, ty, tz
     ci, pi = np.nonzero(g > 0)
     if ci.size:
         o = pts[pi] + 0.01 * np.abs(pts[pi, 2:3]) * nrm[pi]
-        rays = np.concatenate([o, positions[ci] - o], axis=1).astype(np.float32)
+        rays = np.empty((ci.size, 6), np.float32)  # origin, then the way to the light (float64, then cast)
+        rays[:, :3] = o
+        rays[:, 3:] = positions[ci] - o
         hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0 - 1e-3).numpy()
         g[ci[hit], pi[hit]] = 0.0
     return g
@@ -577,7 +581,9 @@ def directional_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, directions:
     ci, pi = np.nonzero(g > 0)
     if ci.size:
         o = pts[pi] + offset * np.abs(pts[pi, 2:3]) * nrm[pi]
-        rays = np.concatenate([o, d[ci]], axis=1).astype(np.float32)
+        rays = np.empty((ci.size, 6), np.float32)
+        rays[:, :3] = o
+        rays[:, 3:] = d[ci]
         hit = scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(max_distance)).numpy()
         g[ci[hit], pi[hit]] = 0.0
     return g

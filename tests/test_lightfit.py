@@ -107,3 +107,45 @@ def test_light_fit_arguments_are_checked():
         with pytest.raises(ValueError, match=name):
             estimate_room_light(*args, **kw)
     assert LIGHT_KINDS == ("point", "directional")
+
+
+def test_segment_als_from_moments_matches_the_per_sample_rounds():
+    # the fit's ALS works on per-segment moments; a round written on the (P, q) design, as the model
+    # y = rho[seg] * (basis @ theta) states it, must give the same iterates (to rounding)
+    from geo_relight.lightfit import _segment_als
+
+    rng = np.random.default_rng(3)
+    p, q, k = 900, 6, 5
+    basis = rng.normal(size=(p, q)) + np.r_[3.0, np.zeros(q - 1)]
+    seg = rng.integers(0, k - 1, p)  # segment k - 1 has no sample: its ratio must come out 0
+    y = rng.uniform(0.5, 1.5, k)[seg] * (basis @ rng.normal(size=q)) + 0.01 * rng.normal(size=p)
+    w = rng.uniform(0.2, 1.0, p)
+    pen = np.r_[0.0, np.full(q - 1, 0.01)]
+    rho, prev = np.ones(k), np.inf
+    for _ in range(2000):
+        a = rho[seg, None] * basis
+        gram = (a * w[:, None]).T @ a
+        theta = np.linalg.solve(gram + np.diag(pen * np.trace(gram) / q) + 1e-9 * np.eye(q), (a * w[:, None]).T @ y)
+        sfit = basis @ theta
+        rho = np.bincount(seg, w * y * sfit, k) / (np.bincount(seg, w * sfit * sfit, k) + 1e-12)
+        sse = float(np.sum(w * (y - rho[seg] * sfit) ** 2))
+        scale = float(np.median(rho[rho > 0]))
+        rho, theta = rho / scale, theta * scale
+        if prev - sse <= 1e-9 * sse:
+            break
+        prev = sse
+    theta_m, rho_m, sse_m = _segment_als(y, basis, seg, k, w, 2000, pen)
+    np.testing.assert_allclose(theta_m, theta, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rho_m, rho, rtol=1e-9, atol=1e-12)
+    assert rho_m[k - 1] == 0.0
+    assert sse_m == pytest.approx(float(np.sum(w * (y - rho[seg] * (basis @ theta)) ** 2)), rel=1e-9)
+
+
+def test_distinct_rows_counts_up_to_the_cap():
+    from geo_relight.lightfit import _distinct_rows
+
+    rng = np.random.default_rng(0)
+    for n, levels in [(20000, 1000), (20000, 2), (7, 7), (1, 1)]:
+        x = np.round(rng.integers(0, levels, (n, 2)) / levels, 4)
+        for cap in (1, 3, 8):
+            assert _distinct_rows(x, cap) == min(cap, len(np.unique(x, axis=0)))
