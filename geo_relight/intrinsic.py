@@ -1111,18 +1111,104 @@ def decompose(
     # --- geometry validity, confidence C_B ------------------------------------
     geo = _with_geometry(mask, depth, normals)
     measured = geo.copy()  # before the fill: the SH prior only trusts measured normals
+    # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
+    # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
+    # to the image content, not to the overall exposure.
+    i0 = float(np.sum(w_iw * ibar.ravel()) / np.sum(w_iw))
+    cf = chrom.reshape(n, 2)
+
+    def guide_state(fit, given, regions):
+        """``(guide, log H^, segment labels, g, fit R^2, paint regions)`` of eq. 17's guide term.
+
+        ``g`` is the centred log of the guide (the fit's shading, or ``given``) plus, for a fit, its
+        low-frequency residual correction (``guide_residual``). It needs only the image and the fit, so
+        with the evidence prior off the fit's job derives it on its thread, beside the weights, the LLE
+        and the assembly; ``regions`` False: the paint regions (which read the filled geometry) are
+        not available there.
+        """
+        guide_img, h_log = given, None
+        if fit is not None:
+            guide_img = fit.shading
+            if cfg.shadow_prior > 0 and fit.lights:
+                guide_img = fit.unshadowed
+                h_log = np.log(np.clip(fit.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
+        lab = None if fit is None or fit.labels is None else fit.labels.ravel()
+        if lab is not None and lab.shape != (n,):
+            lab = None
+        h0 = 0.0 if h_log is None else h_log
+        reg = None  # evidence_regions: the regions bounded by paint edges, where the evidence prior acts
+        fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
+        g_log = None
+        if guide_img is None:
+            return guide_img, h_log, lab, g_log, fit_r2, reg
+        g_log = np.log(np.maximum(guide_img.astype(np.float64), 1e-12 * float(guide_img.max())))
+        if cfg.guide_blur > 0:
+            g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
+        g_log = (g_log - g_log.mean()).ravel()
+        wants_r2 = cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(logging.DEBUG)
+        if fit is not None and wants_r2:
+            fit_r2 = guide.fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
+                                         max(cfg.guide_residual_sigma * w, 6.0), (h, w))
+            log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
+        if (regions and cfg.evidence_prior > 0 and cfg.evidence_regions and fit_r2 is not None
+                and fit_r2 < cfg.evidence_r2):
+            shd = fit.shadow if fit.lights else None
+            reg, st = guide.paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
+                                          chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
+                                          min_region=cfg.evidence_min_region, close=cfg.evidence_close,
+                                          warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None,
+                                          max_width=int(cfg.evidence_max_width), partition=cfg.evidence_partition,
+                                          superpixel=float(cfg.evidence_superpixel),
+                                          boundary_share=float(cfg.evidence_boundary))
+            reg = reg.ravel()
+            log.debug("evidence regions: %s", st)
+        if cfg.guide_residual > 0 and fit is not None:  # the fit's own guide, not a given one
+            # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
+            # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
+            res_ = ibar.ravel() - i0 - g_log - h0
+            if reg is not None and cfg.evidence_region_guide:  # the paint regions' levels, not the chromaticity's
+                res_ = (res_ - guide.segment_levels(res_, w_iw, reg)).reshape(h, w)
+            elif cfg.guide_levels == "chroma":
+                lev = guide.chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)
+                if cfg.evidence_levels and fit_r2 is not None:  # shrink toward one level by the fit's evidence
+                    glob = float(np.sum(w_iw * res_) / np.sum(w_iw))
+                    lev = glob + min(1.0, fit_r2 / cfg.evidence_r2) * (lev - glob)
+                res_ = (res_ - lev).reshape(h, w)
+            else:
+                res_ = (res_ - guide.segment_levels(res_, w_iw, lab)).reshape(h, w)
+            sig = max(cfg.guide_residual_sigma * w, 6.0)  # texture must lie above sigma: at least 6 px
+            wgt = w_iw.reshape(h, w)
+            u = ndimage.gaussian_filter(res_ * wgt, sig, mode="nearest") / np.maximum(
+                ndimage.gaussian_filter(wgt, sig, mode="nearest"), 1e-12)
+            g_log = g_log + cfg.guide_residual * u.ravel()
+            g_log = g_log - g_log.mean()
+        return guide_img, h_log, lab, g_log, fit_r2, reg
+
     guide_job = None
     if shading_guide is None and cfg.room_light and measured.sum() >= _ROOM_LIGHT_MIN_PIXELS:
-        # the room-light fit (ray casting, small dense fits) runs beside the weights, LLE and assembly
-        guide_job = solvers.pool().submit(
-            estimate_room_light, rgb, depth, mask, normals, intrinsics, clusters=int(cfg.room_light_clusters),
-            ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
-            max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
-            max_width=int(cfg.room_light_max_width),
-            shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
-            aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
-            refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
-        )
+        early_guide = not (cfg.evidence_prior > 0 and cfg.evidence_regions)
+
+        def fit_and_guide(depth_, normals_):
+            """The room-light fit (ray casting, small dense fits), then its guide state (or its ValueError).
+
+            The geometry is passed in: the main thread fills its holes meanwhile (``fill_geometry``).
+            """
+            try:
+                fit = estimate_room_light(
+                    rgb, depth_, mask, normals_, intrinsics, clusters=int(cfg.room_light_clusters),
+                    ridge=float(cfg.room_light_ridge), normal_window=cfg.room_light_normal_window,
+                    max_lights=int(cfg.room_light_max_lights), kinds=tuple(cfg.room_light_kinds),
+                    max_width=int(cfg.room_light_max_width),
+                    shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
+                    aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
+                    refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
+                )
+            except ValueError as exc:
+                return exc, None
+            return fit, (guide_state(fit, None, regions=False) if early_guide else None)
+
+        # the fit and its guide run beside the weights, LLE and assembly
+        guide_job = solvers.pool().submit(fit_and_guide, depth, normals)
     measured_fraction = float(measured.mean())
     if cfg.fill_geometry and geo.any() and not geo.all():
         # nearest measured pixel's depth and normal (on the hole pixel's own ray): holes sit on
@@ -1134,7 +1220,6 @@ def decompose(
     )
     cbf = cb.ravel()
 
-    cf = chrom.reshape(n, 2)
     gl = glog_r.ravel()
     ra, rb, w_rs = [], [], []
     for d in cfg.rs_offsets:
@@ -1219,10 +1304,7 @@ def decompose(
     big = solvers.Interleaved3((a_rr, a_ss, a_hh), w_iw)
     if w_sh is not None and cfg.sh_init == "solve":
         big_plain = solvers.Interleaved3((a_rr, a_ss - sp.diags(w_sh), a_hh), w_iw)
-    # E is invariant under (rho, i) -> (rho + c, i + c) (no ridge on rho), so the weighted mean
-    # log luma is taken out before the solve and given back to rho: the CG tolerance then applies
-    # to the image content, not to the overall exposure.
-    i0 = float(np.sum(w_iw * ibar.ravel()) / np.sum(w_iw))
+    # i0 (above) is taken out of the right-hand side and given back to rho after the solve
     rhs_g = np.repeat(w_iw * (ibar.ravel() - i0), 3)
     blocks = np.repeat(w_iw[:, None, None], 3, axis=1).repeat(3, axis=2)
     for j, blk in enumerate((a_rr, a_ss, a_hh)):
@@ -1247,73 +1329,28 @@ def decompose(
     # --- shading guide: eq. 17 on s - g instead of s (one right-hand-side term) --
     t_g = time.perf_counter()
     room_light = None
-    h_log = None
+    early = None  # the guide's state, when the fit's job derived it
     if guide_job is not None:
-        try:
-            room_light = guide_job.result()
-            shading_guide = room_light.shading
-        except ValueError as exc:  # no usable lighting fit (e.g. a frame without positive shading)
-            log.warning("room-light guide skipped: %s", exc)
+        fitted, early = guide_job.result()
+        if isinstance(fitted, ValueError):  # no usable lighting fit (e.g. a frame without positive shading)
+            log.warning("room-light guide skipped: %s", fitted)
+        else:
+            room_light = fitted
     if on_core_free is not None:
         on_core_free()
-    if room_light is not None and cfg.shadow_prior > 0 and room_light.lights:
+    if early is None:
+        early = guide_state(room_light, shading_guide, regions=True)
+    shading_guide, h_log, lab, g_log, fit_r2, reg = early
+    h0 = 0.0 if h_log is None else h_log
+    if h_log is not None:
         # cast shadows go to H: the guide is the unshadowed model, and h is drawn toward the predicted
         # soft shadow ratio, lambda_H sum_p (h_p - log H^_p)^2; predicted-shadow pixels leave N_b
-        shading_guide = room_light.unshadowed
-        h_log = np.log(np.clip(room_light.shadow.astype(np.float64), 1e-2, 1.0)).ravel()
         in_shadow = nb & (h_log < np.log(0.9))
         d_h = cfg.shadow_prior * np.ones(n) - cfg.lambda_c * cfg.alpha * in_shadow
         big.add_diagonal(2, d_h)
         blocks[:, 2, 2] += d_h
         rhs_g[2::3] += cfg.shadow_prior * h_log
-    lab = None if room_light is None or room_light.labels is None else room_light.labels.ravel()
-    if lab is not None and lab.shape != (n,):
-        lab = None
-    h0 = 0.0 if h_log is None else h_log
-    reg = None  # evidence_regions: the regions bounded by paint edges, where the evidence prior acts
-    fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
     if shading_guide is not None:
-        g_log = np.log(np.maximum(shading_guide.astype(np.float64), 1e-12 * float(shading_guide.max())))
-        if cfg.guide_blur > 0:
-            g_log = ndimage.gaussian_filter(g_log, cfg.guide_blur * w, mode="nearest")
-        g_log = (g_log - g_log.mean()).ravel()
-        wants_r2 = cfg.evidence_prior > 0 or cfg.evidence_levels or log.isEnabledFor(logging.DEBUG)
-        if room_light is not None and wants_r2:
-            fit_r2 = guide.fit_explained(ibar.ravel() - i0, g_log + h0, w_iw, cf, cfg.guide_chroma_sigma,
-                                         max(cfg.guide_residual_sigma * w, 6.0), (h, w))
-            log.debug("room-light fit explains R^2 = %.3f of the low-frequency log luma", fit_r2)
-        if (cfg.evidence_prior > 0 and cfg.evidence_regions and fit_r2 is not None
-                and fit_r2 < cfg.evidence_r2):
-            shd = room_light.shadow if room_light.lights else None
-            reg, st = guide.paint_regions(rgb, depth, normals, measured, shd, edge=cfg.evidence_edge,
-                                          chroma_edge=cfg.evidence_chroma_edge, radius=cfg.evidence_radius,
-                                          min_region=cfg.evidence_min_region, close=cfg.evidence_close,
-                                          warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None,
-                                          max_width=int(cfg.evidence_max_width), partition=cfg.evidence_partition,
-                                          superpixel=float(cfg.evidence_superpixel),
-                                          boundary_share=float(cfg.evidence_boundary))
-            reg = reg.ravel()
-            log.debug("evidence regions: %s", st)
-        if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
-            # what the fit leaves unexplained at low frequency, beyond an albedo level per chromaticity
-            # (guide_levels), is taken for shading: g += beta G_sigma * (i - g - h - level) (texture is above sigma)
-            res_ = ibar.ravel() - i0 - g_log - h0
-            if reg is not None and cfg.evidence_region_guide:  # the paint regions' levels, not the chromaticity's
-                res_ = (res_ - guide.segment_levels(res_, w_iw, reg)).reshape(h, w)
-            elif cfg.guide_levels == "chroma":
-                lev = guide.chroma_levels(res_, w_iw, cf, cfg.guide_chroma_sigma)
-                if cfg.evidence_levels and fit_r2 is not None:  # shrink toward one level by the fit's evidence
-                    glob = float(np.sum(w_iw * res_) / np.sum(w_iw))
-                    lev = glob + min(1.0, fit_r2 / cfg.evidence_r2) * (lev - glob)
-                res_ = (res_ - lev).reshape(h, w)
-            else:
-                res_ = (res_ - guide.segment_levels(res_, w_iw, lab)).reshape(h, w)
-            sig = max(cfg.guide_residual_sigma * w, 6.0)  # texture must lie above sigma: at least 6 px
-            wgt = w_iw.reshape(h, w)
-            u = ndimage.gaussian_filter(res_ * wgt, sig, mode="nearest") / np.maximum(
-                ndimage.gaussian_filter(wgt, sig, mode="nearest"), 1e-12)
-            g_log = g_log + cfg.guide_residual * u.ravel()
-            g_log = g_log - g_log.mean()
         rhs_g[1::3] += cfg.lambda_s * cfg.gamma_s * apply_ls(g_log)
     if cfg.evidence_prior > 0 and fit_r2 is not None:
         # absolute prior toward one global level, weighted by what the fit leaves unexplained
