@@ -253,7 +253,8 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
                    min_region: float = 0.0, close: int = 0, warm: float | None = None,
                    depth_jump: float = 0.05, crease_cos: float = 0.85, max_width: int = 0,
                    partition: str = "none", superpixel: float = 8.0,
-                   boundary_share: float = 0.5) -> tuple[np.ndarray, dict]:
+                   boundary_share: float = 0.5, warm_floor: float = 0.0,
+                   warm_planck: float = 0.0) -> tuple[np.ndarray, dict]:
     """(H, W) int32 regions bounded by *paint* edges, and edge statistics (``evidence_regions``).
 
     Paint is told from shading by where its edges lie: cast shadows and shading steps come from
@@ -280,7 +281,12 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
     pixels do. ``partition="watershed"``: the same with marker-watershed cells
     (:func:`watershed_cells`, one seed per ``superpixel`` block at 320) flooding the log luma and
     the chromaticity (8 grey levels per ``edge`` and per ``chroma_edge``), whose boundaries lie on
-    the edges, so the paint edges are not dilated.
+    the edges, so the paint edges are not dilated. With ``warm`` and ``warm_floor`` > 0, only edge
+    pixels whose dark side (sampled where the log(R/B) step is read) has a luma of at least
+    ``warm_floor`` times the 99th percentile vote in the illuminant-change test; with
+    ``warm_planck`` > 0 an edge pixel is an illuminant change only when, toward the bright side,
+    log(R/G) and log(G/B) both rise by at least ``warm_planck`` of the log(R/B) rise (the
+    direction of a Planckian illuminant change; a warmer paint moves mostly one of them).
     """
     import cv2
 
@@ -301,7 +307,8 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
                                      n_s.astype(np.float32), geo_s, sh_s, edge=edge, chroma_edge=chroma_edge,
                                      radius=radius, min_region=min_region, close=close, warm=warm,
                                      depth_jump=depth_jump, crease_cos=crease_cos, max_width=0,
-                                     partition=partition, superpixel=superpixel, boundary_share=boundary_share)
+                                     partition=partition, superpixel=superpixel, boundary_share=boundary_share,
+                                     warm_floor=warm_floor, warm_planck=warm_planck)
         stats["block"] = f
         return block_expand(lab_s, f, (h, w)).astype(np.int32), stats
     k = w / 320.0
@@ -397,15 +404,25 @@ def paint_regions(rgb: np.ndarray, depth: np.ndarray, normals: np.ndarray, geo: 
         hi_c, lo_c = [yy + d * uy, xx + d * ux], [yy - d * uy, xx - d * ux]
         dby = (ndimage.map_coordinates(by, hi_c, order=1, mode="nearest")
                - ndimage.map_coordinates(by, lo_c, order=1, mode="nearest"))
+        hot_px = dby > warm
+        if warm_planck > 0:  # along the illuminant (Planckian) direction: log(R/G) and log(G/B) both rise, neither
+            # carrying less than warm_planck of the step (a red paint beside a grey one moves log(R/G) alone)
+            rg = lc[..., 0] - lc[..., 1]
+            d1 = (ndimage.map_coordinates(rg, hi_c, order=1, mode="nearest")
+                  - ndimage.map_coordinates(rg, lo_c, order=1, mode="nearest"))
+            d2 = dby - d1
+            hot_px &= np.minimum(d1, d2) >= warm_planck * dby
         la = labels[np.clip(np.round(hi_c[0]).astype(int), 0, h - 1), np.clip(np.round(hi_c[1]).astype(int), 0, w - 1)]
         lb = labels[np.clip(np.round(lo_c[0]).astype(int), 0, h - 1), np.clip(np.round(lo_c[1]).astype(int), 0, w - 1)]
         sel = la != lb
+        if warm_floor > 0:  # only edges whose dark side is exposed: near black, log(R / B) is noise and offset
+            sel &= ndimage.map_coordinates(luma, lo_c, order=1, mode="nearest") >= warm_floor * y99
         if sel.any():
             pa, pb = np.minimum(la[sel], lb[sel]), np.maximum(la[sel], lb[sel])
             key = pa.astype(np.int64) * count + pb
             uk, inv = np.unique(key, return_inverse=True)
             tot = np.bincount(inv, minlength=uk.size)
-            hot = np.bincount(inv, weights=(dby[sel] > warm).astype(np.float64), minlength=uk.size)
+            hot = np.bincount(inv, weights=hot_px[sel].astype(np.float64), minlength=uk.size)
             keep = (hot > 0.5 * tot) & (tot >= 10 * k)  # a boundary of at least 10 px at 320 wide
             merged = int(keep.sum())
             if merged:

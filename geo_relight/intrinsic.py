@@ -453,6 +453,28 @@ class IntrinsicConfig:
     evidence_boundary : float
         Share of a superpixel boundary's pixel pairs that must touch a paint
         edge for the boundary to separate two regions, in (0, 1].
+    evidence_max_move : float
+        With ``evidence_prior`` acting: each pixel's target is at most this
+        far (log units) from its ``i - g - h``, i.e. the prior lifts or lowers
+        a pixel's reflectance by at most ``exp(evidence_max_move)``. 0
+        (default): unbounded.
+    evidence_warm_floor : float
+        ``warm_floor`` of :func:`geo_relight.guide.paint_regions`: an edge
+        pixel votes in ``evidence_warm``'s illuminant-change test only when
+        the luma on its dark side is at least this fraction of the 99th
+        percentile. Near black, log(R/B) is noise and the camera's offsets
+        (on real photos such edges were "warm" on every warm surface and
+        merged shadows into the lit floor), so those edges neither merge nor
+        count. 0 (default): every edge pixel votes.
+    evidence_warm_planck : float
+        ``warm_planck`` of :func:`geo_relight.guide.paint_regions`, in [0, 0.5]:
+        an edge pixel counts as an illuminant change only when its log
+        chromaticity step toward the bright side lies along an illuminant's
+        (Planckian) direction, log(R/G) and log(G/B) both rising and each
+        carrying at least this share of the log(R/B) step. A red or orange
+        paint beside a grey one, brighter and warmer too, moves log(R/G)
+        alone (on real photos the warm merge joined such paint to its
+        surround). 0 (default): the log(R/B) test alone.
     guide_blur : float
         Standard deviation of the Gaussian applied to the log of the guide,
         as a fraction of the image width (3 px at 320 px): the guide is
@@ -536,6 +558,9 @@ class IntrinsicConfig:
     evidence_partition: str = "none"
     evidence_superpixel: float = 8.0
     evidence_boundary: float = 0.5
+    evidence_max_move: float = 0.0
+    evidence_warm_floor: float = 0.0
+    evidence_warm_planck: float = 0.0
     guide_chroma_sigma: float = 0.03
 
     def __post_init__(self):
@@ -649,6 +674,14 @@ class IntrinsicConfig:
             raise ValueError(f"IntrinsicConfig.evidence_superpixel must be >= 2, got {self.evidence_superpixel!r}")
         if not (np.isfinite(self.evidence_boundary) and 0 < self.evidence_boundary <= 1):
             raise ValueError(f"IntrinsicConfig.evidence_boundary must be in (0, 1], got {self.evidence_boundary!r}")
+        if not (np.isfinite(self.evidence_max_move) and self.evidence_max_move >= 0):
+            raise ValueError(f"IntrinsicConfig.evidence_max_move must be >= 0 (log units; 0 = off), "
+                             f"got {self.evidence_max_move!r}")
+        if not (np.isfinite(self.evidence_warm_floor) and 0 <= self.evidence_warm_floor < 1):
+            raise ValueError(f"IntrinsicConfig.evidence_warm_floor must be in [0, 1), got {self.evidence_warm_floor!r}")
+        if not (np.isfinite(self.evidence_warm_planck) and 0 <= self.evidence_warm_planck <= 0.5):
+            raise ValueError(
+                f"IntrinsicConfig.evidence_warm_planck must be in [0, 0.5], got {self.evidence_warm_planck!r}")
         if self.sh_init not in ("luma", "solve"):
             raise ValueError(f"IntrinsicConfig.sh_init must be 'luma' or 'solve', got {self.sh_init!r}")
 
@@ -1270,6 +1303,7 @@ def decompose(
     if lab is not None and lab.shape != (n,):
         lab = None
     h0 = 0.0 if h_log is None else h_log
+    x0_rho = None  # the evidence prior's target, the gray system's warm start for rho when it acts
     reg = None  # evidence_regions: the regions bounded by paint edges, where the evidence prior acts
     fit_r2 = None  # share of the low-frequency log luma the fit explains (evidence_prior / evidence_levels)
     if shading_guide is not None:
@@ -1291,7 +1325,9 @@ def decompose(
                                           warm=cfg.evidence_warm if cfg.evidence_warm > 0 else None,
                                           max_width=int(cfg.evidence_max_width), partition=cfg.evidence_partition,
                                           superpixel=float(cfg.evidence_superpixel),
-                                          boundary_share=float(cfg.evidence_boundary))
+                                          boundary_share=float(cfg.evidence_boundary),
+                                          warm_floor=float(cfg.evidence_warm_floor),
+                                          warm_planck=float(cfg.evidence_warm_planck))
             reg = reg.ravel()
             log.debug("evidence regions: %s", st)
         if cfg.guide_residual > 0 and room_light is not None:  # the fit's own guide, not a given one
@@ -1324,6 +1360,9 @@ def decompose(
                 t_e = guide.segment_levels(resid_e, w_iw, reg)
             else:
                 t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
+            if cfg.evidence_max_move > 0:  # each pixel's target at most max_move (log) from i - g - h
+                t_e = resid_e + np.clip(t_e - resid_e, -cfg.evidence_max_move, cfg.evidence_max_move)
+            x0_rho = t_e
             big.add_diagonal(0, lam_e * w_iw)
             blocks[:, 0, 0] += lam_e * w_iw
             rhs_g[0::3] += lam_e * w_iw * t_e
@@ -1352,6 +1391,8 @@ def decompose(
             x0 = np.zeros(3 * n)
             x0[0::3] = ibar.ravel() - i0 - g_log - (0.0 if h_log is None else h_log)
             x0[1::3] = g_log
+            if x0_rho is not None:  # the evidence prior acts: rho starts at its target (CG 7 % fewer iterations)
+                x0[0::3] = x0_rho
             if h_log is not None:
                 x0[2::3] = h_log
         sol = solve(rhs_g, x0, cfg.tol, int(cfg.maxiter)).reshape(n, 3)

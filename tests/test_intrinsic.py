@@ -849,6 +849,17 @@ def test_paint_regions_tell_paint_from_geometry_and_from_a_warm_light():
     warm = (p.rgb * lit).astype(np.float32)
     assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **kw)[0])) == 1
     assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm=None))[0])) == 2
+    # warm_floor: the dark side's luma is 0.44 of the bright side's (~ the 99th percentile); an edge whose
+    # dark side lies under the floor does not vote for an illuminant change
+    assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm_floor=0.3))[0])) == 1
+    assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm_floor=0.6))[0])) == 2
+    # warm_planck: that light step moves log(R/G) by 0.24 and log(G/B) by 0.47 (both up: an illuminant's
+    # direction), so it still merges at 0.25; a red paint beside a grey one, brighter and warmer too (log(R/B)
+    # +1.20, all of it in log(R/G)), merges without the test and not with it
+    assert len(np.unique(paint_regions(warm, p.depth, n, p.mask, None, **dict(kw, warm_planck=0.25))[0])) == 1
+    red = (p.rgb * np.where(right[..., None], np.array([1.0, 0.3, 0.3]), np.array([0.2, 0.2, 0.2]))).astype(np.float32)
+    assert len(np.unique(paint_regions(red, p.depth, n, p.mask, None, **kw)[0])) == 1
+    assert len(np.unique(paint_regions(red, p.depth, n, p.mask, None, **dict(kw, warm_planck=0.25))[0])) == 2
 
 
 def test_block_mean_and_block_expand_known_answers():
@@ -974,6 +985,37 @@ def test_evidence_regions_keep_a_paint_step_that_the_global_prior_flattens():
     np.testing.assert_array_equal(off, opt)
     with pytest.raises(ValueError, match="evidence_edge"):
         IntrinsicConfig(evidence_edge=0.0)
+
+
+def test_evidence_max_move_bounds_how_far_the_prior_lifts_the_band():
+    # the global evidence prior takes a soft dark band (0.4 of its surround at its centre, a log move of
+    # 0.92) for shading; with its target at most 0.2 (log) from i - g - h, most of the band stays in R
+    # (measured band ratio 0.998 unbounded, 0.64 at 0.2). Off (0) it is the unbounded rule, bit for bit.
+    from geo_relight.synthetic import make_plane
+
+    p = make_plane(1.5, width=128, height=96, noise=False)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    xx = np.broadcast_to(np.arange(128)[None, :], p.mask.shape)
+    band = 1.0 - 0.6 * np.exp(-0.5 * ((xx - 40) / 10.0) ** 2)
+    rgb = (p.rgb * band[..., None]).astype(np.float32)
+
+    def run(cfg):
+        return decompose(rgb, p.depth, p.mask, n, p.intrinsics, cfg).reflectance
+
+    def ratio(r):
+        y = r @ np.array([0.299, 0.587, 0.114])
+        return np.median(y[:, 38:43]) / np.median(y[:, 90:110])
+
+    free = run(IntrinsicConfig(evidence_prior=0.3))
+    bound = run(IntrinsicConfig(evidence_prior=0.3, evidence_max_move=0.2))
+    assert ratio(free) > 0.95 and ratio(bound) < 0.8
+    np.testing.assert_array_equal(free, run(IntrinsicConfig(evidence_prior=0.3, evidence_max_move=0.0)))
+    with pytest.raises(ValueError, match="evidence_max_move"):
+        IntrinsicConfig(evidence_max_move=-1.0)
+    with pytest.raises(ValueError, match="evidence_warm_floor"):
+        IntrinsicConfig(evidence_warm_floor=1.0)
+    with pytest.raises(ValueError, match="evidence_warm_planck"):
+        IntrinsicConfig(evidence_warm_planck=0.6)
 
 
 @pytest.mark.parametrize("room_light", [True, False])
