@@ -396,7 +396,8 @@ class IntrinsicConfig:
         does not, the luminance variation at constant chromaticity is taken
         for shading. 0 (default): off. It lowers the MPI Sintel albedo MSE
         but flattens real same-chromaticity albedo differences of rooms whose
-        light the fit rejects (docs/notes/intrinsic_others_data.md).
+        light the fit rejects (docs/notes/intrinsic_others_data.md). When it
+        acts, the gray system's CG starts ``rho`` at the prior's target.
     evidence_r2 : float
         ``R0`` of that rule, in (0, 1].
     evidence_levels : bool
@@ -1361,7 +1362,9 @@ def decompose(
             else:
                 t_e = float(np.sum(w_iw * resid_e) / np.sum(w_iw))
             if cfg.evidence_max_move > 0:  # each pixel's target at most max_move (log) from i - g - h
-                t_e = resid_e + np.clip(t_e - resid_e, -cfg.evidence_max_move, cfg.evidence_max_move)
+                mv = t_e - resid_e
+                t_e = np.where(np.abs(mv) > cfg.evidence_max_move,
+                               resid_e + np.clip(mv, -cfg.evidence_max_move, cfg.evidence_max_move), t_e)
             x0_rho = t_e
             big.add_diagonal(0, lam_e * w_iw)
             blocks[:, 0, 0] += lam_e * w_iw
