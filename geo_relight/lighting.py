@@ -75,6 +75,16 @@ class LightingConfig:
     detail_max : float
         Upper clip of ``L`` (dimensionless), a second guard against pixels
         whose shading the SH does not explain at all.
+    ridge : float
+        ``ridge`` of :func:`geo_relight.sh.fit_sh`: Tikhonov weight on bands
+        ``l >= 1`` relative to the mean diagonal of the normal matrix, the
+        constant band free. 0 (default): the plain fit of eq. 26. Normals
+        seen from one camera cover about a hemisphere, where the constant
+        and the ``z`` / ``z^2`` terms nearly trade off; the constant term sets
+        the mean radiance ``m``, the unit of every ``add_light``, and a near
+        light's hot spot or noisy normals move it by up to 2x
+        (docs/notes/normals_facets.md, "The lamp_wall loss is the unit of
+        add_light").
     """
 
     order: int = 2
@@ -83,6 +93,7 @@ class LightingConfig:
     huber_k: float = 1.345
     detail_eps: float = 0.05
     detail_max: float = 10.0
+    ridge: float = 0.0
 
     def __post_init__(self):
         if int(self.order) != self.order or self.order < 0:
@@ -93,6 +104,8 @@ class LightingConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.ridge) and self.ridge >= 0):
+            raise ValueError(f"ridge must be a number >= 0, got {self.ridge!r}")
 
 
 class Lighting(NamedTuple):
@@ -190,7 +203,7 @@ def estimate_lighting(
     n, valid = _check_normals_mask(normals, mask, s.shape)
     valid &= np.isfinite(s)
     h = _sh.fit_sh(s, n, valid, order=config.order, robust=config.robust, n_iter=config.n_iter,
-                   huber_k=config.huber_k)
+                   huber_k=config.huber_k, ridge=config.ridge)
     k = min(9, h.shape[0])
     filled = fill_normals(n, valid)
     sh_img = (_sh.sh_basis(filled, _sh.order_of(k)) @ h[:k]).astype(np.float32)

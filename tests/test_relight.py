@@ -93,6 +93,25 @@ def test_estimate_lighting_higher_order_goes_into_detail():
     np.testing.assert_allclose(li.detail * li.sh_image, s, rtol=1e-4)
 
 
+def test_estimate_lighting_ridge():
+    n = scene_normals()
+    mask = np.ones((H, W), bool)
+    s = sh.eval_sh(ENV_E, n).astype(np.float32)
+    # ridge 0 (the default) is the plain fit, bit for bit
+    a = relight.estimate_lighting(s, n, mask)
+    b = relight.estimate_lighting(s, n, mask, relight.LightingConfig(ridge=0.0))
+    assert np.array_equal(a.irradiance, b.irradiance) and np.array_equal(a.detail, b.detail)
+    # the constant band is free: a uniform shading keeps its exact level, the other bands stay 0
+    flat = relight.estimate_lighting(np.full((H, W), 2.0, np.float32), n, mask, relight.LightingConfig(ridge=0.01))
+    np.testing.assert_allclose(flat.irradiance[0] * 0.5 / math.sqrt(math.pi), 2.0, rtol=1e-6)  # E_00 Y_00
+    np.testing.assert_allclose(flat.irradiance[1:], 0.0, atol=1e-9)
+    # it shrinks the directional bands toward 0 (a prior, not exact on a pure SH shading)
+    r = relight.estimate_lighting(s, n, mask, relight.LightingConfig(ridge=0.01))
+    assert np.linalg.norm(r.irradiance[1:]) < np.linalg.norm(ENV_E[1:])
+    with pytest.raises(ValueError, match="ridge"):
+        relight.LightingConfig(ridge=-1.0)
+
+
 def test_estimate_lighting_errors():
     n = scene_normals()
     mask = np.ones((H, W), bool)
