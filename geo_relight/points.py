@@ -148,8 +148,12 @@ class PointLighting:
 
     @property
     def mean_radiance(self) -> float:
-        """``m = L_00 Y_00`` (channel mean), the unit of ``add_light`` intensities."""
-        return float(np.mean(self.radiance[0])) * _Y00
+        """``m = L_00 Y_00`` (channel mean), the unit of ``add_light`` intensities; ``E_bar / pi`` where that is <= 0.
+
+        The rule of :func:`geo_relight.render.compile_edits`.
+        """
+        m = float(np.mean(self.radiance[0])) * _Y00
+        return m if m > 0 else max(self.mean_irradiance / math.pi, 0.0)
 
     @classmethod
     def from_irradiance(cls, irradiance, normals=None, *, mean_irradiance: float | None = None,

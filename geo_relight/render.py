@@ -277,6 +277,8 @@ def compile_edits(
     mean_irradiance : float, optional
         ``E_bar``, the mean fitted irradiance over the valid pixels: the unit
         of ``add_point_light`` intensities. Required when the edits hold one.
+        Also the fallback unit of ``add_light``, ``E_bar / pi``, when the
+        environment's ``L_00 Y_00`` is not positive.
     local_environments : (K, 9, 3) float, optional
         Radiance SH of ``K`` local lightings (local mode): every environment
         edit applies on top of each of them. ``add_light`` adds the same
@@ -315,7 +317,15 @@ def compile_edits(
     gain, delta, lights = 1.0, np.zeros_like(envs0), []  # the step being built
     for i, op in enumerate(ops):
         if isinstance(op, _env.AddLight):
-            m = max(float(np.mean(env[0])) * _Y00, 0.0)
+            m = float(np.mean(env[0])) * _Y00
+            if not m > 0 and mean_irradiance is not None and mean_irradiance > 0:
+                # a one-view SH fit can put all of its light in the z band and a constant <= 0 (the two
+                # nearly trade off over a hemisphere of normals); the uniform environment of the same mean
+                # irradiance, E_bar / pi, keeps the added light a light instead of nothing
+                m = float(mean_irradiance) / math.pi
+                log.warning("add_light: the environment's mean radiance is not positive; using E_bar / pi = %.4g",
+                            m)
+            m = max(m, 0.0)
             light = CapLight(np.asarray(op.direction, np.float64), float(op.radius_deg),
                              (op.intensity * m) * np.asarray(op.color, np.float64))
             dl = np.outer(light.sh, light.rgb)

@@ -991,9 +991,18 @@ def mean_radiance(scene: SyntheticScene) -> float:
     """``m = L_00 Y_00``: mean radiance of the order-2 SH fitted to the true shading.
 
     ``E = sh.fit_sh(shading, normals, mask, robust=True)``, ``L = E / A_l``.
+    Where that constant is not positive (the fit over one view's hemisphere
+    of normals can move all the light into the ``z`` band), ``E_bar / pi``
+    with ``E_bar`` the mean of ``E`` over the mask: the rule of
+    :func:`geo_relight.render.compile_edits`, so the ground truth gives an
+    edit the meaning the pipeline gives it.
     """
     e = sh.fit_sh(scene.shading, scene.normals, scene.mask, order=2, robust=True)
-    return float(sh.irradiance_to_radiance(e)[0] * Y00)
+    m = float(sh.irradiance_to_radiance(e)[0] * Y00)
+    if m > 0:
+        return m
+    e_bar = float(np.mean(sh.eval_sh(e, scene.normals)[scene.mask]))
+    return max(e_bar / math.pi, 0.0)
 
 
 def _cap_samples(direction, radius_deg, n_samples):

@@ -81,6 +81,31 @@ def test_compile_point_light_needs_the_mean_irradiance():
         render.compile_edits([{"type": "add_point_light", "position": [0, 0, 1], "intensity": 1}], ENV)
 
 
+def test_add_light_unit_falls_back_to_the_mean_irradiance_when_the_constant_is_not_positive():
+    # an environment whose fitted constant came out negative (all of its light in the z band): before,
+    # add_light's unit m = L_00 Y_00 was clipped to 0 and the edit silently added nothing
+    neg = ENV.copy()
+    neg[0] = -0.2
+    st = render.compile_edits([CAP], neg, mean_irradiance=0.9)
+    np.testing.assert_allclose(st.lights[0].rgb, 5 * (0.9 / np.pi) * np.array([1, 0.8, 0.6]))
+    # without E_bar there is no unit: no light, as before
+    assert not np.any(render.compile_edits([CAP], neg).lights[0].rgb)
+    # a positive constant keeps its own unit, whatever E_bar
+    pos = render.compile_edits([CAP], ENV, mean_irradiance=0.9)
+    m = float(np.mean(ENV[0])) * sh.sh_basis(np.array([0.0, 0, 1]), 0)[0]
+    np.testing.assert_allclose(pos.lights[0].rgb, 5 * m * np.array([1, 0.8, 0.6]))
+
+
+def test_ground_truth_unit_is_positive_on_every_room():
+    # sun seed 3's true shading fits an SH with a negative constant (-0.40 at 320x240): its add_light ground
+    # truth removed light. The ground truth follows the pipeline's rule (E_bar / pi there)
+    sc = synthetic.make_room_scene(3, 320, 240, family="sun")
+    e = sh.fit_sh(sc.shading, sc.normals, sc.mask, order=2, robust=True)
+    assert sh.irradiance_to_radiance(e)[0] < 0
+    m = synthetic.mean_radiance(sc)
+    assert m == pytest.approx(float(np.mean(sh.eval_sh(e, sc.normals)[sc.mask])) / np.pi) and m > 0
+
+
 def test_local_environments_take_every_edit():
     local = np.stack([ENV, 0.5 * ENV])
     edits = [CAP, {"type": "remove_light", "direction": [0, -1, 0], "radius_deg": 40}, {"type": "exposure", "gain": 2}]
