@@ -1431,7 +1431,7 @@ def decompose(
             x0 = np.zeros(3 * n)
             x0[0::3] = ibar.ravel() - i0 - g_log - (0.0 if h_log is None else h_log)
             x0[1::3] = g_log
-            if x0_rho is not None:  # the evidence prior acts: rho starts at its target (CG 7 % fewer iterations)
+            if x0_rho is not None:  # the evidence prior acts: rho starts at its target
                 x0[0::3] = x0_rho
             if h_log is not None:
                 x0[2::3] = h_log
