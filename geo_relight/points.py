@@ -64,7 +64,7 @@ import numpy as np
 
 from geo_relight import sh as _sh
 from geo_relight.io import linear_to_srgb, srgb_to_linear
-from geo_relight.render import MODELS, LightingState, Samples, compile_edits, render_shading
+from geo_relight.render import MODELS, LightingState, Samples, add_light_unit, compile_edits, render_shading
 
 __all__ = [
     "PointLighting",
@@ -88,7 +88,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_Y00 = 0.5 / math.sqrt(math.pi)
 #: Extensions of the 3-D outputs: a cloud (``.ply``) or a mesh (``.ply`` with ``mesh=True``, ``.obj``, ``.glb``).
 CLOUD_EXTENSIONS = (".ply",)
 MESH_EXTENSIONS = (".ply", ".obj", ".glb")
@@ -152,8 +151,7 @@ class PointLighting:
 
         The rule of :func:`geo_relight.render.compile_edits`.
         """
-        m = float(np.mean(self.radiance[0])) * _Y00
-        return m if m > 0 else max(self.mean_irradiance / math.pi, 0.0)
+        return add_light_unit(self.radiance, self.mean_irradiance)[0]
 
     @classmethod
     def from_irradiance(cls, irradiance, normals=None, *, mean_irradiance: float | None = None,

@@ -72,6 +72,7 @@ from geo_relight.visibility import light_key_of
 
 __all__ = [
     "MODELS",
+    "add_light_unit",
     "CapLight",
     "PointLight",
     "Light",
@@ -249,6 +250,26 @@ def _radiance_sh(x, what: str, k: int | None = None) -> np.ndarray:
     return a
 
 
+def add_light_unit(radiance, mean_irradiance: float | None = None) -> tuple[float, bool]:
+    """``m``, the unit of ``add_light`` intensities, and whether it fell back: ``(m, fell_back)``.
+
+    ``m = L_00 Y_00`` (channel mean) of the radiance SH ``radiance`` ((9,) or
+    (9, 3)). A one-view SH fit can put all of its light in the ``z`` band and
+    a constant <= 0 (the two nearly trade off over a hemisphere of normals);
+    there the uniform environment of the same mean irradiance, ``E_bar / pi``,
+    keeps the added light a light instead of nothing. Without a positive
+    ``E_bar``: 0. The one rule of :func:`compile_edits`,
+    :attr:`geo_relight.points.PointLighting.mean_radiance` and the ground
+    truth's :func:`geo_relight.synthetic.mean_radiance`.
+    """
+    m = float(np.mean(np.asarray(radiance, dtype=np.float64)[0])) * _Y00
+    if m > 0:
+        return m, False
+    if mean_irradiance is not None and mean_irradiance > 0:
+        return float(mean_irradiance) / math.pi, True
+    return 0.0, False
+
+
 def compile_edits(
     edits,
     environment0,
@@ -317,15 +338,10 @@ def compile_edits(
     gain, delta, lights = 1.0, np.zeros_like(envs0), []  # the step being built
     for i, op in enumerate(ops):
         if isinstance(op, _env.AddLight):
-            m = float(np.mean(env[0])) * _Y00
-            if not m > 0 and mean_irradiance is not None and mean_irradiance > 0:
-                # a one-view SH fit can put all of its light in the z band and a constant <= 0 (the two
-                # nearly trade off over a hemisphere of normals); the uniform environment of the same mean
-                # irradiance, E_bar / pi, keeps the added light a light instead of nothing
-                m = float(mean_irradiance) / math.pi
+            m, fell_back = add_light_unit(env, mean_irradiance)
+            if fell_back:
                 log.warning("add_light: the environment's mean radiance is not positive; using E_bar / pi = %.4g",
                             m)
-            m = max(m, 0.0)
             light = CapLight(np.asarray(op.direction, np.float64), float(op.radius_deg),
                              (op.intensity * m) * np.asarray(op.color, np.float64))
             dl = np.outer(light.sh, light.rgb)

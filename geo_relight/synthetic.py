@@ -997,12 +997,11 @@ def mean_radiance(scene: SyntheticScene) -> float:
     :func:`geo_relight.render.compile_edits`, so the ground truth gives an
     edit the meaning the pipeline gives it.
     """
+    from geo_relight.render import add_light_unit
+
     e = sh.fit_sh(scene.shading, scene.normals, scene.mask, order=2, robust=True)
-    m = float(sh.irradiance_to_radiance(e)[0] * Y00)
-    if m > 0:
-        return m
     e_bar = float(np.mean(sh.eval_sh(e, scene.normals)[scene.mask]))
-    return max(e_bar / math.pi, 0.0)
+    return add_light_unit(sh.irradiance_to_radiance(e), e_bar)[0]
 
 
 def _cap_samples(direction, radius_deg, n_samples):
