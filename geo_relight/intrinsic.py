@@ -323,6 +323,15 @@ class IntrinsicConfig:
         ``masked_lights`` of :func:`estimate_room_light` (a directional light
         whose visibility is a free, smooth mask in [0, 1] fitted to the image
         with its direction: occluders outside the depth mesh).
+    aperture_em : int
+        ``aperture_em`` of :func:`estimate_room_light`: rounds of alternation
+        between the aperture light's direction and its image-read visibility,
+        then dropping the lights it makes redundant (0, default: off; only
+        acts with ``aperture_lights`` when the fit keeps an aperture light).
+    aperture_fill : float
+        ``aperture_fill`` of :func:`estimate_room_light`: the largest hole of
+        the aperture light's read visibility filled (fraction of the image's
+        area; 0, default: off), the depth mesh's shadows put back.
     lambda_a : float
         Weight of an absolute reflectance prior ``sum_p omega_iw (rho_p -
         t_k(p))^2`` drawing the gray log reflectance toward one level per
@@ -542,6 +551,8 @@ class IntrinsicConfig:
     image_shadows: bool = False
     aperture_lights: bool = False
     masked_lights: bool = False
+    aperture_em: int = 0
+    aperture_fill: float = 0.0
     guide_blur: float = 0.005
     guide_levels: str = "chroma"
     evidence_prior: float = 0.0
@@ -628,6 +639,10 @@ class IntrinsicConfig:
             raise ValueError(
                 f"IntrinsicConfig.room_light_max_lights must be an integer >= 0, got {self.room_light_max_lights!r}"
             )
+        if int(self.aperture_em) != self.aperture_em or self.aperture_em < 0:
+            raise ValueError(f"IntrinsicConfig.aperture_em must be an integer >= 0, got {self.aperture_em!r}")
+        if not (np.isfinite(self.aperture_fill) and 0 <= self.aperture_fill <= 1):
+            raise ValueError(f"IntrinsicConfig.aperture_fill must be in [0, 1], got {self.aperture_fill!r}")
         kinds = tuple(self.room_light_kinds)
         if not kinds or any(kd not in LIGHT_KINDS for kd in kinds):
             raise ValueError(f"IntrinsicConfig.room_light_kinds must be a subset of {LIGHT_KINDS}, got {kinds!r}")
@@ -1238,6 +1253,7 @@ def decompose(
                     shadow_softness=float(cfg.shadow_softness), image_shadows=bool(cfg.image_shadows),
                     aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
                     refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
+                    aperture_em=int(cfg.aperture_em), aperture_fill=float(cfg.aperture_fill),
                 )
             except ValueError as exc:
                 return exc, None

@@ -292,6 +292,9 @@ def estimate_room_light(
     mask_recolour: bool = True,
     mask_penalty: float = 1.0,
     mask_binary: bool = True,
+    aperture_em: int = 0,
+    aperture_em_tol: float = 1.0,
+    aperture_fill: float = 0.0,
 ) -> RoomLight:
     """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
@@ -443,6 +446,40 @@ def estimate_room_light(
     mask_penalty : float
         Factor on the mask's cost in the criterion (1: the criterion as
         stated; for experiments).
+    aperture_em : int
+        0 (default): off. Otherwise, when the selection kept an aperture light
+        (``aperture_lights``), alternate at most this many rounds of (E) its
+        visibility on the samples read from the image with the current model
+        (the rule of the final read: ``v = (y / rho_k - S_other) / (P g0)``
+        where the light's term is at least a quarter of the rest, lit where
+        ``v > 1/2``, elsewhere the previous mask; a closing over 4 % of the
+        width) and (M) its direction searched again with that mask as its
+        visibility (times the depth mesh's, as in the first search), the
+        powers and albedos refitted; the new direction is kept only if the
+        criterion under the new mask is lower than with the old direction.
+        It stops when the direction moves less than ``aperture_em_tol``
+        degrees and the mask changes on under 0.5 % of the samples. Then
+        every other light whose removal raises the criterion by less than
+        ``min_gain`` per sample is dropped (weakest first, the rounds rerun
+        after each drop): lights selected before the aperture light may have
+        stood in for it. And the final read is of the aperture light even
+        if it is not the key light. On the sun rooms (640x480, raw inputs)
+        the first search's direction was 7-10 degrees off on the tuning
+        seeds 0 / 4 / 5, 1.5-7.5 after the rounds
+        (docs/notes/intrinsic_others_data.md); a lit patch on one plane
+        only leaves the direction unidentified (only ``P (n . d)`` is).
+    aperture_em_tol : float
+        Degrees: the rounds stop when the direction moves less (and the mask
+        is stable).
+    aperture_fill : float
+        0 (default): off. Otherwise, in the final read of an aperture light's
+        visibility, its unlit holes (unlit regions not touching the image's
+        border) of at most this fraction of the image's area are set lit,
+        and the result is multiplied by the depth mesh's visibility along
+        the light's direction: an opening's lit patch has no holes of its own,
+        so a hole is dark texture of one chromaticity, a segment whose albedo
+        absorbed the light, or the cast shadow of an object in the depth
+        mesh, which the mesh puts back. 1 fills every hole.
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -520,6 +557,12 @@ def estimate_room_light(
         raise ValueError(f"estimate_room_light: mask_penalty must be >= 0, got {mask_penalty!r}")
     if int(mask_rounds) != mask_rounds or mask_rounds < 1:
         raise ValueError(f"estimate_room_light: mask_rounds must be an integer >= 1, got {mask_rounds!r}")
+    if int(aperture_em) != aperture_em or aperture_em < 0:
+        raise ValueError(f"estimate_room_light: aperture_em must be an integer >= 0, got {aperture_em!r}")
+    if not (np.isfinite(aperture_em_tol) and aperture_em_tol >= 0):
+        raise ValueError(f"estimate_room_light: aperture_em_tol must be >= 0 degrees, got {aperture_em_tol!r}")
+    if not (np.isfinite(aperture_fill) and 0 <= aperture_fill <= 1):
+        raise ValueError(f"estimate_room_light: aperture_fill must be in [0, 1], got {aperture_fill!r}")
     rgb, depth, mask, normals, _ = _check_inputs(rgb, depth, mask, normals, intrinsics, None)
     h_full, w_full = rgb.shape[:2]
     f = max(1, int(np.ceil(w_full / float(max_width))))
@@ -777,6 +820,76 @@ def estimate_room_light(
         # the gauge of P m: the mask reaches 1 (fully visible somewhere); the next ALS rescales P
         return (node / top if top > 1e-6 else node), dof
 
+    def read_aperture(components, model):
+        """The aperture light's visibility read from the image on the samples (the final read's rule).
+
+        ``y = rho_k (S_other + P g0 v)`` solved for ``v`` where the light's term is at least a quarter of the
+        rest, lit where ``v > 1/2`` (elsewhere the current mask), then a morphological closing over 4 % of
+        the width on the samples' grid (the dark cells of a same-chroma texture inside a lit patch).
+        """
+        j = next(i for i, (kd, _) in enumerate(components) if kd == "aperture")
+        col = model["nb"] + j
+        power = float(model["theta"][col])
+        other = model["basis"] @ model["theta"] - power * model["basis"][:, col]
+        rho_s = model["rho"][seg]
+        contrib = power * np.maximum(n_s @ components[j][1], 0.0)
+        readable = (rho_s > 0) & (contrib > 0.25 * np.maximum(other, 1e-12))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v = (y / np.where(rho_s > 0, rho_s, 1.0) - other) / np.maximum(contrib, 1e-12)
+        ys, xs = idx // w // stride, idx % w // stride
+        grid = np.zeros((int(ys.max()) + 1, int(xs.max()) + 1), np.uint8)
+        grid[ys, xs] = np.where(readable, v > 0.5, aperture["s"] > 0.5)
+        size = max(3, int(round(0.04 * w / stride)) | 1)
+        grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+        if aperture_fill > 0:
+            grid = _fill_small_holes(grid > 0, float(aperture_fill) * grid.size).astype(np.uint8)
+        return grid[ys, xs].astype(np.float64)
+
+    def aperture_em_rounds(components, model):
+        """Alternate the aperture light's direction and its image-read visibility (``aperture_em`` rounds)."""
+        j = next(i for i, (kd, _) in enumerate(components) if kd == "aperture")
+        score_ = bic(model, 0, clip)
+        for it in range(int(aperture_em)):
+            old_s, old_d = aperture["s"].copy(), np.asarray(components[j][1], np.float64)
+            aperture["s"] = read_aperture(components, model)
+            col = model["nb"] + j
+            base_ = np.maximum(model["basis"] @ model["theta"] - model["theta"][col] * model["basis"][:, col], 0.0)
+            base_ = base_ / max(float(np.median(base_[base_ > 0])) if np.any(base_ > 0) else 1.0, 1e-12)
+            vec_, _ = search("aperture", base_, np.random.default_rng([seed, 7, it]))
+            best = None
+            for d_ in (old_d, vec_):  # the old direction under the new mask too: each round may only improve
+                comps_ = components[:j] + [("aperture", d_)] + components[j + 1:]
+                tr_ = fit(comps_)
+                sc_ = bic(tr_, 0, clip)
+                if best is None or sc_ < best[0]:
+                    best = (sc_, comps_, tr_)
+            moved = float(np.degrees(np.arccos(np.clip(best[1][j][1] @ old_d, -1.0, 1.0))))
+            changed = float(np.mean(aperture["s"] != old_s))
+            log.debug("aperture EM round %d: d %s (%.1f deg), mask changed on %.3f of the samples, criterion "
+                      "%.1f -> %.1f", it, np.round(best[1][j][1], 3).tolist(), moved, changed, score_, best[0])
+            components, model, score_ = best[1], best[2], best[0]
+            if moved < float(aperture_em_tol) and changed < 0.005:
+                break
+        # lights selected before the aperture light may only have stood in for it (a mesh-shadowed sun at a
+        # wrong direction carving the lit patch): drop each whose removal raises the criterion by less than
+        # the selection's margin, weakest first
+        n_l = lambda comps: sum(4 if kd == "point" else 3 for kd, _ in comps)  # noqa: E731
+        score_ = bic(model, n_l(components), clip)
+        for i in np.argsort([model["theta"][model["nb"] + i] * float(np.mean(model["basis"][:, model["nb"] + i]))
+                             for i in range(len(components))]):
+            i = int(i)
+            kd_i = components[i][0]
+            if kd_i == "aperture":
+                continue
+            comps_ = components[:i] + components[i + 1:]
+            tr_ = fit(comps_)
+            sc_ = bic(tr_, n_l(comps_), clip)
+            log.debug("aperture EM: without light %d (%s) criterion %.1f against %.1f", i, kd_i, sc_, score_)
+            if sc_ < score_ + float(min_gain) * idx.size:
+                components, model, score_ = comps_, tr_, sc_
+                return aperture_em_rounds(components, model) if len(comps_) else (components, model)
+        return components, model
+
     lo, hi = np.percentile(pts[flat_geo], 2, axis=0), np.percentile(pts[flat_geo], 98, axis=0)
     lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
     components: list = []
@@ -835,6 +948,8 @@ def estimate_room_light(
         elif not any(kd == "masked" for kd, _ in components):
             masked["node"] = None
         components, model, score, n_par = components + [(kind, vec)], trial, trial_score, n_par + extra
+    if aperture_em and any(kd == "aperture" for kd, _ in components):
+        components, model = aperture_em_rounds(components, model)
     theta, nb = model["theta"], model["nb"]
     irr = np.zeros(9)
     irr[:nb] = bands[:nb] * theta[:nb]  # the fit's unknowns are radiance (basis Y_lm A_l): E_lm = A_l L_lm
@@ -869,16 +984,20 @@ def estimate_room_light(
         else:
             g0 = np.maximum(nrm @ lt.vector, 0.0)
         per_light.append((g, g0, np.where(g0 > 0, (g > 0).astype(np.float64), 0.0)))
-    if (image_shadows or lights and lights[0].aperture) and lights:
+    # the light whose visibility is read from the image: the key light; with aperture_em the aperture light
+    # wherever it ranks (a weaker spurious light may have been selected before it)
+    ka = next((i for i, lt in enumerate(lights) if lt.aperture), 0) if aperture_em else 0
+    if (image_shadows or lights and lights[ka].aperture) and lights:
         # the key light's visibility from the image where the fit can read it: y = rho_k (S_other + P g0 v),
         # so v = (y / rho_k - S_other) / (P g0), clipped to [0, 1] and median-filtered against texture.
         # It sees the shadows of occluders the depth mesh lacks (a window frame behind the camera)
-        g_k, g0_k, vis_k = per_light[0]
-        other = amb + sum(lt.intensity * pl[0] for lt, pl in zip(lights[1:], per_light[1:], strict=True))
+        g_k, g0_k, vis_k = per_light[ka]
+        other = amb + sum(lt.intensity * pl[0] for i, (lt, pl) in enumerate(zip(lights, per_light, strict=True))
+                          if i != ka)
         rho_lab = np.full(int(clusters), np.nan)
         rho_lab[seg_ids] = model["rho"]
         rho_pix = np.where(seg_full >= 0, rho_lab[np.maximum(seg_full, 0)], np.nan)
-        contrib = lights[0].intensity * g0_k
+        contrib = lights[ka].intensity * g0_k
         readable = np.isfinite(rho_pix) & (rho_pix > 0) & (contrib > 0.25 * np.maximum(other, 1e-12))
         y_all = (rgb @ LUMA_WEIGHTS).ravel()
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -888,8 +1007,14 @@ def estimate_room_light(
         lit = np.where(readable, v_img > 0.5, vis_k > 0.5).reshape(h, w).astype(np.uint8)
         size = max(3, int(round(0.04 * w)) | 1)
         lit = cv2.morphologyEx(lit, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+        if aperture_fill > 0 and lights[ka].aperture:
+            # an opening's lit patch has no holes of its own: a shadow enclosed by it is dark texture (or an
+            # albedo segment that absorbed the light) or the cast shadow of an object in the depth mesh, which
+            # the mesh's visibility puts back
+            lit = _fill_small_holes(lit > 0, float(aperture_fill) * lit.size) & (vis_k > 0.5).reshape(h, w)
+            lit = lit.astype(np.uint8)
         v_img = lit.ravel().astype(np.float64) * (g0_k > 0)
-        per_light[0] = (g0_k * v_img, g0_k, v_img)
+        per_light[ka] = (g0_k * v_img, g0_k, v_img)
     for lt, (g, g0, vis) in zip(lights, per_light, strict=True):
         if soft > 0:  # soft edges: normalised blur of the visibility over the pixels the light faces
             faces = (g0 > 0).reshape(h, w).astype(np.float64)
@@ -933,6 +1058,18 @@ def estimate_room_light(
         selection=tuple(selection),
         labels=labels,
     )
+
+
+def _fill_small_holes(lit: np.ndarray, max_area: float) -> np.ndarray:
+    """``lit`` with its holes (unlit components not touching the border) of at most ``max_area`` pixels set."""
+    holes = ndimage.binary_fill_holes(lit) & ~lit
+    lab, n = ndimage.label(holes)
+    if n == 0:
+        return lit
+    area = np.bincount(lab.ravel(), minlength=n + 1)
+    small = area <= max_area
+    small[0] = False
+    return lit | small[lab]
 
 
 def _bilinear_matrix(gx: np.ndarray, gy: np.ndarray, nx: int, ny: int) -> sp.csr_matrix:

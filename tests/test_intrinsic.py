@@ -229,6 +229,10 @@ def test_config_validation():
         IntrinsicConfig(tau_b=2.0)
     with pytest.raises(ValueError, match="beta_r"):
         IntrinsicConfig(beta_r=-1.0)
+    with pytest.raises(ValueError, match="aperture_em"):
+        IntrinsicConfig(aperture_em=-1)
+    with pytest.raises(ValueError, match="aperture_fill"):
+        IntrinsicConfig(aperture_fill=2.0)
 
 
 def test_decompose_errors():

@@ -74,6 +74,40 @@ def test_sun_with_an_unseen_occluder_is_a_masked_light():
     assert angle < 35
 
 
+def test_aperture_em_refines_the_suns_direction():
+    # the noisy, textured sun room of the tuning seed, raw depth and its Open3D normals: the first aperture
+    # search puts the sun 6.6 degrees off (its visibility the samples 1.65x brighter than the ambient-only
+    # fit); alternating the direction with the image-read visibility (aperture_em) brings it to 1.1 and
+    # drops the spurious point light. Fit's shadow < 0.7 on the true shadow / lit pixels: 0.907 / 0.045
+    # before, 0.868 / 0.008 after (aperture_fill 1: 0.871 / 0.041). Measured 2026-12-22
+    sc = make_room_scene(0, 160, 120, family="sun")
+    args = (sc.rgb, sc.depth, sc.mask, estimate_normals(sc.depth, sc.mask, sc.intrinsics), sc.intrinsics)
+    true = np.asarray(sc.lights[0].direction)
+
+    def angle(fit):
+        ap = [lt for lt in fit.lights if lt.aperture]
+        assert len(ap) == 1
+        return np.degrees(np.arccos(np.clip(ap[0].vector @ true, -1, 1)))
+
+    plain = estimate_room_light(*args, clusters=3, aperture_lights=True)
+    em = estimate_room_light(*args, clusters=3, aperture_lights=True, aperture_em=3)
+    assert angle(plain) > 4 and angle(em) < 3
+    assert [lt.kind for lt in em.lights] == ["directional"]
+    assert np.mean(em.shadow[sc.key_shadow] < 0.7) > 0.8 and np.mean(em.shadow[sc.key_lit] < 0.7) < 0.03
+
+
+def test_fill_small_holes_known_answer():
+    from geo_relight.lightfit import _fill_small_holes
+
+    lit = np.ones((12, 12), bool)
+    lit[2:4, 2:4] = False  # a hole of 4 pixels
+    lit[6:10, 6:10] = False  # a hole of 16 pixels
+    lit[0:3, 9:12] = False  # unlit, but touching the border: not a hole
+    got = _fill_small_holes(lit, 4.0)
+    assert got[2:4, 2:4].all() and not got[6:10, 6:10].any() and not got[0:3, 9:12].any()
+    assert not _fill_small_holes(lit, 16.0)[0:3, 9:12].any() and _fill_small_holes(lit, 16.0)[6:10, 6:10].all()
+
+
 def test_masked_light_is_rejected_without_a_lit_patch():
     # the textured plane under the SH environment alone: the mask's cost (its boundary's description
     # length) keeps the criterion from explaining the checker by a masked light
@@ -103,7 +137,9 @@ def test_light_fit_arguments_are_checked():
     for kw, name in (({"max_lights": -1}, "max_lights"), ({"kinds": ("spot",)}, "kinds"),
                      ({"shadow_softness": -0.1}, "shadow_softness"), ({"weight_power": 3.0}, "weight_power"),
                      ({"weight_power": float("nan")}, "weight_power"), ({"mask_cell": 0.0}, "mask_cell"),
-                     ({"mask_smooth": -1.0}, "mask_smooth"), ({"mask_rounds": 0}, "mask_rounds")):
+                     ({"mask_smooth": -1.0}, "mask_smooth"), ({"mask_rounds": 0}, "mask_rounds"),
+                     ({"aperture_em": -1}, "aperture_em"), ({"aperture_em": 1.5}, "aperture_em"),
+                     ({"aperture_em_tol": -1.0}, "aperture_em_tol"), ({"aperture_fill": 1.5}, "aperture_fill")):
         with pytest.raises(ValueError, match=name):
             estimate_room_light(*args, **kw)
     assert LIGHT_KINDS == ("point", "directional")
