@@ -332,6 +332,10 @@ class IntrinsicConfig:
         ``aperture_fill`` of :func:`estimate_room_light`: the largest hole of
         the aperture light's read visibility filled (fraction of the image's
         area; 0, default: off), the depth mesh's shadows put back.
+    aperture_invariant : bool
+        ``aperture_invariant`` of :func:`estimate_room_light`: with
+        ``aperture_em``, segments blind to the warm-cool (sun / sky) axis of
+        the chromaticity before its rounds (default False).
     lambda_a : float
         Weight of an absolute reflectance prior ``sum_p omega_iw (rho_p -
         t_k(p))^2`` drawing the gray log reflectance toward one level per
@@ -553,6 +557,7 @@ class IntrinsicConfig:
     masked_lights: bool = False
     aperture_em: int = 0
     aperture_fill: float = 0.0
+    aperture_invariant: bool = False
     guide_blur: float = 0.005
     guide_levels: str = "chroma"
     evidence_prior: float = 0.0
@@ -1254,6 +1259,7 @@ def decompose(
                     aperture_lights=bool(cfg.aperture_lights), weight_power=float(cfg.room_light_weight_power),
                     refit_kinds=bool(cfg.room_light_refit_kinds), masked_lights=bool(cfg.masked_lights),
                     aperture_em=int(cfg.aperture_em), aperture_fill=float(cfg.aperture_fill),
+                    aperture_invariant=bool(cfg.aperture_invariant),
                 )
             except ValueError as exc:
                 return exc, None

@@ -295,6 +295,7 @@ def estimate_room_light(
     aperture_em: int = 0,
     aperture_em_tol: float = 1.0,
     aperture_fill: float = 0.0,
+    aperture_invariant: bool = False,
 ) -> RoomLight:
     """Fit an SH ambient plus point and directional lights with cast shadows to the image (inverse rendering).
 
@@ -480,6 +481,15 @@ def estimate_room_light(
         so a hole is dark texture of one chromaticity, a segment whose albedo
         absorbed the light, or the cast shadow of an object in the depth
         mesh, which the mesh puts back. 1 fills every hole.
+    aperture_invariant : bool
+        With ``aperture_em``, before its rounds: redo the chromaticity
+        segments by k-means of the log chromaticity with its component along
+        the warm-cool axis ``(1, 0, -1)`` (luma-neutral) removed, and refit. A
+        sunlit patch differs from the same surface in shadow along that axis
+        (warm sun, bluish sky), so it no longer gets a segment whose albedo
+        absorbs the sun; albedos that differ only along the axis are merged.
+        Experimental (docs/notes/intrinsic_others_data.md: it helped two of
+        three tuning rooms and broke the third).
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
@@ -735,6 +745,27 @@ def estimate_room_light(
         dof = float(np.trace(np.linalg.solve(ata + lam * dtd + 1e-12 * np.eye(ata.shape[0]), ata)))
         return node, dof
 
+    def invariant_segments():
+        """Chromaticity segments blind to the warm-cool (sun / sky) axis of the log chromaticity.
+
+        A sunlit patch differs from the same surface in shadow along that axis (a warm sun, a bluish
+        sky): k-means of the log chromaticity with its component along ``(1, 0, -1)`` (luma-neutral)
+        removed does not give the patch a segment of its own, so its albedo cannot absorb the light.
+        """
+        lc = (np.log(blur + eps) - np.log(blur @ LUMA_WEIGHTS + eps)[..., None]).reshape(-1, 3)[flat_geo]
+        ax = np.array([1.0, 0.0, -1.0])
+        ax = ax - float(ax @ LUMA_WEIGHTS) * np.ones(3) / float(np.sum(LUMA_WEIGHTS))
+        ax /= np.linalg.norm(ax)
+        basis_ = np.linalg.svd(np.eye(3) - np.outer(ax, ax))[0][:, :2]  # the plane orthogonal to the axis
+        proj = np.ascontiguousarray(lc @ basis_)
+        lab2 = _kmeans_labels(proj, max(1, _distinct_rows(np.round(proj, 4), int(clusters))), seed)
+        sf = np.full(h * w, -1)
+        sf[flat_geo] = lab2
+        si, sg = np.unique(sf[idx], return_inverse=True)
+        k2 = int(sg.max()) + 1
+        oh = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), sg)), shape=(idx.size, k2))
+        return sf, si, sg, k2, oh
+
     def resegment(m_pix):
         """Chromaticity segments with the masked light's colour divided out (``m_pix`` its mask, fit size).
 
@@ -949,6 +980,9 @@ def estimate_room_light(
             masked["node"] = None
         components, model, score, n_par = components + [(kind, vec)], trial, trial_score, n_par + extra
     if aperture_em and any(kd == "aperture" for kd, _ in components):
+        if aperture_invariant:
+            seg_full, seg_ids, seg, k, onehot = invariant_segments()
+            model = fit(components)
         components, model = aperture_em_rounds(components, model)
     theta, nb = model["theta"], model["nb"]
     irr = np.zeros(9)

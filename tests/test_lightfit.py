@@ -96,6 +96,19 @@ def test_aperture_em_refines_the_suns_direction():
     assert np.mean(em.shadow[sc.key_shadow] < 0.7) > 0.8 and np.mean(em.shadow[sc.key_lit] < 0.7) < 0.03
 
 
+def test_aperture_options_change_nothing_without_an_aperture_light():
+    # the textured plane under the SH environment alone keeps no light: the EM, the fill and the invariant
+    # segments act only on a kept aperture light, so the fit is bit-identical
+    p = make_plane(1.5, width=128, height=96, checker=True)
+    n = estimate_normals(p.depth, p.mask, p.intrinsics)
+    args = (p.rgb, p.depth, p.mask, n, p.intrinsics)
+    base = estimate_room_light(*args, aperture_lights=True)
+    opt = estimate_room_light(*args, aperture_lights=True, aperture_em=3, aperture_fill=1.0, aperture_invariant=True)
+    assert base.lights == () and opt.lights == ()
+    np.testing.assert_array_equal(base.shading, opt.shading)
+    np.testing.assert_array_equal(base.shadow, opt.shadow)
+
+
 def test_fill_small_holes_known_answer():
     from geo_relight.lightfit import _fill_small_holes
 
