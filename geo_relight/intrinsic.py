@@ -89,6 +89,7 @@ from .lightfit import (
     _with_geometry,
     estimate_room_light,
 )
+from .threads import trim_heap
 
 __all__ = [
     "LUMA_WEIGHTS",
@@ -1263,7 +1264,11 @@ def decompose(
                 )
             except ValueError as exc:
                 return exc, None
-            return fit, (guide_state(fit, None, regions=False) if early_guide else None)
+            state = guide_state(fit, None, regions=False) if early_guide else None
+            # this thread's malloc arena keeps the fit's freed temporaries; the main thread's assembly,
+            # the stage's peak, cannot reuse them (docs/notes/speed.md)
+            trim_heap()
+            return fit, state
 
         # the fit and its guide run beside the weights, LLE and assembly
         guide_job = solvers.pool().submit(fit_and_guide, depth, normals)
