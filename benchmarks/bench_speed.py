@@ -11,7 +11,9 @@ jobs share (the host load is printed with each table; compare figures within one
 * the 640x480 room on one thread (``GEO_RELIGHT_THREADS=1``) against all cores;
 * ``relight`` processes on a saved 640x480 bundle (its ``cache/`` emptied, then filled: a new cap or point
   light, the same light again, gamma and exposure, three ``--edits`` files in one process against three
-  processes) and ``enhance --method lime`` at 640x480.
+  processes; the rows of the targets are the median of three processes started from the same ``cache/``)
+  and ``enhance --method lime`` at 640x480. A fixed pure-Python loop (:func:`_host_speed`) is timed beside
+  the host load: this virtual host's speed varies by tens of percent at a steady load.
 
 Targets (issue 19): decompose <= 10 s median at 640x480; every stage of every frame <= 1.3x the per-pixel
 time of the 640x480 room, <= 1.2x at 1280x960; peak RSS <= 1 GB at 640x480, <= 3 GB at 1280x960; one relight
@@ -39,6 +41,20 @@ from .common import load_average as _load
 
 STAGES = ("start", "geometry", "refine", "intrinsic", "lighting", "save")
 _STAGE_LINE = re.compile(r"\]\s+(\w+) (\.\.\.|done)")
+
+
+def _host_speed() -> float:
+    """Seconds of a fixed pure-Python loop (median of 3): the shared host's speed now, next to its load.
+
+    This host is a virtual machine whose speed varies beside a steady load average (the same loop took
+    0.75-1.15 s within a minute on 2026-12-22): a table's times are comparable only with similar probes.
+    """
+    def loop() -> float:
+        t = time.perf_counter()
+        sum(range(3_000_000))
+        return time.perf_counter() - t
+
+    return round(float(np.median([loop() for _ in range(3)])), 3)
 
 
 def _rss_mb(pid: int) -> float:
@@ -152,21 +168,37 @@ def _relight_rows(bundle: Path, out: Path) -> list[list]:
     def clear():
         shutil.rmtree(bundle / CACHE_DIR, ignore_errors=True)
 
-    def one(label, names, cache_state):
+    def one(label, names, cache_state, repeat: int = 1):
+        """One row: the median of ``repeat`` processes, each started from the same ``cache/`` (restored)."""
         args = ["relight", str(bundle)]
         for n in names:
             args += ["--edits", str(files[n])]
         target = out / "relit" / (f"{names[0]}.png" if len(names) == 1 else "_".join(names) + "/")
-        res = run_cli([*args, "--out", str(target), "--overwrite"])
-        return [label, cache_state, round(res["wall"], 2), round(res["peak_mb"]), res["rc"]]
+        snap = out / "cache_snapshot"
+        shutil.rmtree(snap, ignore_errors=True)
+        if repeat > 1 and (bundle / CACHE_DIR).is_dir():
+            shutil.copytree(bundle / CACHE_DIR, snap)
+        walls, peaks, rcs = [], [], []
+        for i in range(repeat):
+            if i:  # the next process starts from what the first one found
+                clear()
+                if snap.is_dir():
+                    shutil.copytree(snap, bundle / CACHE_DIR)
+            res = run_cli([*args, "--out", str(target), "--overwrite"])
+            walls.append(res["wall"])
+            peaks.append(res["peak_mb"])
+            rcs.append(res["rc"])
+        shutil.rmtree(snap, ignore_errors=True)
+        spread = f"{min(walls):.2f}-{max(walls):.2f}" if repeat > 1 else ""
+        return [label, cache_state, round(float(np.median(walls)), 2), spread, round(max(peaks)), max(rcs)]
 
     rows = []
     clear()
     rows.append(one("new cap light", ["cap"], "empty"))
-    rows.append(one("same cap light again", ["cap"], "denoising + visibility"))
-    rows.append(one("new cap light", ["cap2"], "denoising"))
-    rows.append(one("new point light", ["point"], "denoising"))
-    rows.append(one("same point light again", ["point"], "denoising + visibility"))
+    rows.append(one("same cap light again", ["cap"], "denoising + visibility", repeat=3))
+    rows.append(one("new cap light", ["cap2"], "denoising", repeat=3))
+    rows.append(one("new point light", ["point"], "denoising", repeat=3))
+    rows.append(one("same point light again", ["point"], "denoising + visibility", repeat=3))
     rows.append(one("gamma", ["gamma"], "denoising"))
     rows.append(one("exposure", ["exposure"], "denoising"))
     clear()
@@ -176,8 +208,8 @@ def _relight_rows(bundle: Path, out: Path) -> list[list]:
     sep = [one(f"3 processes: {n}", [n], "empty" if i == 0 else "filled by the previous") for i, n in
            enumerate(three)]
     rows += sep
-    rows.append(["3 processes, total", "", round(sum(r[2] for r in sep), 2), max(r[3] for r in sep),
-                 max(r[4] for r in sep)])
+    rows.append(["3 processes, total", "", round(sum(r[2] for r in sep), 2), "", max(r[4] for r in sep),
+                 max(r[5] for r in sep)])
     clear()
     rows.append(one("one process, 3 --edits (" + ", ".join(three) + ")", three, "empty"))
     rows.append(one("one process, 3 --edits again", three, "denoising + visibility"))
@@ -220,13 +252,13 @@ def run(out_dir: Path) -> str:
     out = Path(out_dir) / "speed"
     out.mkdir(parents=True, exist_ok=True)
     quick = bool(os.environ.get("BENCH_SPEED_QUICK"))
-    load0 = _load()
+    load0, speed0 = _load(), _host_speed()
     synth, content = _jobs(out, quick)
     results = [decompose(n, c, d, e, out) for n, c, d, e in synth]
     one = next(r for r in synth if "640x480" in r[0])
     single = decompose(one[0] + ", 1 thread", one[1], one[2], one[3], out, env={"GEO_RELIGHT_THREADS": "1"})
     results += [decompose(n, c, d, e, out) for n, c, d, e in content]
-    load1 = _load()
+    load1, speed1 = _load(), _host_speed()
 
     ok = [r for r in results if r["rc"] == 0]
     ref = [r for r in ok if r["size"] == (640, 480) and r["name"].startswith("room")]
@@ -251,7 +283,8 @@ def run(out_dir: Path) -> str:
         "## Speed and memory (issue 19)",
         "",
         f"Host load (1/5/15 min) {load0} before the decompose runs, {load1} after; "
-        f"{os.cpu_count()} cores. Times are wall-clock seconds of separate processes.",
+        f"{os.cpu_count()} cores; host speed probe (`_host_speed`: a fixed pure-Python loop) {speed0} s "
+        f"before, {speed1} s after. Times are wall-clock seconds of separate processes.",
         "",
         f"**Whole `decompose` CLI at 640x480, median of {len(ref)} rooms: {med640:.2f} s** (target <= 10 s). "
         "Per-pixel ratio: the worst stage's seconds per pixel over the 640x480 rooms' median "
@@ -273,10 +306,13 @@ def run(out_dir: Path) -> str:
     bundle = ref[0]["bundle"] if ref else None
     if bundle is not None:
         lines += ["### `relight` processes on a saved 640x480 bundle", "",
-                  f"Host load {_load()}. Whole processes (`geo-relight relight BUNDLE --edits ...`); `cache`: what "
+                  f"Host load {_load()}, speed probe {_host_speed()} s. Whole processes (`geo-relight relight "
+                  "BUNDLE --edits ...`), the median of 3 where a range is given, each from the same `cache/`; "
+                  "`cache`: what "
                   "the bundle's `cache/` held when the process started (targets: <= 1.5 s for a new light, "
                   "<= 1 s with its visibility cached).", "",
-                  table(["edits", "cache", "process s", "peak RSS MB", "exit"], _relight_rows(bundle, out)), ""]
+                  table(["edits", "cache", "process s (median)", "runs: min-max s", "peak RSS MB", "exit"],
+                        _relight_rows(bundle, out)), ""]
         lines += ["### LIME at 640x480", "", f"Host load {_load()}.", "",
                   table(["what", "run", "s", "exit"], _lime_rows(Path(one[1]), out)), ""]
     (out / "speed.json").write_text(json.dumps([{k: v for k, v in r.items() if k not in ("stderr", "bundle")}
