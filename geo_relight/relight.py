@@ -600,8 +600,6 @@ class Relighter:
         if shadows and self._depth is None:
             raise ValueError("cast_shadows=True needs a Relighter built with depth= and intrinsics=")
         state = self.lighting_state(edits, base_dir=base_dir, mode=mode)
-        if shadows and self.shadows is not None:  # a new light's BVH is built while the samples are made
-            self.shadows.prefetch(state.lights)
         samples = self.samples(state.mode)  # a compiled state carries its mode
         if samples.points is None and any(lt.kind == "point" for lt in state.lights):
             raise ValueError("add_point_light needs a Relighter built with depth= and intrinsics= "

@@ -589,13 +589,6 @@ def directional_light_terms(scene, pts: np.ndarray, nrm: np.ndarray, directions:
     return g
 
 
-def _commit_bvh(scene) -> None:
-    """Build ``scene``'s BVH now (Open3D builds it on the first query; a one-ray query with no hit wanted)."""
-    import open3d as o3d
-
-    scene.test_occlusions(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), tnear=0.0, tfar=0.0)
-
-
 class ShadowCache:
     """The depth mesh of one frame as the occluder of every light, with one visibility per light.
 
@@ -665,7 +658,6 @@ class ShadowCache:
             raise ValueError(f"point_t_min must be >= 0 metres, got {point_t_min!r}")
         self.point_t_min = float(point_t_min)
         self._casters: dict = {}
-        self._pending: dict = {}  # casters whose BVH is being built on a background thread (:meth:`prefetch`)
         self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self.store = store
@@ -716,47 +708,11 @@ class ShadowCache:
         key = bool(distant) and self.drop_shell
         got = self._casters.get(key)
         if got is None:
-            pending = self._pending.pop(key, None)
-            if pending is not None:  # its BVH was built on a background thread (:meth:`prefetch`): wait for it
-                pending[0].result()
-                got = self._casters[key] = pending[1]
-            else:
-                got = self._casters[key] = self._new_caster(key)
+            from .geometry import raycasting_scene
+
+            pts, tris = self._arrays.pop(key, None) or self._caster_arrays(key)
+            got = self._casters[key] = (raycasting_scene(pts, tris), pts.reshape(-1, 3))
         return got
-
-    def _new_caster(self, key: bool):
-        from .geometry import raycasting_scene
-
-        pts, tris = self._arrays.pop(key, None) or self._caster_arrays(key)
-        return raycasting_scene(pts, tris), pts.reshape(-1, 3)
-
-    def prefetch(self, lights) -> None:
-        """Start building the ray-casting BVH of the casters that ``lights`` will need, on a background thread.
-
-        Embree builds a scene's BVH, single-threaded, on its first query
-        (0.3 s for the 0.6 M triangles of a 640 x 480 frame) and releases the
-        GIL while it does, so a render that calls this as soon as it knows its
-        lights overlaps the build with its own set-up (the hole filling, the
-        samples). Only casters of lights whose visibility is neither in memory
-        nor in :attr:`store` are started; :meth:`caster` waits for the build.
-        With one thread (:func:`geo_relight.threads.background` deferred) the
-        build happens on the first query, as without it. The visibilities are
-        the same either way: a BVH changes where a ray is tested, not whether
-        it is blocked.
-        """
-        from .threads import background
-
-        need = set()
-        for light in lights:
-            key = light_key_of(light)
-            if key in self._cache or self.store is not None and self.store.path(self._stored_key(key)[0]).is_file():
-                continue
-            need.add(key[0] == "cap" and self.drop_shell)
-        for ck in sorted(need):
-            if ck in self._casters or ck in self._pending:
-                continue
-            got = self._new_caster(ck)
-            self._pending[ck] = (background(_commit_bvh, got[0]), got)
 
     def _caster_arrays(self, drop_shell: bool) -> tuple[np.ndarray, np.ndarray]:
         """:func:`caster_arrays` of this frame, kept in :attr:`store` (points and triangles) if there is one."""
@@ -807,9 +763,8 @@ class ShadowCache:
     @property
     def points(self) -> np.ndarray:
         """(H W, 3) float32 camera-frame points of the filled depth."""
-        for casters in (self._casters, {k: v[1] for k, v in self._pending.items()}):
-            if casters:
-                return next(iter(casters.values()))[1]
+        if self._casters:
+            return next(iter(self._casters.values()))[1]
         if self.store is not None:  # the caster's points: read from the store, kept for the caster
             return self._caster_arrays(self.drop_shell)[0].reshape(-1, 3)
         from .geometry import backproject, fill_depth_holes
@@ -1189,7 +1144,6 @@ class GeometryShadows:
         self.drop_shell = bool(drop_shell)
         self.viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
         self._casters: dict = {}
-        self._pending: dict = {}  # casters whose BVH is being built on a background thread (:meth:`prefetch`)
         self._arrays: dict = {}  # caster points and triangles read or built before their scene
         self._cache: dict = {}
         self._shell = None

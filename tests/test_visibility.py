@@ -98,24 +98,6 @@ def test_cap_visibility_matches_the_relighters():
     np.testing.assert_array_equal(rel.visibility([1.0, 0.0, -0.6], 4.0).ravel(), v)
 
 
-def test_prefetched_casters_give_the_same_visibilities():
-    from geo_relight.render import CapLight, PointLight
-
-    depth, valid, intr, normals = floor_and_box()
-    plain = vis.ShadowCache(depth, valid, intr, normals)
-    early = vis.ShadowCache(depth, valid, intr, normals)
-    point = PointLight(np.array([1.0, 0.0, 1.0]), 0.1, np.ones(3))
-    cap = CapLight(np.array([1.0, 0.0, -0.6]), 4.0, np.ones(3))
-    early.prefetch([point, cap])
-    assert set(early._pending) == {False, True}  # both casters started, none built on this thread
-    np.testing.assert_array_equal(early.points, plain.points)  # the samples' positions, during the build
-    np.testing.assert_array_equal(early.point(point.position, 0.1), plain.point(point.position, 0.1))
-    np.testing.assert_array_equal(early.cap(cap.direction, 4.0), plain.cap(cap.direction, 4.0))
-    assert not early._pending
-    early.prefetch([point, cap])  # cached lights start nothing
-    assert not early._pending
-
-
 def test_point_light_is_shadowed_by_walls_but_caps_are_not():
     # distant caps ignore the room shell (the light is outside the room); a point light is inside it
     depth, valid, intr, normals = floor_and_box(box=False)
