@@ -46,8 +46,8 @@ _STAGE_LINE = re.compile(r"\]\s+(\w+) (\.\.\.|done)")
 def _host_speed() -> float:
     """Seconds of a fixed pure-Python loop (median of 3): the shared host's speed now, next to its load.
 
-    This host is a virtual machine whose speed varies beside a steady load average (the same loop took
-    0.75-1.15 s within a minute on 2026-12-22): a table's times are comparable only with similar probes.
+    The host is a shared virtual machine whose speed can vary by tens of percent while its load average
+    stays steady (docs/notes/speed.md): a table's times compare only where the probes are alike.
     """
     def loop() -> float:
         t = time.perf_counter()

@@ -464,11 +464,9 @@ def estimate_room_light(
         ``min_gain`` per sample is dropped (weakest first, the rounds rerun
         after each drop): lights selected before the aperture light may have
         stood in for it. And the final read is of the aperture light even
-        if it is not the key light. On the sun rooms (640x480, raw inputs)
-        the first search's direction was 7-10 degrees off on the tuning
-        seeds 0 / 4 / 5, 1.5-7.5 after the rounds
-        (docs/notes/intrinsic_others_data.md); a lit patch on one plane
-        only leaves the direction unidentified (only ``P (n . d)`` is).
+        if it is not the key light. A lit patch on one plane leaves the
+        direction unidentified (only ``P (n . d)`` is); what the rounds do
+        on the sun rooms: docs/notes/intrinsic_others_data.md.
     aperture_em_tol : float
         Degrees: the rounds stop when the direction moves less (and the mask
         is stable).
@@ -488,8 +486,7 @@ def estimate_room_light(
         sunlit patch differs from the same surface in shadow along that axis
         (warm sun, bluish sky), so it no longer gets a segment whose albedo
         absorbs the sun; albedos that differ only along the axis are merged.
-        Experimental (docs/notes/intrinsic_others_data.md: it helped two of
-        three tuning rooms and broke the third).
+        Experimental (its results: docs/notes/intrinsic_others_data.md).
     ridge : float
         Ridge weight on the ambient's radiance coefficients of bands 1-2 in
         the final fit, relative to the trace of its normal matrix over the
