@@ -76,10 +76,10 @@ def test_sun_with_an_unseen_occluder_is_a_masked_light():
 
 def test_aperture_em_refines_the_suns_direction():
     # the noisy, textured sun room of the tuning seed, raw depth and its Open3D normals: the first aperture
-    # search puts the sun 6.6 degrees off (its visibility the samples 1.65x brighter than the ambient-only
-    # fit); alternating the direction with the image-read visibility (aperture_em) brings it to 1.1 and
-    # drops the spurious point light. Fit's shadow < 0.7 on the true shadow / lit pixels: 0.907 / 0.045
-    # before, 0.868 / 0.008 after (aperture_fill 1: 0.871 / 0.041). Measured 2026-12-22
+    # search (its visibility: the samples much brighter than the ambient-only fit) puts the sun several
+    # degrees off; alternating the direction with the image-read visibility (aperture_em) brings it within
+    # 3 degrees, drops the spurious point light, and the fit's shadow covers the true one (figures of the
+    # runs: docs/notes/intrinsic_others_data.md)
     sc = make_room_scene(0, 160, 120, family="sun")
     args = (sc.rgb, sc.depth, sc.mask, estimate_normals(sc.depth, sc.mask, sc.intrinsics), sc.intrinsics)
     true = np.asarray(sc.lights[0].direction)
